@@ -1,0 +1,1 @@
+"""`./fleet`: the single CLI, the local supervisor (`fleet up`) and the fleet topology."""

@@ -1,0 +1,3 @@
+from services.fleet.cli import main
+
+raise SystemExit(main())
