@@ -185,7 +185,8 @@ class Action:
 class EntityFrame:
     """Perception's output for one vessel and decision: 16 tokens, features, kinematics, mask.
 
-    `features` (16, F) are the frozen encoders' features (row 0 = Self fused feature);
+    `features` (F,) is the Self feature from the frozen encoders, laid out by the feature
+    spec as [vision | sonar | state]; teammates and obstacles are described by `kinematics`;
     `kinematics` (16, 7) per `KINEMATICS_COLUMNS`; `mask` True for valid tokens;
     `types` per `TokenType`; `nav` per `NAV_COLUMNS`; `coverage_crop` the egocentric crop of
     the vessel's own coverage belief (1 = believed covered); `stream_stamps_s` the sim time of
@@ -197,7 +198,7 @@ class EntityFrame:
     stamp_s: float = wire("f64")
     feature_spec: str = wire("str")
     flags: int = wire("u16")
-    features: np.ndarray = wire(Array("float32", (N_TOKENS, None)))
+    features: np.ndarray = wire(Array("float32", (None,)))
     kinematics: np.ndarray = wire(Array("float32", (N_TOKENS, N_KIN)))
     mask: np.ndarray = wire(Array("bool", (N_TOKENS,)))
     types: np.ndarray = wire(Array("uint8", (N_TOKENS,)))
@@ -232,13 +233,13 @@ class TransitionRecord:
     done: bool = wire("bool")
     truncated: bool = wire("bool")
     actions: np.ndarray = wire(Array("uint8", (None,)))
-    obs_features: np.ndarray = wire(Array("float32", (None, N_TOKENS, None)))
+    obs_features: np.ndarray = wire(Array("float32", (None, None)))
     obs_kinematics: np.ndarray = wire(Array("float32", (None, N_TOKENS, N_KIN)))
     obs_mask: np.ndarray = wire(Array("bool", (None, N_TOKENS)))
     obs_flags: np.ndarray = wire(Array("uint16", (None,)))
     obs_crop: np.ndarray = wire(Array("float32", (None, None, None)))
     state: np.ndarray = wire(Array("float32", (None,)))
-    next_features: np.ndarray = wire(Array("float32", (None, N_TOKENS, None)))
+    next_features: np.ndarray = wire(Array("float32", (None, None)))
     next_kinematics: np.ndarray = wire(Array("float32", (None, N_TOKENS, N_KIN)))
     next_mask: np.ndarray = wire(Array("bool", (None, N_TOKENS)))
     next_flags: np.ndarray = wire(Array("uint16", (None,)))

@@ -1,0 +1,69 @@
+"""Zenoh session configuration shared by every service's thin wiring.
+
+Scouting is off and endpoints are explicit (DESIGN §9): a fleet never discovers peers on
+its own. Every service connects as a client to the fleet router; the router listens.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+from dataclasses import dataclass, field
+
+import zenoh
+
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+LEASE_MS = 1000
+"""Transport lease: a lost process is noticed (liveliness token dropped) within ~1-2 s."""
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """How a process reaches the fleet's Zenoh network."""
+
+    connect: tuple[str, ...] = (DEFAULT_ROUTER,)
+    listen: tuple[str, ...] = ()
+    mode: str = "client"
+    lease_ms: int = LEASE_MS
+    extra: dict = field(default_factory=dict)
+    """Extra `config path -> JSON5 value` entries (e.g. credentials for access control)."""
+
+
+def make_config(settings: ZenohSettings) -> zenoh.Config:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(settings.mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
+    conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
+    conf.insert_json5("transport/link/tx/lease", str(settings.lease_ms))
+    conf.insert_json5("transport/link/tx/keep_alive", "4")
+    for path, value in settings.extra.items():
+        conf.insert_json5(path, value if isinstance(value, str) else json.dumps(value))
+    return conf
+
+
+def open_session(settings: ZenohSettings) -> zenoh.Session:
+    """Open a session; the caller must close it (use `with open_session(...) as s:`)."""
+    return zenoh.open(make_config(settings))
+
+
+def router_settings(endpoint: str = DEFAULT_ROUTER) -> ZenohSettings:
+    return ZenohSettings(connect=(), listen=(endpoint,), mode="router")
+
+
+def client_settings(endpoint: str = DEFAULT_ROUTER) -> ZenohSettings:
+    return ZenohSettings(connect=(endpoint,), mode="client")
+
+
+def add_zenoh_arguments(parser) -> None:
+    """The `--router` option every service CLI shares."""
+    parser.add_argument("--router", default=DEFAULT_ROUTER, help="Zenoh router endpoint to connect to")
+    parser.add_argument("--run", default="default", help="run name: keys live under fleet/<run>/")
+
+
+def free_tcp_port() -> int:
+    """A TCP port free on loopback right now (tests give every router its own)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

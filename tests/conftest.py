@@ -1,0 +1,36 @@
+"""Shared fixtures: a real Zenoh router on a free loopback port, closed after the test."""
+
+from __future__ import annotations
+
+import uuid
+
+import pytest
+
+from services.fleet.zenoh_session import client_settings, free_tcp_port, open_session, router_settings
+
+
+@pytest.fixture
+def zenoh_router():
+    """A real in-process Zenoh router; yields its endpoint, e.g. `tcp/127.0.0.1:40123`."""
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    router = open_session(router_settings(endpoint))
+    try:
+        yield endpoint
+    finally:
+        router.close()
+
+
+@pytest.fixture
+def zenoh_client(zenoh_router):
+    """A client session connected to `zenoh_router`."""
+    s = open_session(client_settings(zenoh_router))
+    try:
+        yield s
+    finally:
+        s.close()
+
+
+@pytest.fixture
+def run_name() -> str:
+    """A unique run name so concurrent tests never share keys."""
+    return "t" + uuid.uuid4().hex[:8]
