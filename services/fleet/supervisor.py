@@ -1,0 +1,158 @@
+"""A small process supervisor: start the topology, restart what crashes, stop all cleanly.
+
+Like a systemd unit set in miniature: each child runs in its own process group with its
+log in `<log_dir>/<name>.log`; a child that exits while the fleet is up is restarted with
+exponential back-off (unless its spec says not to: the sim's exit ends the run).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from services.fleet.topology import ProcessSpec
+
+RESTART_BACKOFF_S = (0.5, 1.0, 2.0, 4.0, 8.0)
+"""Delays before restart 1, 2, 3, ...; a child that stayed up for `HEALTHY_S` resets it."""
+HEALTHY_S = 20.0
+STOP_GRACE_S = 6.0
+"""SIGTERM, then SIGKILL after this long: services close their Zenoh sessions in well under it."""
+
+
+@dataclass
+class Child:
+    spec: ProcessSpec
+    proc: subprocess.Popen | None = None
+    started_at: float = 0.0
+    restarts: int = 0
+    restarts_in_row: int = 0
+    next_start_at: float = 0.0
+    exit_codes: list[int] = field(default_factory=list)
+
+
+class Supervisor:
+    """Run a list of process specs; `run_until(stop_condition)` blocks while supervising."""
+
+    def __init__(
+        self,
+        specs: list[ProcessSpec],
+        python: str,
+        log_dir: Path,
+        env: dict[str, str] | None = None,
+        on_event: Callable[[str], None] = print,
+    ) -> None:
+        self.children = {s.name: Child(s) for s in specs}
+        self.python = python
+        self.log_dir = Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.env = dict(os.environ if env is None else env)
+        self.env.setdefault("PYTHONUNBUFFERED", "1")
+        self.env.setdefault("OMP_NUM_THREADS", "1")
+        self.on_event = on_event
+        self.stopping = threading.Event()
+        self.events: list[tuple[float, str, str]] = []
+        self._lock = threading.Lock()
+
+    # ------------------------------------------------------------------ lifecycle
+    def start_all(self) -> None:
+        for child in self.children.values():
+            self._start(child)
+
+    def _start(self, child: Child) -> None:
+        log = open(self.log_dir / f"{child.spec.name}.log", "ab", buffering=0)
+        log.write(f"\n=== start {time.strftime('%H:%M:%S')} (restart {child.restarts}) ===\n".encode())
+        child.proc = subprocess.Popen(
+            child.spec.argv(self.python), stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            env=self.env, start_new_session=True,
+        )
+        log.close()
+        child.started_at = time.monotonic()
+        self._event(child.spec.name, f"started pid {child.proc.pid}")
+
+    def _event(self, name: str, what: str) -> None:
+        with self._lock:
+            self.events.append((time.time(), name, what))
+        self.on_event(f"[fleet] {name}: {what}")
+
+    def poll(self) -> str | None:
+        """One supervision pass; returns the name of a non-restartable child that exited."""
+        now = time.monotonic()
+        ended = None
+        for child in self.children.values():
+            if child.proc is None:
+                if not self.stopping.is_set() and now >= child.next_start_at:
+                    self._start(child)
+                continue
+            code = child.proc.poll()
+            if code is None:
+                continue
+            child.exit_codes.append(code)
+            child.proc = None
+            if not child.spec.restart:
+                self._event(child.spec.name, f"exited with code {code}")
+                ended = child.spec.name
+                continue
+            if self.stopping.is_set():
+                continue
+            if now - child.started_at > HEALTHY_S:
+                child.restarts_in_row = 0
+            delay = RESTART_BACKOFF_S[min(child.restarts_in_row, len(RESTART_BACKOFF_S) - 1)]
+            child.restarts_in_row += 1
+            child.restarts += 1
+            child.next_start_at = now + delay
+            self._event(child.spec.name, f"exited with code {code}; restarting in {delay:.1f} s (restart #{child.restarts})")
+        return ended
+
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
+        """Fault injection: kill one child (the supervisor restarts it)."""
+        child = self.children[name]
+        if child.proc is not None:
+            self._event(name, f"fault injection: signal {sig}")
+            os.killpg(child.proc.pid, sig)
+
+    def run_until(self, should_stop: Callable[[], bool], period_s: float = 0.2) -> str:
+        """Supervise until `should_stop()`, a stop request, or a non-restartable child ends."""
+        while not self.stopping.is_set():
+            ended = self.poll()
+            if ended is not None:
+                return f"{ended} exited"
+            if should_stop():
+                return "stop condition"
+            time.sleep(period_s)
+        return "stop requested"
+
+    def stop_all(self) -> None:
+        self.stopping.set()
+        live = [c for c in self.children.values() if c.proc is not None and c.proc.poll() is None]
+        for c in live:
+            try:
+                os.killpg(c.proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+        deadline = time.monotonic() + STOP_GRACE_S
+        for c in live:
+            try:
+                c.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                self._event(c.spec.name, "did not stop on SIGTERM; killing")
+                try:
+                    os.killpg(c.proc.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                c.proc.wait(timeout=5)
+        for c in self.children.values():
+            if c.proc is not None:
+                c.exit_codes.append(c.proc.returncode)
+                c.proc = None
+
+    def summary(self) -> dict[str, dict]:
+        return {
+            name: {"restarts": c.restarts, "exit_codes": c.exit_codes, "running": c.proc is not None and c.proc.poll() is None}
+            for name, c in self.children.items()
+        }

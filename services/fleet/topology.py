@@ -1,0 +1,81 @@
+"""The fleet's process topology: one list that `fleet up` runs and the compose file mirrors.
+
+A test renders `docker-compose.yml` and checks it service-for-service against
+`fleet_topology(...)`, so the two deployments cannot drift apart.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, field
+
+DEFAULT_BUNDLE = "ggt-qmix-complex@latest"
+
+
+@dataclass(frozen=True)
+class FleetOptions:
+    """What `fleet up` was asked for; every field maps to a CLI option."""
+
+    scenario: str = "complex"
+    n_usv: int = 8
+    run: str = "default"
+    router: str = "tcp/127.0.0.1:7447"
+    mode: str = "realtime"  # realtime (demo) or lockstep (tests, recording, evaluation)
+    rate: float = 5.0  # decision steps per wall second in realtime mode (10x real time at 2 s steps)
+    seed: int = 0
+    episodes: int = 0  # 0 = run episodes until stopped
+    bundle: str = DEFAULT_BUNDLE  # policy bundle, or baseline:<name>
+    record: str | None = None
+    faults: str | None = None
+    map_host: str = "127.0.0.1"
+    map_port: int = 8080
+    api_port: int = 8000
+    overrides: tuple[str, ...] = ()
+    shore: bool = True
+    python: str = field(default=sys.executable)
+
+
+@dataclass(frozen=True)
+class ProcessSpec:
+    """One supervised process: a name (also the compose service name) and its command line."""
+
+    name: str
+    module: str
+    args: tuple[str, ...]
+    kind: str  # sim | perception | policy | shore
+    usv: int | None = None
+    restart: bool = True
+
+    def argv(self, python: str) -> list[str]:
+        return [python, "-m", self.module, *self.args]
+
+
+def fleet_topology(opts: FleetOptions) -> list[ProcessSpec]:
+    """Sim, then perception-i and policy-i for every vessel, then the shore station."""
+    common = ("--router", opts.router, "--run", opts.run)
+    sets = tuple(a for kv in opts.overrides for a in ("--set", kv))
+    sim_args = (
+        *common, "--scenario", opts.scenario, "--mode", opts.mode, "--rate", str(opts.rate),
+        "--seed", str(opts.seed), "--episodes", str(opts.episodes), *sets,
+    )
+    if opts.record:
+        sim_args += ("--record", opts.record)
+    procs = [ProcessSpec("sim", "services.sim", sim_args, "sim", restart=False)]
+    for i in range(opts.n_usv):
+        procs.append(ProcessSpec(
+            f"perception-{i}", "services.perception",
+            (*common, "--usv", str(i), "--scenario", opts.scenario, *sets), "perception", usv=i,
+        ))
+        procs.append(ProcessSpec(
+            f"policy-{i}", "services.policy",
+            (*common, "--usv", str(i), "--bundle", opts.bundle, "--scenario", opts.scenario, *sets), "policy", usv=i,
+        ))
+    if opts.shore:
+        shore_args = (
+            *common, "--n-usv", str(opts.n_usv), "--scenario", opts.scenario, *sets,
+            "--host", opts.map_host, "--map-port", str(opts.map_port), "--api-port", str(opts.api_port),
+        )
+        if opts.faults:
+            shore_args += ("--faults", opts.faults)
+        procs.append(ProcessSpec("shore", "services.shore_station", shore_args, "shore"))
+    return procs

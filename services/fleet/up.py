@@ -1,0 +1,93 @@
+"""`./fleet up`: the whole twin on this machine, supervised.
+
+Starts a Zenoh router in this process (router mode, loopback), then the sim, a perception
+and a policy process per vessel, and the shore station (map + API); restarts what crashes;
+Ctrl-C stops everything cleanly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from services.fleet.topology import DEFAULT_BUNDLE, FleetOptions, fleet_topology
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="complex", choices=("simple", "complex"), help="scenario (DESIGN §4)")
+    p.add_argument("--n-usv", type=int, default=None, help="vessels (default: the scenario's: simple 4, complex 8)")
+    p.add_argument("--bundle", default=DEFAULT_BUNDLE, help="policy bundle NAME@VERSION for every vessel, or baseline:boustrophedon")
+    p.add_argument("--mode", default="realtime", choices=("realtime", "lockstep"), help="sim clock")
+    p.add_argument("--rate", type=float, default=5.0, help="decision steps per wall second in realtime mode")
+    p.add_argument("--episodes", type=int, default=0, help="episodes to run before stopping (0 = until Ctrl-C)")
+    p.add_argument("--duration", type=float, default=0.0, help="stop after this many wall seconds (0 = no limit)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--run", default="default", help="run name: keys live under fleet/<run>/, logs under runs/<run>/")
+    p.add_argument("--router-port", type=int, default=7447, help="loopback port of the fleet's Zenoh router")
+    p.add_argument("--host", default="127.0.0.1", help="address the map and API bind to")
+    p.add_argument("--map-port", type=int, default=8080)
+    p.add_argument("--api-port", type=int, default=8000)
+    p.add_argument("--record", default=None, metavar="FILE.mcap", help="record every channel to an MCAP file")
+    p.add_argument("--faults", default=None, metavar="FILE", help="fault scenario file (YAML) to play during the run")
+    p.add_argument("--no-shore", action="store_true", help="do not start the shore station")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="K=V", help="scenario override, e.g. current_speed=0.8")
+    p.add_argument("--dry-run", action="store_true", help="print the topology as JSON and exit")
+
+
+def options_from_args(args: argparse.Namespace) -> FleetOptions:
+    n_usv = args.n_usv
+    if n_usv is None:
+        n_usv = {"simple": 4, "complex": 8}[args.scenario]
+    overrides = list(args.overrides)
+    if args.n_usv is not None:
+        overrides.append(f"n_usv={n_usv}")
+    record = str(Path(args.record).resolve()) if args.record else None
+    faults = str(Path(args.faults).resolve()) if args.faults else None
+    return FleetOptions(
+        scenario=args.scenario, n_usv=n_usv, run=args.run, router=f"tcp/127.0.0.1:{args.router_port}",
+        mode=args.mode, rate=args.rate, seed=args.seed, episodes=args.episodes, bundle=args.bundle,
+        record=record, faults=faults, map_host=args.host, map_port=args.map_port, api_port=args.api_port,
+        overrides=tuple(overrides), shore=not args.no_shore,
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    opts = replace(options_from_args(args), python=sys.executable)
+    specs = fleet_topology(opts)
+    if args.dry_run:
+        print(json.dumps([{"name": s.name, "argv": s.argv("python")} for s in specs], indent=2))
+        return 0
+
+    from services.fleet.supervisor import Supervisor
+    from services.fleet.zenoh_session import open_session, router_settings
+
+    log_dir = Path("runs") / opts.run / "logs"
+    router = open_session(router_settings(opts.router))
+    sup = Supervisor(specs, python=opts.python, log_dir=log_dir)
+
+    def on_signal(signum, _frame):
+        print(f"\n[fleet] {signal.Signals(signum).name}: stopping everything ...", flush=True)
+        sup.stopping.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    print(f"[fleet] router {opts.router}; {len(specs)} processes; logs in {log_dir}/", flush=True)
+    sup.start_all()
+    if opts.shore:
+        print(f"[fleet] map: http://{opts.map_host}:{opts.map_port}   API: http://{opts.map_host}:{opts.api_port}/docs", flush=True)
+    t0 = time.monotonic()
+    try:
+        why = sup.run_until(lambda: bool(args.duration) and time.monotonic() - t0 > args.duration)
+    finally:
+        sup.stop_all()
+        router.close()
+    summary = sup.summary()
+    restarts = {k: v["restarts"] for k, v in summary.items() if v["restarts"]}
+    print(f"[fleet] stopped ({why}); restarts: {restarts or 'none'}", flush=True)
+    sim_codes = summary["sim"]["exit_codes"]
+    return 0 if not sim_codes or sim_codes[-1] in (0, -signal.SIGTERM) else 1

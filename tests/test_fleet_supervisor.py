@@ -1,0 +1,65 @@
+"""The supervisor restarts a crashed child, ends the run when the sim ends, stops all cleanly."""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+from services.fleet.supervisor import Supervisor
+from services.fleet.topology import ProcessSpec
+
+TESTS = str(Path(__file__).parent)
+
+
+def _child(name: str, sleep: float, code: int = 0, restart: bool = True) -> ProcessSpec:
+    return ProcessSpec(name, "child_process", ("--sleep", str(sleep), "--code", str(code)), "test", restart=restart)
+
+
+def _sup(specs, tmp_path) -> Supervisor:
+    env = dict(os.environ, PYTHONPATH=TESTS)
+    return Supervisor(specs, python=sys.executable, log_dir=tmp_path, env=env, on_event=lambda _m: None)
+
+
+def test_crashed_child_is_restarted(tmp_path):
+    sup = _sup([_child("crasher", 0.0, code=3), _child("steady", 30)], tmp_path)
+    sup.start_all()
+    t0 = time.monotonic()
+    sup.run_until(lambda: sup.children["crasher"].restarts >= 2 or time.monotonic() - t0 > 15)
+    sup.stop_all()
+    assert sup.children["crasher"].restarts >= 2
+    assert 3 in sup.children["crasher"].exit_codes
+    assert sup.children["steady"].restarts == 0
+    assert (tmp_path / "crasher.log").read_text().count("=== start") >= 3
+
+
+def test_run_ends_when_a_non_restartable_child_exits(tmp_path):
+    sup = _sup([_child("sim", 0.5, restart=False), _child("other", 30)], tmp_path)
+    sup.start_all()
+    why = sup.run_until(lambda: False)
+    sup.stop_all()
+    assert why == "sim exited"
+    assert sup.children["sim"].exit_codes == [0]
+
+
+def test_stop_all_terminates_every_child_quickly(tmp_path):
+    sup = _sup([_child("a", 60), _child("b", 60)], tmp_path)
+    sup.start_all()
+    t0 = time.monotonic()
+    sup.stop_all()
+    assert time.monotonic() - t0 < 5
+    assert all(c.proc is None for c in sup.children.values())
+    assert all(c.exit_codes for c in sup.children.values())
+
+
+def test_killed_child_comes_back(tmp_path):
+    sup = _sup([_child("policy-0", 60)], tmp_path)
+    sup.start_all()
+    first = sup.children["policy-0"].proc.pid
+    sup.kill("policy-0")
+    t0 = time.monotonic()
+    sup.run_until(lambda: sup.children["policy-0"].restarts >= 1 and sup.children["policy-0"].proc is not None or time.monotonic() - t0 > 10)
+    second = sup.children["policy-0"].proc.pid
+    sup.stop_all()
+    assert second != first
