@@ -1,0 +1,191 @@
+"""Transition shards: round trip, and every kind of damage is skipped with a count, the rest kept."""
+
+from __future__ import annotations
+
+import json
+import logging
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from protocol.codec import encode, json_schema, to_json
+from protocol.messages import N_KIN, N_TOKENS, TransitionRecord
+from services.mixer_trainer.shards import MESSAGE_ENCODING, SCHEMA_NAME, ShardReport, ShardWriter, read_shard, read_shards
+
+
+def make_record(i: int, n: int = 3, f: int = 8, s: int = 5) -> TransitionRecord:
+    rng = np.random.default_rng(i)
+    return TransitionRecord(
+        episode=i // 10, step=i % 10, bundle="test@1", feature_spec="fs-test", reward=float(i) * 0.5,
+        done=i % 10 == 9, truncated=False, actions=rng.integers(0, 9, n).astype(np.uint8),
+        obs_features=rng.normal(size=(n, f)).astype(np.float32),
+        obs_kinematics=rng.normal(size=(n, N_TOKENS, N_KIN)).astype(np.float32),
+        obs_mask=rng.random((n, N_TOKENS)) > 0.5, obs_flags=np.zeros(n, np.uint16),
+        obs_crop=rng.random((n, 4, 4)).astype(np.float32), state=rng.normal(size=s).astype(np.float32),
+        next_features=rng.normal(size=(n, f)).astype(np.float32),
+        next_kinematics=rng.normal(size=(n, N_TOKENS, N_KIN)).astype(np.float32),
+        next_mask=rng.random((n, N_TOKENS)) > 0.5, next_flags=np.ones(n, np.uint16),
+        next_crop=rng.random((n, 4, 4)).astype(np.float32), next_state=rng.normal(size=s).astype(np.float32),
+    )
+
+
+def write_shard(path, n=20):
+    with ShardWriter(path, metadata={"scenario": "simple"}) as w:
+        for i in range(n):
+            w.write(make_record(i))
+    return [make_record(i) for i in range(n)]
+
+
+def steps(records):
+    return [(r.episode, r.step) for r in records]
+
+
+def test_shard_round_trip_keeps_every_record(tmp_path):
+    want = write_shard(tmp_path / "a.mcap")
+    report = ShardReport()
+    got = list(read_shard(tmp_path / "a.mcap", report))
+    assert got == want
+    assert report.records == 20 and report.skipped == 0 and report.truncated_files == 0
+
+
+def test_shard_is_a_valid_mcap_with_json_schema_channel(tmp_path):
+    from mcap.reader import make_reader
+
+    write_shard(tmp_path / "a.mcap", n=3)
+    with open(tmp_path / "a.mcap", "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        (channel,) = summary.channels.values()
+        schema = summary.schemas[channel.schema_id]
+        assert (schema.name, schema.encoding, channel.message_encoding) == (SCHEMA_NAME, "jsonschema", MESSAGE_ENCODING)
+        assert json.loads(schema.data) == json_schema(TransitionRecord)
+        assert summary.statistics.message_count == 3
+
+
+def test_truncated_shard_keeps_records_before_the_cut(tmp_path, caplog):
+    write_shard(tmp_path / "a.mcap")
+    data = (tmp_path / "a.mcap").read_bytes()
+    frame_12 = encode(make_record(12))
+    cut = data.index(frame_12) + len(frame_12) // 2  # the writer died inside record 12
+    (tmp_path / "cut.mcap").write_bytes(data[:cut])
+    report = ShardReport()
+    with caplog.at_level(logging.WARNING):
+        got = list(read_shard(tmp_path / "cut.mcap", report))
+    assert steps(got) == steps(make_record(i) for i in range(12))
+    assert report.truncated_files == 1 and report.corrupt == 0
+    assert "killed writer" in caplog.text
+
+
+def test_truncated_at_every_offset_never_raises(tmp_path):
+    write_shard(tmp_path / "a.mcap", n=4)
+    data = (tmp_path / "a.mcap").read_bytes()
+    for cut in range(0, len(data), 97):
+        (tmp_path / "cut.mcap").write_bytes(data[:cut])
+        report = ShardReport()
+        got = list(read_shard(tmp_path / "cut.mcap", report))
+        assert got == [make_record(i) for i in range(len(got))]
+
+
+def test_killed_writer_shard_is_readable(tmp_path):
+    path = tmp_path / "killed.mcap"
+    script = textwrap.dedent(f"""
+        import os, signal
+        from tests.test_trainer_shards import make_record
+        from services.mixer_trainer.shards import ShardWriter
+        w = ShardWriter({str(path)!r})
+        for i in range(30):
+            w.write(make_record(i))
+        w.flush()
+        os.kill(os.getpid(), signal.SIGKILL)
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], cwd=str(Path(__file__).parents[1]))
+    assert proc.returncode == -9
+    report = ShardReport()
+    got = list(read_shard(path, report))
+    assert got == [make_record(i) for i in range(30)]
+    assert report.truncated_files == 1
+
+
+def _raw_shard(path, channels):
+    """channels: list of (schema name, schema version, message encoding, list of payload bytes)."""
+    with open(path, "wb") as f:
+        w = Writer(f, compression=CompressionType.NONE, use_chunking=False)
+        w.start()
+        for name, version, enc, payloads in channels:
+            schema = json_schema(TransitionRecord)
+            schema["properties"]["_version"]["const"] = version
+            sid = w.register_schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())
+            cid = w.register_channel(topic="/transitions", message_encoding=enc, schema_id=sid)
+            for k, p in enumerate(payloads):
+                w.add_message(cid, log_time=k, data=p, publish_time=k)
+        w.finish()
+
+
+def _as_version(frame: bytes, version: int) -> bytes:
+    return frame[:3] + bytes([version]) + frame[4:]
+
+
+def test_unknown_schema_version_is_skipped_and_counted(tmp_path, caplog):
+    v1 = [encode(make_record(i)) for i in range(5)]
+    v2 = [_as_version(encode(make_record(i)), 2) for i in range(5, 9)]
+    _raw_shard(tmp_path / "v.mcap", [(SCHEMA_NAME, 2, MESSAGE_ENCODING, v2), (SCHEMA_NAME, 1, MESSAGE_ENCODING, v1)])
+    report = ShardReport()
+    with caplog.at_level(logging.WARNING):
+        got = list(read_shard(tmp_path / "v.mcap", report))
+    assert got == [make_record(i) for i in range(5)]
+    assert report.unknown_version == 4
+    assert "schema version 2" in caplog.text
+
+
+def test_frame_of_unknown_version_inside_a_v1_channel_is_skipped(tmp_path):
+    frames = [encode(make_record(i)) for i in range(4)]
+    frames[2] = _as_version(frames[2], 7)
+    _raw_shard(tmp_path / "v.mcap", [(SCHEMA_NAME, 1, MESSAGE_ENCODING, frames)])
+    report = ShardReport()
+    got = list(read_shard(tmp_path / "v.mcap", report))
+    assert steps(got) == steps(make_record(i) for i in (0, 1, 3))
+    assert report.unknown_version == 1 and report.corrupt == 0
+
+
+def test_corrupt_record_payload_is_skipped_and_the_rest_kept(tmp_path, caplog):
+    write_shard(tmp_path / "a.mcap")
+    data = bytearray((tmp_path / "a.mcap").read_bytes())
+    at = bytes(data).index(encode(make_record(7))) + 200
+    data[at] ^= 0xFF
+    (tmp_path / "bad.mcap").write_bytes(bytes(data))
+    report = ShardReport()
+    with caplog.at_level(logging.WARNING):
+        got = list(read_shard(tmp_path / "bad.mcap", report))
+    assert steps(got) == steps(make_record(i) for i in range(20) if i != 7)
+    assert report.corrupt == 1 and report.truncated_files == 0
+    assert "CRC" in caplog.text
+
+
+def test_corrupt_mcap_record_length_resynchronises_on_next_record(tmp_path):
+    write_shard(tmp_path / "a.mcap")
+    data = bytearray((tmp_path / "a.mcap").read_bytes())
+    for k, bogus in ((5, 2**40), (11, 100)):  # one huge length, one too small: both break the framing
+        frame_at = bytes(data).index(encode(make_record(k)))
+        length_at = frame_at - 30  # opcode(1) | length(8) | channel(2) | seq(4) | log(8) | publish(8) | frame
+        data[length_at : length_at + 8] = bogus.to_bytes(8, "little")
+    (tmp_path / "bad.mcap").write_bytes(bytes(data))
+    report = ShardReport()
+    got = list(read_shard(tmp_path / "bad.mcap", report))
+    assert steps(got) == steps(make_record(i) for i in range(20) if i not in (5, 11))
+    assert report.corrupt == 2
+
+
+def test_foreign_channel_is_skipped_and_json_channel_is_read(tmp_path):
+    json_frames = [json.dumps(to_json(make_record(i))).encode() for i in range(3)]
+    _raw_shard(
+        tmp_path / "m.mcap",
+        [("foxglove.LocationFix", 1, "json", [b"{}", b"{}"]), (SCHEMA_NAME, 1, "json", json_frames)],
+    )
+    report = ShardReport()
+    got = list(read_shards([tmp_path], report))
+    assert got == [make_record(i) for i in range(3)]
+    assert report.foreign == 2 and report.files == 1
