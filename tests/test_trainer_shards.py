@@ -14,7 +14,14 @@ from mcap.writer import CompressionType, Writer
 
 from protocol.codec import encode, json_schema, to_json
 from protocol.messages import N_KIN, N_TOKENS, TransitionRecord
-from services.mixer_trainer.shards import MESSAGE_ENCODING, SCHEMA_NAME, ShardReport, ShardWriter, read_shard, read_shards
+from services.mixer_trainer.shards import (
+    MESSAGE_ENCODING,
+    SCHEMA_NAME,
+    ShardReport,
+    ShardWriter,
+    read_shard,
+    read_shards,
+)
 
 
 def make_record(i: int, n: int = 3, f: int = 8, s: int = 5) -> TransitionRecord:
