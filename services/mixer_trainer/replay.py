@@ -1,0 +1,243 @@
+"""Prioritized experience replay (proportional, Schaul et al. 2016) over n-step multi-agent transitions.
+
+- `SumTree`: array sum-tree; vectorised batch updates and stratified batch sampling (numpy).
+- `ReplayBuffer`: fixed-capacity ring of column arrays, in RAM or as disk-backed
+  `np.memmap` files when `capacity × bytes_per_transition` exceeds the RAM budget.
+  Priorities p_i = (|δ_i| + ε)^α; new transitions get the running max priority;
+  importance weights w_i = (N·P(i))^-β, normalised by the batch maximum (as in CleanRL /
+  Dopamine), β annealed by the learner.
+- `NStepAccumulator`: turns each environment's stream of 1-step transitions into n-step
+  ones (discounted reward sum, bootstrap from the frame n steps on, discount 0 after a
+  terminal step; a truncated episode bootstraps from its last next-frame).
+
+Columns (N agents, T = 16 tokens, K = 7 kinematics, F features, C crop side, S state):
+`features` (N, F) f32, `kinematics` (N, T, K) f32, `mask` (N, T) bool, `crop` (N, C, C)
+f16 (values -1/0/1 are exact), `self_vel` (N, 2) f32, `state` (S,) f32, the same six again
+as `next_*`, `actions` (N,) u8, `reward` f32 (n-step return), `discount` f32 (γ^k or 0).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+FRAME_COLUMNS = ("features", "kinematics", "mask", "crop", "self_vel", "state")
+
+
+@dataclass(frozen=True)
+class TransitionShape:
+    """Sizes that fix the replay's column shapes."""
+
+    n_agents: int
+    feature_dim: int
+    state_dim: int
+    crop_size: int = 16
+    n_tokens: int = 16
+    n_kin: int = 7
+
+    def columns(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+        n = self.n_agents
+        frame = {
+            "features": ((n, self.feature_dim), np.dtype(np.float32)),
+            "kinematics": ((n, self.n_tokens, self.n_kin), np.dtype(np.float32)),
+            "mask": ((n, self.n_tokens), np.dtype(np.bool_)),
+            "crop": ((n, self.crop_size, self.crop_size), np.dtype(np.float16)),
+            "self_vel": ((n, 2), np.dtype(np.float32)),
+            "state": ((self.state_dim,), np.dtype(np.float32)),
+        }
+        cols = dict(frame)
+        cols.update({f"next_{k}": v for k, v in frame.items()})
+        cols["actions"] = ((n,), np.dtype(np.uint8))
+        cols["reward"] = ((), np.dtype(np.float32))
+        cols["discount"] = ((), np.dtype(np.float32))
+        return cols
+
+    @property
+    def bytes_per_transition(self) -> int:
+        """Stored bytes of one transition (sum-tree: 16 more)."""
+        return sum(int(np.prod(s, dtype=np.int64)) * d.itemsize for s, d in self.columns().values())
+
+
+class SumTree:
+    """Binary sum-tree over `capacity` leaves (float64); index 1 is the root."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self.size = 1 << max(1, math.ceil(math.log2(capacity)))
+        self.tree = np.zeros(2 * self.size, dtype=np.float64)
+
+    @property
+    def total(self) -> float:
+        return float(self.tree[1])
+
+    def get(self, idx: np.ndarray) -> np.ndarray:
+        return self.tree[self.size + np.asarray(idx)]
+
+    def update(self, idx: np.ndarray, values: np.ndarray) -> None:
+        """Set leaves `idx` to `values` (last write wins for repeated indices) and refresh the sums."""
+        node = self.size + np.asarray(idx, dtype=np.int64)
+        self.tree[node] = values
+        node = np.unique(node // 2)
+        while node[0] >= 1:
+            self.tree[node] = self.tree[2 * node] + self.tree[2 * node + 1]
+            if node[0] == 1:
+                break
+            node = np.unique(node // 2)
+
+    def find(self, mass: np.ndarray) -> np.ndarray:
+        """Leaf index whose prefix-sum interval contains each `mass` in [0, total)."""
+        mass = np.asarray(mass, dtype=np.float64).copy()
+        node = np.ones(mass.shape, dtype=np.int64)
+        while node[0] < self.size:
+            left = 2 * node
+            left_sum = self.tree[left]
+            go_right = mass >= left_sum
+            mass = np.where(go_right, mass - left_sum, mass)
+            node = np.where(go_right, left + 1, left)
+        return np.minimum(node - self.size, self.capacity - 1)
+
+
+class ReplayBuffer:
+    """Prioritized ring buffer of n-step transitions; see the module docstring for the columns."""
+
+    def __init__(
+        self,
+        shape: TransitionShape,
+        capacity: int,
+        alpha: float = 0.6,
+        eps: float = 1e-3,
+        ram_budget_bytes: int = 4 << 30,
+        disk_dir: str | Path | None = None,
+    ) -> None:
+        self.shape, self.capacity, self.alpha, self.eps = shape, capacity, alpha, eps
+        self.on_disk = capacity * shape.bytes_per_transition > ram_budget_bytes
+        if self.on_disk and disk_dir is None:
+            raise ValueError(
+                f"replay of {capacity} × {shape.bytes_per_transition} B exceeds the RAM budget of "
+                f"{ram_budget_bytes} B; pass disk_dir for memmap storage or lower the capacity"
+            )
+        self.cols: dict[str, np.ndarray] = {}
+        for name, (s, dtype) in shape.columns().items():
+            if self.on_disk:
+                Path(disk_dir).mkdir(parents=True, exist_ok=True)
+                self.cols[name] = np.lib.format.open_memmap(Path(disk_dir) / f"{name}.npy", mode="w+", dtype=dtype, shape=(capacity, *s))
+            else:
+                self.cols[name] = np.zeros((capacity, *s), dtype=dtype)
+        self.tree = SumTree(capacity)
+        self.max_priority = 1.0
+        self.cursor = 0
+        self.count = 0
+
+    def __len__(self) -> int:
+        return self.count
+
+    def add(self, batch: dict[str, np.ndarray]) -> np.ndarray:
+        """Append M transitions (every column with a leading M); returns their slots."""
+        m = len(batch["reward"])
+        if m == 0:
+            return np.zeros(0, dtype=np.int64)
+        missing = set(self.cols) - set(batch)
+        if missing:
+            raise ValueError(f"replay batch lacks columns {sorted(missing)}")
+        idx = (self.cursor + np.arange(m)) % self.capacity
+        for name, col in self.cols.items():
+            col[idx] = batch[name]
+        self.tree.update(idx, np.full(m, self.max_priority**self.alpha))
+        self.cursor = int((self.cursor + m) % self.capacity)
+        self.count = min(self.capacity, self.count + m)
+        return idx
+
+    def sample(self, batch_size: int, beta: float, rng: np.random.Generator) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
+        """(slots, columns, importance weights) of a stratified, priority-proportional sample."""
+        if self.count == 0:
+            raise ValueError("cannot sample from an empty replay")
+        total = self.tree.total
+        bounds = np.linspace(0.0, total, batch_size + 1)
+        mass = rng.uniform(bounds[:-1], bounds[1:])
+        idx = self.tree.find(np.minimum(mass, np.nextafter(total, 0.0)))
+        idx = np.minimum(idx, self.count - 1)
+        p = self.tree.get(idx) / total
+        weights = (self.count * np.maximum(p, 1e-12)) ** (-beta)
+        weights = (weights / weights.max()).astype(np.float32)
+        return idx, {name: np.asarray(col[idx]) for name, col in self.cols.items()}, weights
+
+    def update_priorities(self, idx: np.ndarray, td_abs: np.ndarray) -> None:
+        prio = np.abs(np.asarray(td_abs, dtype=np.float64)) + self.eps
+        self.max_priority = max(self.max_priority, float(prio.max()))
+        self.tree.update(idx, prio**self.alpha)
+
+    def state_dict(self) -> dict:
+        """Everything but the columns (those are saved with `save_columns`)."""
+        return {
+            "tree": self.tree.tree.copy(),
+            "max_priority": self.max_priority,
+            "cursor": self.cursor,
+            "count": self.count,
+        }
+
+    def load_state_dict(self, d: dict) -> None:
+        self.tree.tree[:] = d["tree"]
+        self.max_priority, self.cursor, self.count = float(d["max_priority"]), int(d["cursor"]), int(d["count"])
+
+    def save_columns(self, path: str | Path) -> None:
+        np.savez(path, **{k: np.asarray(v[: self.count]) for k, v in self.cols.items()})
+
+    def load_columns(self, path: str | Path) -> None:
+        with np.load(path) as z:
+            for k, col in self.cols.items():
+                col[: len(z[k])] = z[k]
+
+
+class NStepAccumulator:
+    """Per-environment n-step return builder; feed 1-step transitions, get n-step ones out.
+
+    `push` takes, for E environments at once, a dict of frame columns (`obs` side and
+    `next_` side, as in `TransitionShape.columns`), `actions`, `reward`, `done` (terminal)
+    and `truncated`. It returns the finished n-step transitions (possibly none).
+    """
+
+    def __init__(self, n_envs: int, n_step: int, gamma: float) -> None:
+        if n_step < 1:
+            raise ValueError(f"n_step must be ≥ 1, got {n_step}")
+        self.n_envs, self.n_step, self.gamma = n_envs, n_step, gamma
+        self.pending: list[list[dict[str, np.ndarray]]] = [[] for _ in range(n_envs)]
+
+    def push(self, step: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        out: list[dict[str, np.ndarray]] = []
+        for e in range(self.n_envs):
+            t = {k: v[e] for k, v in step.items()}
+            q = self.pending[e]
+            q.append(t)
+            ended = bool(t["done"]) or bool(t["truncated"])
+            if len(q) == self.n_step:
+                out.append(self._emit(q))
+                q.pop(0)
+            if ended:
+                while q:
+                    out.append(self._emit(q))
+                    q.pop(0)
+        if not out:
+            return {}
+        return {k: np.stack([o[k] for o in out]) for k in out[0]}
+
+    def _emit(self, q: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+        """The n-step transition starting at q[0], over q[0..len(q)-1]."""
+        ret, disc = 0.0, 1.0
+        last = q[-1]
+        for t in q:
+            ret += disc * float(t["reward"])
+            disc *= self.gamma
+            if t["done"]:
+                disc = 0.0
+                last = t
+                break
+        first = q[0]
+        tr = {k: first[k] for k in FRAME_COLUMNS}
+        tr.update({f"next_{k}": last[f"next_{k}"] for k in FRAME_COLUMNS})
+        tr["actions"] = first["actions"]
+        tr["reward"] = np.float32(ret)
+        tr["discount"] = np.float32(disc)
+        return tr
