@@ -12,7 +12,7 @@ services:
     - --listen
     - tcp/0.0.0.0:7447
     - --config
-    - /app/deploy/zenoh-router.json5
+    - /app/deploy/zenoh-router-acl.json5
     ports:
     - 7447:7447
     restart: unless-stopped
@@ -58,6 +58,8 @@ services:
     environment:
       OMP_NUM_THREADS: '1'
       PYTHONUNBUFFERED: '1'
+      FLEET_ZENOH_USER: sim
+      FLEET_ZENOH_PASSWORD: fc56ac38a0a65d2bb9988f9f
     volumes:
     - fleet-data:/data
   perception-0:
@@ -95,6 +97,8 @@ services:
     environment:
       OMP_NUM_THREADS: '1'
       PYTHONUNBUFFERED: '1'
+      FLEET_ZENOH_USER: usv0
+      FLEET_ZENOH_PASSWORD: e6d902660c17d0f6ddaddb46
   policy-0:
     image: usv-fleet-twin:latest
     command:
@@ -132,6 +136,8 @@ services:
     environment:
       OMP_NUM_THREADS: '1'
       PYTHONUNBUFFERED: '1'
+      FLEET_ZENOH_USER: usv0
+      FLEET_ZENOH_PASSWORD: e6d902660c17d0f6ddaddb46
   perception-1:
     image: usv-fleet-twin:latest
     command:
@@ -167,6 +173,8 @@ services:
     environment:
       OMP_NUM_THREADS: '1'
       PYTHONUNBUFFERED: '1'
+      FLEET_ZENOH_USER: usv1
+      FLEET_ZENOH_PASSWORD: 486fde4d5011b9266b0ae29e
   policy-1:
     image: usv-fleet-twin:latest
     command:
@@ -204,6 +212,8 @@ services:
     environment:
       OMP_NUM_THREADS: '1'
       PYTHONUNBUFFERED: '1'
+      FLEET_ZENOH_USER: usv1
+      FLEET_ZENOH_PASSWORD: 486fde4d5011b9266b0ae29e
   perception-2:
     image: usv-fleet-twin:latest
     command:
@@ -239,6 +249,8 @@ services:
     environment:
       OMP_NUM_THREADS: '1'
       PYTHONUNBUFFERED: '1'
+      FLEET_ZENOH_USER: usv2
+      FLEET_ZENOH_PASSWORD: 0387f1c70611663dc85df148
   policy-2:
     image: usv-fleet-twin:latest
     command:
@@ -276,6 +288,8 @@ services:
     environment:
       OMP_NUM_THREADS: '1'
       PYTHONUNBUFFERED: '1'
+      FLEET_ZENOH_USER: usv2
+      FLEET_ZENOH_PASSWORD: 0387f1c70611663dc85df148
   perception-3:
     image: usv-fleet-twin:latest
     command:
@@ -311,6 +325,8 @@ services:
     environment:
       OMP_NUM_THREADS: '1'
       PYTHONUNBUFFERED: '1'
+      FLEET_ZENOH_USER: usv3
+      FLEET_ZENOH_PASSWORD: d691bbb61d05194a6c33d7d2
   policy-3:
     image: usv-fleet-twin:latest
     command:
@@ -348,6 +364,8 @@ services:
     environment:
       OMP_NUM_THREADS: '1'
       PYTHONUNBUFFERED: '1'
+      FLEET_ZENOH_USER: usv3
+      FLEET_ZENOH_PASSWORD: d691bbb61d05194a6c33d7d2
   perception-4:
     image: usv-fleet-twin:latest
     command:
@@ -383,6 +401,8 @@ services:
     environment:
       OMP_NUM_THREADS: '1'
       PYTHONUNBUFFERED: '1'
+      FLEET_ZENOH_USER: usv4
+      FLEET_ZENOH_PASSWORD: 2a84ec2dd94078390683a5cb
   policy-4:
     image: usv-fleet-twin:latest
     command:
@@ -420,6 +440,8 @@ services:
     environment:
       OMP_NUM_THREADS: '1'
       PYTHONUNBUFFERED: '1'
+      FLEET_ZENOH_USER: usv4
+      FLEET_ZENOH_PASSWORD: 2a84ec2dd94078390683a5cb
   perception-5:
     image: usv-fleet-twin:latest
     command:
@@ -455,6 +477,8 @@ services:
     environment:
       OMP_NUM_THREADS: '1'
       PYTHONUNBUFFERED: '1'
+      FLEET_ZENOH_USER: usv5
+      FLEET_ZENOH_PASSWORD: 085ff00315829d6652c23171
   policy-5:
     image: usv-fleet-twin:latest
     command:
@@ -492,6 +516,8 @@ services:
     environment:
       OMP_NUM_THREADS: '1'
       PYTHONUNBUFFERED: '1'
+      FLEET_ZENOH_USER: usv5
+      FLEET_ZENOH_PASSWORD: 085ff00315829d6652c23171
   perception-6:
     image: usv-fleet-twin:latest
     command:
@@ -527,6 +553,8 @@ services:
     environment:
       OMP_NUM_THREADS: '1'
       PYTHONUNBUFFERED: '1'
+      FLEET_ZENOH_USER: usv6
+      FLEET_ZENOH_PASSWORD: 602801ba711936a03d616011
   policy-6:
     image: usv-fleet-twin:latest
     command:
@@ -564,6 +592,8 @@ services:
     environment:
       OMP_NUM_THREADS: '1'
       PYTHONUNBUFFERED: '1'
+      FLEET_ZENOH_USER: usv6
+      FLEET_ZENOH_PASSWORD: 602801ba711936a03d616011
   perception-7:
     image: usv-fleet-twin:latest
     command:
@@ -599,6 +629,8 @@ services:
     environment:
       OMP_NUM_THREADS: '1'
       PYTHONUNBUFFERED: '1'
+      FLEET_ZENOH_USER: usv7
+      FLEET_ZENOH_PASSWORD: b49660f2077ce6e137a1b7dd
   policy-7:
     image: usv-fleet-twin:latest
     command:
@@ -636,6 +668,8 @@ services:
     environment:
       OMP_NUM_THREADS: '1'
       PYTHONUNBUFFERED: '1'
+      FLEET_ZENOH_USER: usv7
+      FLEET_ZENOH_PASSWORD: b49660f2077ce6e137a1b7dd
   shore:
     image: usv-fleet-twin:latest
     command:
@@ -676,6 +710,8 @@ services:
     environment:
       OMP_NUM_THREADS: '1'
       PYTHONUNBUFFERED: '1'
+      FLEET_ZENOH_USER: shore
+      FLEET_ZENOH_PASSWORD: 160886413681ec566bfb4f81
     ports:
     - 8080:8080
     - 8000:8000
@@ -702,5 +738,8 @@ services:
     depends_on:
       router:
         condition: service_started
+    environment:
+      FLEET_ZENOH_USER: trainer
+      FLEET_ZENOH_PASSWORD: d1afcd1cecc3ae675f1195e0
 volumes:
   fleet-data: {}

@@ -11,9 +11,12 @@ import sys
 
 import yaml
 
+from services.fleet.acl import credentials
 from services.fleet.topology import FleetOptions, ProcessSpec, fleet_topology
 
 IMAGE = "usv-fleet-twin:latest"
+DEMO_SECRET = "usv-fleet-twin-demo"
+"""The secret deploy/credentials.txt derives from (`python -m services.fleet.acl`); rotate it for real use."""
 ROUTER = "tcp/router:7447"
 
 
@@ -32,13 +35,19 @@ def _healthcheck(spec: ProcessSpec) -> dict:
     return {"test": test, "interval": "10s", "timeout": "5s", "retries": 3, "start_period": "30s"}
 
 
+def _user(spec: ProcessSpec) -> str:
+    """Vessel processes log in as their vessel; the sim and the shore station as themselves."""
+    return f"usv{spec.usv}" if spec.usv is not None else spec.kind
+
+
 def render_compose(n_usv: int = 8, scenario: str = "complex") -> dict:
     opts = compose_options(n_usv, scenario)
+    creds = credentials(n_usv, DEMO_SECRET)
     services: dict[str, dict] = {
         "router": {
             "image": IMAGE,
             "build": {"context": "."},
-            "command": ["python", "-m", "services.fleet.router", "--listen", "tcp/0.0.0.0:7447", "--config", "/app/deploy/zenoh-router.json5"],
+            "command": ["python", "-m", "services.fleet.router", "--listen", "tcp/0.0.0.0:7447", "--config", "/app/deploy/zenoh-router-acl.json5"],
             "ports": ["7447:7447"],
             "restart": "unless-stopped",
         }
@@ -50,7 +59,10 @@ def render_compose(n_usv: int = 8, scenario: str = "complex") -> dict:
             "depends_on": {"router": {"condition": "service_started"}},
             "restart": "unless-stopped" if spec.restart else "no",
             "healthcheck": _healthcheck(spec),
-            "environment": {"OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"},
+            "environment": {
+                "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1",
+                "FLEET_ZENOH_USER": _user(spec), "FLEET_ZENOH_PASSWORD": creds[_user(spec)],
+            },
         }
         if spec.kind == "sim":
             svc["volumes"] = ["fleet-data:/data"]
@@ -63,6 +75,7 @@ def render_compose(n_usv: int = 8, scenario: str = "complex") -> dict:
         "command": ["python", "-m", "services.fleet", "train", "--scenario", scenario, "--agent", "ggt", "--mixer", "qmix", "--shards", "/data"],
         "volumes": ["fleet-data:/data", "./models:/app/models"],
         "depends_on": {"router": {"condition": "service_started"}},
+        "environment": {"FLEET_ZENOH_USER": "trainer", "FLEET_ZENOH_PASSWORD": creds["trainer"]},
     }
     return {"name": "usv-fleet-twin", "services": services, "volumes": {"fleet-data": {}}}
 

@@ -7,12 +7,15 @@ its own. Every service connects as a client to the fleet router; the router list
 from __future__ import annotations
 
 import json
+import os
 import socket
 from dataclasses import dataclass, field
 
 import zenoh
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+ENV_USER = "FLEET_ZENOH_USER"
+ENV_PASSWORD = "FLEET_ZENOH_PASSWORD"
 LEASE_MS = 1000
 """Transport lease: a lost process is noticed (liveliness token dropped) within ~1-2 s."""
 
@@ -38,6 +41,11 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
     conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
     conf.insert_json5("transport/link/tx/lease", str(settings.lease_ms))
     conf.insert_json5("transport/link/tx/keep_alive", "4")
+    user, password = os.environ.get(ENV_USER), os.environ.get(ENV_PASSWORD)
+    if user and password and settings.mode == "client":
+        # Per-vessel credentials of the access-controlled deployment (deploy/, services.fleet.acl).
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
     for path, value in settings.extra.items():
         conf.insert_json5(path, value if isinstance(value, str) else json.dumps(value))
     return conf
