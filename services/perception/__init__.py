@@ -1,0 +1,1 @@
+"""Per-vessel perception: sync, preprocessing, tracking, frozen encoders, entity frames (DESIGN §5)."""

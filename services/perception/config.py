@@ -1,0 +1,134 @@
+"""Perception settings: every number that matters, with its reason (STYLE: config dataclasses)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+
+@dataclass(frozen=True)
+class SyncConfig:
+    """Per-stream buffering and nearest-sample selection (DESIGN §2, PAPER "Sync")."""
+
+    period_s: float = 2.0
+    """Decision period: one sim step (2 s default)."""
+    window_frac: float = 0.25
+    """A sample counts for a decision when within ±window_frac·period of it (paper: ±50 ms of 100 ms)."""
+    buffer_periods: float = 2.0
+    """Each stream keeps samples no older than this many periods (paper: 200 ms of a 100 ms cycle)."""
+    carry_cycles: int = 1
+    """A stream with no fresh sample reuses its last valid one for this many decisions, marked stale."""
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Camera preprocessing and the classical ROI detector."""
+
+    smooth_frames: int = 3
+    """Temporal smoothing: mean of the last N frames (2–3 in the paper)."""
+    clahe_clip: float = 2.0
+    """CLAHE clip limit: enough to recover contrast lost to turbidity without blowing up noise."""
+    clahe_tiles: int = 4
+    """CLAHE tile grid (tiles × tiles) on a 64×64 frame: 16-pixel tiles."""
+    fov_rad: float = 1.5707963267948966
+    """Horizontal field of view (90°)."""
+    horizon_band: tuple[float, float] = (0.25, 0.85)
+    """Rows (fraction of height) searched for objects: below the sky, above the near-bow sea."""
+    min_area_px: int = 4
+    """Blobs smaller than this are noise."""
+    diff_thresh: float = 28.0
+    """Min |pixel − local sea level| (grey levels) for a pixel to belong to an object."""
+
+
+@dataclass(frozen=True)
+class SonarConfig:
+    """Sonar point-cloud filter chain (DESIGN §5)."""
+
+    sor_neighbors: int = 8
+    """Statistical outlier removal: neighbours per point."""
+    sor_std_ratio: float = 2.0
+    """SOR: drop points whose mean neighbour distance exceeds mean + ratio·std."""
+    dbscan_eps_m: float = 1.5
+    """DBSCAN neighbourhood radius: about the spacing of returns on a 3–8 m obstacle."""
+    dbscan_min_points: int = 10
+    """Clusters with fewer points are clutter or ghosts (paper's 50 is for denser clouds; see the benchmark)."""
+    voxel_m: float = 0.5
+    """Voxel size of the down-sampling before the fixed-count rule."""
+    n_points: int = 1024
+    """Fixed point count handed to the PointNet."""
+    backend: str = "open3d"
+    """`open3d` or `numpy` (SciPy cKDTree): same results; benchmarks/perception.py times both."""
+    use_sor: bool = True
+    use_dbscan: bool = True
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Contact association and constant-velocity Kalman filter."""
+
+    gate_m: float = 5.0
+    """Max distance between a track's prediction and a contact for them to associate."""
+    accel_std: float = 0.3
+    """Process noise: white acceleration (m/s²); drifting debris and 3 m/s vessels turn gently."""
+    radar_std_m: float = 1.0
+    sonar_std_m: float = 1.5
+    camera_bearing_only: bool = True
+    """Camera detections only confirm tracks (bearing, no range), they never create one."""
+    confirm_hits: int = 2
+    """Hits before a track is reported (a single ghost does not become an entity)."""
+    max_misses: int = 3
+    """Decisions without a hit before a track is dropped (sonar comes every second step)."""
+    teammate_size_m: tuple[float, float] = (3.0, 5.5)
+    """Radar size band of a teammate (USV hulls are 3–5 m long); see `tracking.is_teammate_size`."""
+    teammate_min_speed: float = 0.8
+    """Contacts in the size band moving faster than debris drifts (≤0.5 m/s) are teammates too."""
+    init_vel_std: float = 1.5
+    """Initial velocity uncertainty of a new track (m/s)."""
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    """Everything perception needs, one axis per part."""
+
+    sync: SyncConfig = field(default_factory=SyncConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    sonar: SonarConfig = field(default_factory=SonarConfig)
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    crop_cells: int = 16
+    """Egocentric coverage crop size (docs/contracts.md)."""
+    # The rest describes the vessel and its sensors; `from_scenario` copies it from the sim's config.
+    cell_m: float = 5.0
+    swath_m: float = 7.5
+    """A cell is covered when its centre lies within this radius of a vessel (DESIGN §4)."""
+    map_w: float = 300.0
+    map_h: float = 300.0
+    usv_radius: float = 2.0
+    max_speed: float = 3.0
+    gps_sigma: float = 1.0
+    velocity_sigma: float = 0.05
+    radar_range_m: float = 30.0
+    sonar_range_m: float = 60.0
+    sonar_fov_rad: float = 2.2689280275926285
+    """130°."""
+
+    @staticmethod
+    def from_scenario(scenario, base: PerceptionConfig | None = None) -> PerceptionConfig:
+        """Fill the vessel/sensor description from a `services.sim.config.ScenarioConfig`."""
+        base = base or PerceptionConfig()
+        if scenario is None:
+            return base
+        return replace(
+            base,
+            sync=replace(base.sync, period_s=float(scenario.dt)),
+            camera=replace(base.camera, fov_rad=float(scenario.camera_fov)),
+            cell_m=float(scenario.cell_m),
+            swath_m=float(scenario.swath_radius),
+            map_w=float(scenario.map_w),
+            map_h=float(scenario.map_h),
+            usv_radius=float(scenario.usv_radius),
+            max_speed=float(scenario.max_speed),
+            gps_sigma=float(scenario.gps_sigma),
+            velocity_sigma=float(scenario.velocity_sigma),
+            radar_range_m=float(scenario.radar_range),
+            sonar_range_m=float(scenario.sonar_range),
+            sonar_fov_rad=float(scenario.sonar_fov),
+        )

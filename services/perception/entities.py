@@ -1,0 +1,83 @@
+"""Entity builder and coverage belief: tracks -> 16 tokens with mask; own egocentric coverage crop.
+
+Pure logic. Token 0 is Self: rel_x = rel_y = 0, (rel_vx, rel_vy) = own velocity estimate,
+radius = own hull radius, type SELF, confidence 1. Then up to 5 teammates and up to 10
+obstacles within 30 m, each group by distance; the rest is padding (zeros, type PAD, mask
+False). Columns follow `protocol.messages.KINEMATICS_COLUMNS`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from protocol.messages import ENTITY_RANGE_M, MAX_OBSTACLES, MAX_TEAMMATES, N_KIN, N_TOKENS, TokenType
+
+
+def build_entities(
+    rel_xy_T2: np.ndarray,
+    rel_v_T2: np.ndarray,
+    radius_T: np.ndarray,
+    types_T: np.ndarray,
+    conf_T: np.ndarray,
+    own_v_xy: np.ndarray,
+    own_radius: float,
+    range_m: float = ENTITY_RANGE_M,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(kinematics (16, 7), mask (16,), types (16,)) from per-track relative state."""
+    kin = np.zeros((N_TOKENS, N_KIN), np.float32)
+    mask = np.zeros(N_TOKENS, bool)
+    types = np.full(N_TOKENS, int(TokenType.PAD), np.uint8)
+    kin[0] = (0.0, 0.0, own_v_xy[0], own_v_xy[1], own_radius, int(TokenType.SELF), 1.0)
+    mask[0], types[0] = True, int(TokenType.SELF)
+    dist = np.linalg.norm(rel_xy_T2, axis=1) if len(rel_xy_T2) else np.zeros(0)
+    near = dist <= range_m
+    mates = np.flatnonzero(near & (types_T == int(TokenType.TEAMMATE)))
+    obst = np.flatnonzero(near & np.isin(types_T, (int(TokenType.OBSTACLE_SURFACE), int(TokenType.OBSTACLE_SUBMERGED))))
+    order = [*mates[np.argsort(dist[mates], kind="stable")][:MAX_TEAMMATES], *obst[np.argsort(dist[obst], kind="stable")][:MAX_OBSTACLES]]
+    for row, i in enumerate(order, start=1):
+        kin[row] = (*rel_xy_T2[i], *rel_v_T2[i], radius_T[i], types_T[i], conf_T[i])
+        mask[row], types[row] = True, types_T[i]
+    return kin, mask, types
+
+
+class CoverageBelief:
+    """One vessel's belief of covered cells, from its own track and the teammates it observes."""
+
+    def __init__(self, map_w: float, map_h: float, cell_m: float = 5.0, swath_m: float = 7.5, crop: int = 16) -> None:
+        self.cell_m, self.swath_m, self.crop = cell_m, swath_m, crop
+        self.rows, self.cols = int(round(map_h / cell_m)), int(round(map_w / cell_m))
+        self.grid = np.zeros((self.rows, self.cols), np.float32)
+        yc = (np.arange(self.rows) + 0.5) * cell_m
+        xc = (np.arange(self.cols) + 0.5) * cell_m
+        self._yc, self._xc = yc, xc
+        r = int(np.ceil(swath_m / cell_m)) + 1
+        self._reach = r
+
+    def reset(self) -> None:
+        self.grid[:] = 0.0
+
+    def mark(self, xy_K2: np.ndarray) -> None:
+        """Mark cells whose centre lies within the swath of any of the positions."""
+        for x, y in np.asarray(xy_K2, float).reshape(-1, 2):
+            if not (np.isfinite(x) and np.isfinite(y)):
+                continue
+            r0, c0 = int(np.floor(y / self.cell_m)), int(np.floor(x / self.cell_m))
+            rs = slice(max(0, r0 - self._reach), max(0, min(self.rows, r0 + self._reach + 1)))
+            cs = slice(max(0, c0 - self._reach), max(0, min(self.cols, c0 + self._reach + 1)))
+            dy = self._yc[rs, None] - y
+            dx = self._xc[None, cs] - x
+            self.grid[rs, cs] = np.maximum(self.grid[rs, cs], (dx * dx + dy * dy <= self.swath_m**2).astype(np.float32))
+
+    def crop_at(self, x: float, y: float) -> np.ndarray:
+        """C×C egocentric crop, north-up, Self at (C//2, C//2); -1 outside the harbour."""
+        c = self.crop
+        out = np.full((c, c), -1.0, np.float32)
+        if not (np.isfinite(x) and np.isfinite(y)):
+            return out
+        r0 = int(np.floor(y / self.cell_m)) - c // 2
+        c0 = int(np.floor(x / self.cell_m)) - c // 2
+        rr0, rr1 = max(0, r0), min(self.rows, r0 + c)
+        cc0, cc1 = max(0, c0), min(self.cols, c0 + c)
+        if rr0 < rr1 and cc0 < cc1:
+            out[rr0 - r0 : rr1 - r0, cc0 - c0 : cc1 - c0] = self.grid[rr0:rr1, cc0:cc1]
+        return out

@@ -1,0 +1,207 @@
+"""Sonar point-cloud chain: motion compensation, SOR, DBSCAN clutter filter, fixed-count cloud.
+
+Pure logic. Two interchangeable backends with the same definitions: `open3d` (Open3D's
+`remove_statistical_outlier`, `cluster_dbscan`, `voxel_down_sample`) and `numpy` (SciPy
+cKDTree). `benchmarks/perception.py` measures both; the config picks the faster.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from services.perception.config import SonarConfig
+
+
+@dataclass
+class SonarResult:
+    """Output of the filter chain for one sweep."""
+
+    clusters_world_K3: np.ndarray
+    """Per kept cluster: centroid x, y (world) and horizontal radius (m)."""
+    cluster_sizes_K: np.ndarray
+    """Points per kept cluster."""
+    cloud_body_N3: np.ndarray
+    """Fixed-count filtered cloud in the vessel frame (x forward, y left, z up), for the PointNet."""
+    n_raw: int
+    n_after_sor: int
+    n_after_dbscan: int
+
+
+def body_to_world(points_N3: np.ndarray, x: float, y: float, heading: float) -> np.ndarray:
+    """Rotate by heading and translate: vessel frame (x forward, y left) -> ENU world."""
+    c, s = np.cos(heading), np.sin(heading)
+    out = np.empty_like(points_N3, dtype=np.float64)
+    out[:, 0] = x + c * points_N3[:, 0] - s * points_N3[:, 1]
+    out[:, 1] = y + s * points_N3[:, 0] + c * points_N3[:, 1]
+    out[:, 2] = points_N3[:, 2]
+    return out
+
+
+def world_to_body(points_N3: np.ndarray, x: float, y: float, heading: float) -> np.ndarray:
+    c, s = np.cos(heading), np.sin(heading)
+    dx, dy = points_N3[:, 0] - x, points_N3[:, 1] - y
+    out = np.empty_like(points_N3, dtype=np.float32)
+    out[:, 0] = c * dx + s * dy
+    out[:, 1] = -s * dx + c * dy
+    out[:, 2] = points_N3[:, 2]
+    return out
+
+
+# ----------------------------------------------------------------------------- numpy backend
+
+
+def sor_numpy(points_N3: np.ndarray, k: int, std_ratio: float) -> np.ndarray:
+    """Keep mask: mean distance to the k nearest neighbours within mean + std_ratio·std."""
+    n = len(points_N3)
+    if n <= k:
+        return np.ones(n, bool)
+    d, _ = cKDTree(points_N3).query(points_N3, k=k + 1)
+    mean_d = d[:, 1:].mean(axis=1)
+    return mean_d <= mean_d.mean() + std_ratio * mean_d.std()
+
+
+def dbscan_numpy(points_N3: np.ndarray, eps: float, min_points: int) -> np.ndarray:
+    """DBSCAN labels (-1 = noise), Open3D's definition: a core point has ≥ min_points within eps (itself included)."""
+    n = len(points_N3)
+    if n == 0:
+        return np.zeros(0, np.int64)
+    pairs = cKDTree(points_N3).query_pairs(eps, output_type="ndarray")
+    counts = np.ones(n, np.int64)
+    np.add.at(counts, pairs[:, 0], 1)
+    np.add.at(counts, pairs[:, 1], 1)
+    core = counts >= min_points
+    labels = np.full(n, -1, np.int64)
+    if not core.any():
+        return labels
+    cc = pairs[core[pairs[:, 0]] & core[pairs[:, 1]]]
+    graph = coo_matrix((np.ones(len(cc)), (cc[:, 0], cc[:, 1])), shape=(n, n))
+    _, comp = connected_components(graph, directed=False)
+    core_idx = np.flatnonzero(core)
+    _, dense = np.unique(comp[core_idx], return_inverse=True)
+    labels[core_idx] = dense
+    # Border points join the cluster of a core neighbour.
+    for src, dst in ((0, 1), (1, 0)):
+        sel = core[pairs[:, src]] & ~core[pairs[:, dst]]
+        labels[pairs[sel, dst]] = labels[pairs[sel, src]]
+    return labels
+
+
+def voxel_numpy(points_N3: np.ndarray, voxel: float) -> np.ndarray:
+    """Mean point per occupied voxel, voxels in lexicographic key order."""
+    if len(points_N3) == 0:
+        return points_N3
+    keys = np.floor(points_N3 / voxel).astype(np.int64)
+    _, inv, cnt = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    out = np.zeros((len(cnt), 3))
+    np.add.at(out, inv.ravel(), points_N3)
+    return out / cnt[:, None]
+
+
+# ----------------------------------------------------------------------------- open3d backend
+
+
+def _o3d_cloud(points_N3: np.ndarray):
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud()
+    pc.points = o3d.utility.Vector3dVector(np.asarray(points_N3, np.float64))
+    return pc
+
+
+def sor_open3d(points_N3: np.ndarray, k: int, std_ratio: float) -> np.ndarray:
+    n = len(points_N3)
+    if n <= k:
+        return np.ones(n, bool)
+    _, idx = _o3d_cloud(points_N3).remove_statistical_outlier(nb_neighbors=k, std_ratio=std_ratio)
+    keep = np.zeros(n, bool)
+    keep[np.asarray(idx, np.int64)] = True
+    return keep
+
+
+def dbscan_open3d(points_N3: np.ndarray, eps: float, min_points: int) -> np.ndarray:
+    if len(points_N3) == 0:
+        return np.zeros(0, np.int64)
+    return np.asarray(_o3d_cloud(points_N3).cluster_dbscan(eps=eps, min_points=min_points, print_progress=False), np.int64)
+
+
+def voxel_open3d(points_N3: np.ndarray, voxel: float) -> np.ndarray:
+    if len(points_N3) == 0:
+        return points_N3
+    return np.asarray(_o3d_cloud(points_N3).voxel_down_sample(voxel).points)
+
+
+BACKENDS = {
+    "numpy": (sor_numpy, dbscan_numpy, voxel_numpy),
+    "open3d": (sor_open3d, dbscan_open3d, voxel_open3d),
+}
+
+
+# ----------------------------------------------------------------------------- chain
+
+
+def fixed_count(points_N3: np.ndarray, n: int) -> np.ndarray:
+    """Deterministic fixed-size cloud: sort by (x, y, z); more than n -> evenly spaced picks;
+    fewer -> repeat cyclically (a max-pooling PointNet is blind to repeats); none -> zeros."""
+    out = np.zeros((n, 3), np.float32)
+    m = len(points_N3)
+    if m == 0:
+        return out
+    order = np.lexsort((points_N3[:, 2], points_N3[:, 1], points_N3[:, 0]))
+    pts = points_N3[order]
+    idx = np.linspace(0, m - 1, n).round().astype(np.int64) if m > n else np.arange(n) % m
+    out[:] = pts[idx]
+    return out
+
+
+def process_sweep(
+    points_N3: np.ndarray, pose_xyh: tuple[float, float, float], cfg: SonarConfig | None = None
+) -> SonarResult:
+    """Run the chain on one sweep given the vessel pose (x, y, heading) at the sweep's stamp."""
+    cfg = cfg or SonarConfig()
+    sor, dbscan, voxel = BACKENDS[cfg.backend]
+    pts = np.asarray(points_N3, np.float64).reshape(-1, 3)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    n_raw = len(pts)
+    world = body_to_world(pts, *pose_xyh)
+    if cfg.use_sor and len(world):
+        world = world[sor(world, cfg.sor_neighbors, cfg.sor_std_ratio)]
+    n_sor = len(world)
+    clusters, sizes = [], []
+    if cfg.use_dbscan and len(world):
+        labels = dbscan(world, cfg.dbscan_eps_m, cfg.dbscan_min_points)
+        keep = np.zeros(len(world), bool)
+        for lab in range(int(labels.max(initial=-1)) + 1):
+            sel = labels == lab
+            if sel.sum() < cfg.dbscan_min_points:
+                continue
+            keep |= sel
+            c = world[sel]
+            centre = c[:, :2].mean(axis=0)
+            clusters.append((centre[0], centre[1], float(np.linalg.norm(c[:, :2] - centre, axis=1).max())))
+            sizes.append(int(sel.sum()))
+        world = world[keep]
+    elif len(world):
+        # Without DBSCAN every point is its own contact candidate: group by a coarse grid instead.
+        keys = np.floor(world[:, :2] / (2 * cfg.dbscan_eps_m)).astype(np.int64)
+        _, inv = np.unique(keys, axis=0, return_inverse=True)
+        for lab in range(int(inv.max()) + 1):
+            c = world[inv.ravel() == lab]
+            centre = c[:, :2].mean(axis=0)
+            clusters.append((centre[0], centre[1], float(np.linalg.norm(c[:, :2] - centre, axis=1).max())))
+            sizes.append(len(c))
+    n_db = len(world)
+    down = voxel(world, cfg.voxel_m) if len(world) else world
+    body = world_to_body(down, *pose_xyh) if len(down) else np.zeros((0, 3), np.float32)
+    return SonarResult(
+        clusters_world_K3=np.asarray(clusters, np.float64).reshape(-1, 3),
+        cluster_sizes_K=np.asarray(sizes, np.int64),
+        cloud_body_N3=fixed_count(body, cfg.n_points),
+        n_raw=n_raw,
+        n_after_sor=n_sor,
+        n_after_dbscan=n_db,
+    )

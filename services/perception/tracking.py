@@ -1,0 +1,203 @@
+"""Multi-sensor tracking: own-ship filter, assignment, vectorised constant-velocity Kalman filter.
+
+Pure logic, one tracker per vessel. Tracks live in the vessel's navigation frame (ENU, own
+position from the own-ship filter). Radar contacts and sonar clusters update tracks;
+camera detections only confirm them by bearing. Association is a gated
+`scipy.optimize.linear_sum_assignment` on Euclidean distance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from protocol.messages import TokenType
+from services.perception.config import TrackerConfig
+
+SOURCE_RADAR, SOURCE_SONAR = 0, 1
+
+
+class OwnShipFilter:
+    """Per-axis Kalman filter of own position: dead-reckon with nav velocity, correct with GPS."""
+
+    def __init__(self, gps_sigma_m: float = 1.0, velocity_sigma: float = 0.05) -> None:
+        self.r = gps_sigma_m**2
+        self.q_per_s = (velocity_sigma**2) + 0.05**2
+        """Velocity noise plus unmodelled motion between samples (m²/s)."""
+        self.xy = np.full(2, np.nan)
+        self.var = np.inf
+        self.t_s = np.nan
+
+    def update(self, t_s: float, gps_xy: np.ndarray, v_xy: np.ndarray, gps_valid: bool) -> np.ndarray:
+        if not np.isfinite(self.xy).all():
+            if gps_valid:
+                self.xy, self.var, self.t_s = np.asarray(gps_xy, float).copy(), self.r, t_s
+            return self.xy
+        dt = max(0.0, t_s - self.t_s)
+        self.xy = self.xy + np.asarray(v_xy, float) * dt
+        self.var += self.q_per_s * dt * max(dt, 1.0)
+        self.t_s = t_s
+        if gps_valid:
+            k = self.var / (self.var + self.r)
+            self.xy = self.xy + k * (np.asarray(gps_xy, float) - self.xy)
+            self.var *= 1 - k
+        return self.xy
+
+
+@dataclass
+class Contacts:
+    """One sensor's contacts this decision, in the navigation frame."""
+
+    xy_M2: np.ndarray
+    size_M: np.ndarray
+    """Radius estimate (m)."""
+    source: int
+    std_m: float
+
+
+class Tracker:
+    """Tracks of one vessel: state (x, y, vx, vy), covariance, and bookkeeping per track."""
+
+    def __init__(self, cfg: TrackerConfig | None = None) -> None:
+        self.cfg = cfg or TrackerConfig()
+        self.reset()
+
+    def reset(self) -> None:
+        self.X_T4 = np.zeros((0, 4))
+        self.P_T44 = np.zeros((0, 4, 4))
+        self.hits_T = np.zeros(0)
+        self.misses_T = np.zeros(0)
+        self.radar_hits_T = np.zeros(0)
+        self.sonar_hits_T = np.zeros(0)
+        self.camera_hits_T = np.zeros(0)
+        self.size_T = np.zeros(0)
+        self.mate_votes_T = np.zeros(0)
+        self.t_s = np.nan
+        self.hit_now_T = np.zeros(0, bool)
+
+    @property
+    def n(self) -> int:
+        return len(self.X_T4)
+
+    # ------------------------------------------------------------------ Kalman filter
+    def predict(self, t_s: float) -> None:
+        dt = 0.0 if not np.isfinite(self.t_s) else max(0.0, t_s - self.t_s)
+        self.t_s = t_s
+        self.hit_now_T = np.zeros(self.n, bool)
+        if dt == 0.0 or self.n == 0:
+            return
+        F = np.eye(4)
+        F[0, 2] = F[1, 3] = dt
+        q = self.cfg.accel_std**2
+        g = np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]]) * q
+        Q = np.zeros((4, 4))
+        Q[np.ix_([0, 2], [0, 2])] = g
+        Q[np.ix_([1, 3], [1, 3])] = g
+        self.X_T4 = self.X_T4 @ F.T
+        self.P_T44 = F @ self.P_T44 @ F.T + Q
+
+    def _kf_update(self, idx: np.ndarray, z_K2: np.ndarray, std_m: float) -> None:
+        P = self.P_T44[idx]
+        S = P[:, :2, :2] + np.eye(2) * std_m**2
+        K = P[:, :, :2] @ np.linalg.inv(S)  # (K, 4, 2)
+        y = z_K2 - self.X_T4[idx, :2]
+        self.X_T4[idx] += np.einsum("kij,kj->ki", K, y)
+        self.P_T44[idx] = P - K @ P[:, :2, :]
+
+    # ------------------------------------------------------------------ association
+    def associate(self, c: Contacts, teammate_flags_M: np.ndarray | None = None) -> None:
+        """Match contacts to tracks, update matched tracks, start tracks for the rest."""
+        m = len(c.xy_M2)
+        if m == 0:
+            return
+        matched = np.zeros(m, bool)
+        if self.n:
+            cost = np.linalg.norm(self.X_T4[None, :, :2] - c.xy_M2[:, None, :], axis=2)
+            big = cost > self.cfg.gate_m
+            rows, cols = linear_sum_assignment(np.where(big, 1e6, cost))
+            ok = ~big[rows, cols]
+            rows, cols = rows[ok], cols[ok]
+            if len(rows):
+                self._kf_update(cols, c.xy_M2[rows], c.std_m)
+                self.hits_T[cols] += 1
+                self.misses_T[cols] = 0
+                self.hit_now_T[cols] = True
+                a = 0.3  # size: exponential average, radar sizes weigh fully, sonar extents half
+                self.size_T[cols] = (1 - a) * self.size_T[cols] + a * c.size_M[rows]
+                if c.source == SOURCE_RADAR:
+                    self.radar_hits_T[cols] += 1
+                    if teammate_flags_M is not None:
+                        self.mate_votes_T[cols] += np.where(teammate_flags_M[rows], 1.0, -1.0)
+                else:
+                    self.sonar_hits_T[cols] += 1
+                matched[rows] = True
+        new = np.flatnonzero(~matched)
+        if len(new):
+            k = len(new)
+            X = np.zeros((k, 4))
+            X[:, :2] = c.xy_M2[new]
+            P = np.zeros((k, 4, 4))
+            P[:, 0, 0] = P[:, 1, 1] = c.std_m**2
+            P[:, 2, 2] = P[:, 3, 3] = self.cfg.init_vel_std**2
+            radar = c.source == SOURCE_RADAR
+            votes = np.zeros(k)
+            if radar and teammate_flags_M is not None:
+                votes = np.where(teammate_flags_M[new], 1.0, -1.0)
+            self.X_T4 = np.concatenate([self.X_T4, X])
+            self.P_T44 = np.concatenate([self.P_T44, P])
+            self.hits_T = np.concatenate([self.hits_T, np.ones(k)])
+            self.misses_T = np.concatenate([self.misses_T, np.zeros(k)])
+            self.radar_hits_T = np.concatenate([self.radar_hits_T, np.full(k, float(radar))])
+            self.sonar_hits_T = np.concatenate([self.sonar_hits_T, np.full(k, float(not radar))])
+            self.camera_hits_T = np.concatenate([self.camera_hits_T, np.zeros(k)])
+            self.size_T = np.concatenate([self.size_T, c.size_M[new]])
+            self.mate_votes_T = np.concatenate([self.mate_votes_T, votes])
+            self.hit_now_T = np.concatenate([self.hit_now_T, np.ones(k, bool)])
+
+    def confirm_by_camera(self, own_xy: np.ndarray, heading: float, detections_D3: np.ndarray, fov_rad: float) -> None:
+        """Count camera confirmations: a track whose bearing lies inside a detection's width."""
+        if self.n == 0 or len(detections_D3) == 0:
+            return
+        rel = self.X_T4[:, :2] - own_xy
+        bearing = np.angle(np.exp(1j * (np.arctan2(rel[:, 1], rel[:, 0]) - heading)))
+        d = np.abs(bearing[:, None] - detections_D3[None, :, 0])
+        tol = np.maximum(detections_D3[None, :, 1] / 2, np.deg2rad(3.0))
+        seen = ((d <= tol).any(axis=1)) & (np.abs(bearing) <= fov_rad / 2)
+        self.camera_hits_T[seen] += 1
+
+    def end_step(self, observable_T: np.ndarray) -> None:
+        """Count misses (a full miss when the track was observable, a fraction otherwise), prune, merge."""
+        if self.n == 0:
+            return
+        missed = ~self.hit_now_T
+        self.misses_T[missed] += np.where(observable_T[missed], 1.0, 0.34)
+        keep = self.misses_T < self.cfg.max_misses + 0.5
+        # Two tracks on one object: keep the one with more hits.
+        if keep.sum() > 1:
+            xy = self.X_T4[:, :2]
+            d = np.linalg.norm(xy[:, None] - xy[None], axis=2)
+            for i, j in zip(*np.nonzero(np.triu(d < self.cfg.gate_m * 0.4, 1))):
+                if keep[i] and keep[j]:
+                    keep[j if self.hits_T[i] >= self.hits_T[j] else i] = False
+        self._select(keep)
+
+    def _select(self, keep: np.ndarray) -> None:
+        for name in ("X_T4", "P_T44", "hits_T", "misses_T", "radar_hits_T", "sonar_hits_T", "camera_hits_T", "size_T", "mate_votes_T", "hit_now_T"):
+            setattr(self, name, getattr(self, name)[keep])
+
+    # ------------------------------------------------------------------ outputs
+    def confirmed(self) -> np.ndarray:
+        return self.hits_T >= self.cfg.confirm_hits
+
+    def types(self) -> np.ndarray:
+        """TokenType per track: teammate by radar votes, surface when radar saw it, else submerged."""
+        t = np.full(self.n, int(TokenType.OBSTACLE_SUBMERGED), np.uint8)
+        t[self.radar_hits_T > 0] = int(TokenType.OBSTACLE_SURFACE)
+        t[(self.radar_hits_T > 0) & (self.mate_votes_T > 0)] = int(TokenType.TEAMMATE)
+        return t
+
+    def confidence(self) -> np.ndarray:
+        hits = self.hits_T + 0.5 * self.camera_hits_T
+        return ((1.0 - 0.5**hits) * 0.7**self.misses_T).astype(np.float32)
