@@ -1,0 +1,324 @@
+"""Agent networks (DESIGN §6): the Graph-Gated Transformer and the variants it is compared with.
+
+`build_agent(name, AgentConfig)` gives an `nn.Module` whose forward takes the batch dict of
+`frames_to_batch` / `batch_from_arrays` and returns Q-values (B, 9). Variants:
+`ggt` (TRG-gated attention), `transformer` (padding mask only, "Standard TransQMIX"),
+`mlp` (QMIX baseline agent), `no_tf` (token embeddings pooled, no attention), and the
+modality ablations `vision_only`, `sonar_only`, `state_only` (GGT whose Self token sees
+only that slice of the feature; the other slices are dropped, not learned on).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from protocol.messages import ENTITY_RANGE_M, N_ACTIONS, N_KIN, N_TOKENS, EntityFrame, TokenType
+from services.policy.trg import COL, TRGConfig, attention_mask, build_trg, padding_adjacency
+
+MODALITIES: tuple[str, ...] = ("vision", "sonar", "state")
+"""Order of the slices in `EntityFrame.features` (the feature spec lays them out so)."""
+N_TYPES = 5
+"""Type embedding rows: SELF, TEAMMATE, OBSTACLE_SURFACE, OBSTACLE_SUBMERGED, then PAD."""
+PAD_INDEX = N_TYPES - 1
+assert max(t for t in TokenType if t != TokenType.PAD) == PAD_INDEX - 1
+
+
+@dataclass
+class AgentConfig:
+    """Hyper-parameters of an agent network; saved in every policy bundle."""
+
+    feature_dims: dict[str, int] = field(default_factory=lambda: {"vision": 128, "sonar": 128, "state": 32})
+    """Widths of the [vision | sonar | state] slices of the Self feature (perception's feature spec)."""
+    feature_spec: str = ""
+    """Feature-spec id the network was trained on; frames with another id are refused."""
+    d_model: int = 128
+    """Token width (paper: 4 layers, a handful of heads, d_model 128 best)."""
+    n_layers: int = 4
+    """Gated attention blocks; the paper found 1 layer clearly worse."""
+    n_heads: int = 4
+    """Attention heads per block."""
+    ff_dim: int = 256
+    """Hidden width of each block's feed-forward part."""
+    kin_hidden: int = 64
+    """Hidden width of the kinematics MLP embedding teammates and obstacles."""
+    q_hidden: int = 128
+    """Hidden width of the Q-head MLP."""
+    mlp_hidden: int = 512
+    """Hidden width of the two layers of the `mlp` (QMIX) agent: ≈0.6 M parameters at default widths."""
+    crop_size: int = 16
+    """Side of `EntityFrame.coverage_crop` in cells (docs/contracts.md)."""
+    use_crop: bool = True
+    """Add a projection of the coverage crop to the Self token (the map the coverage task needs)."""
+    pos_scale_m: float = ENTITY_RANGE_M
+    """Relative positions are divided by this before embedding."""
+    vel_scale_m_s: float = 3.0
+    """Relative velocities are divided by this (the vessels' top speed)."""
+    modalities: tuple[str, ...] = MODALITIES
+    """Feature slices the Self token reads (the modality ablations keep one)."""
+    trg: TRGConfig = field(default_factory=TRGConfig)
+    """Thresholds and switches of the Tactical Relational Graph."""
+
+    @property
+    def feature_width(self) -> int:
+        return sum(int(self.feature_dims[m]) for m in MODALITIES)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["modalities"] = list(self.modalities)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> AgentConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"agent config has unknown fields {sorted(unknown)}; known: {sorted(known)}")
+        d = dict(d)
+        trg_known = {f.name for f in dataclasses.fields(TRGConfig)}
+        trg = d.pop("trg", {}) or {}
+        if set(trg) - trg_known:
+            raise ValueError(f"TRG config has unknown fields {sorted(set(trg) - trg_known)}")
+        missing = [m for m in MODALITIES if m not in d.get("feature_dims", {m: 0 for m in MODALITIES})]
+        if missing:
+            raise ValueError(f"feature_dims lacks {missing}; need {list(MODALITIES)}")
+        return cls(**{**d, "modalities": tuple(d.get("modalities", MODALITIES)), "trg": TRGConfig(**trg)})
+
+
+# ----------------------------------------------------------------------------- batches
+
+
+def batch_from_arrays(
+    features_BF: np.ndarray | torch.Tensor,
+    kinematics_BTK: np.ndarray | torch.Tensor,
+    mask_BT: np.ndarray | torch.Tensor,
+    crop_BCC: np.ndarray | torch.Tensor | None = None,
+) -> dict[str, torch.Tensor]:
+    """The agent's input dict from stacked arrays (e.g. a `TransitionRecord`'s `obs_*`; B may be B·N).
+
+    Padded tokens are zeroed so nothing non-finite in them can leak through attention.
+    """
+    feats = torch.as_tensor(np.asarray(features_BF, np.float32) if not torch.is_tensor(features_BF) else features_BF).float()
+    kin = torch.as_tensor(np.asarray(kinematics_BTK, np.float32) if not torch.is_tensor(kinematics_BTK) else kinematics_BTK).float()
+    mask = torch.as_tensor(np.asarray(mask_BT, bool) if not torch.is_tensor(mask_BT) else mask_BT).bool()
+    if kin.ndim != 3 or kin.shape[1:] != (N_TOKENS, N_KIN) or mask.shape != kin.shape[:2] or feats.shape[0] != kin.shape[0]:
+        raise ValueError(f"batch shapes do not fit: features {tuple(feats.shape)}, kinematics {tuple(kin.shape)}, mask {tuple(mask.shape)}")
+    kin = torch.where(mask.unsqueeze(-1), torch.nan_to_num(kin), torch.zeros_like(kin))
+    out = {"features": torch.nan_to_num(feats), "kinematics": kin, "mask": mask}
+    if crop_BCC is not None:
+        crop = torch.as_tensor(np.asarray(crop_BCC, np.float32) if not torch.is_tensor(crop_BCC) else crop_BCC).float()
+        out["crop"] = torch.nan_to_num(crop, nan=-1.0)
+    return out
+
+
+def frames_to_batch(frames: Sequence[EntityFrame]) -> dict[str, torch.Tensor]:
+    """Stack entity frames into the agent's input dict (leading dim B = len(frames))."""
+    if not frames:
+        raise ValueError("frames_to_batch needs at least one entity frame")
+    crops = [f.coverage_crop for f in frames]
+    crop = np.stack(crops) if all(c.shape == crops[0].shape and c.size for c in crops) else None
+    return batch_from_arrays(
+        np.stack([f.features for f in frames]),
+        np.stack([f.kinematics for f in frames]),
+        np.stack([f.mask for f in frames]),
+        crop,
+    )
+
+
+# ----------------------------------------------------------------------------- building blocks
+
+
+def relative_position_encoding(pos_BT2: torch.Tensor, dim: int, scale_m: float) -> torch.Tensor:
+    """Fixed sinusoidal encoding of relative (x, y) position, (B, T, dim); wavelengths 2π·scale/16 … 2π·scale."""
+    n = dim // 4
+    freqs = torch.logspace(0, math.log10(16.0), n, device=pos_BT2.device) / scale_m
+    ang = pos_BT2.unsqueeze(-1) * freqs  # (B, T, 2, n)
+    enc = torch.cat([ang.sin(), ang.cos()], dim=-1).flatten(-2)
+    return F.pad(enc, (0, dim - enc.shape[-1]))
+
+
+class GatedBlock(nn.Module):
+    """Pre-norm Transformer block whose self-attention takes an additive (0 / -inf) mask."""
+
+    def __init__(self, d: int, heads: int, ff: int) -> None:
+        super().__init__()
+        self.norm1 = nn.LayerNorm(d)
+        self.attn = nn.MultiheadAttention(d, heads, batch_first=True)
+        self.norm2 = nn.LayerNorm(d)
+        self.ff = nn.Sequential(nn.Linear(d, ff), nn.ReLU(), nn.Linear(ff, d))
+
+    def forward(self, x_BTD: torch.Tensor, mask_HBTT: torch.Tensor, need_weights: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+        h = self.norm1(x_BTD)
+        a, w = self.attn(h, h, h, attn_mask=mask_HBTT, need_weights=need_weights, average_attn_weights=False)
+        x = x_BTD + a
+        return x + self.ff(self.norm2(x)), w
+
+
+class TokenEmbedding(nn.Module):
+    """Self token from the fused feature (+ coverage crop); others from kinematics; + type and position."""
+
+    def __init__(self, cfg: AgentConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        offsets = np.cumsum([0] + [int(cfg.feature_dims[m]) for m in MODALITIES])
+        keep = [i for k, m in enumerate(MODALITIES) if m in cfg.modalities for i in range(offsets[k], offsets[k + 1])]
+        self.register_buffer("keep_idx", torch.tensor(keep, dtype=torch.long), persistent=False)
+        self.self_proj = nn.Sequential(nn.Linear(len(keep), cfg.d_model), nn.ReLU())
+        self.crop_proj = nn.Linear(cfg.crop_size * cfg.crop_size, cfg.d_model) if cfg.use_crop else None
+        self.kin_mlp = nn.Sequential(nn.Linear(N_KIN, cfg.kin_hidden), nn.ReLU(), nn.Linear(cfg.kin_hidden, cfg.d_model))
+        self.type_emb = nn.Embedding(N_TYPES, cfg.d_model)
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        cfg = self.cfg
+        kin, feats = batch["kinematics"], batch["features"]
+        if feats.shape[-1] != cfg.feature_width:
+            raise ValueError(f"features are {feats.shape[-1]} wide, this agent needs {cfg.feature_width} ({cfg.feature_dims})")
+        self_tok = self.self_proj(feats.index_select(-1, self.keep_idx))
+        if self.crop_proj is not None:
+            crop = batch.get("crop")
+            if crop is None:
+                crop = torch.full((feats.shape[0], cfg.crop_size, cfg.crop_size), -1.0)
+            if crop.shape[-2:] != (cfg.crop_size, cfg.crop_size):
+                raise ValueError(f"coverage crop is {tuple(crop.shape[-2:])}, this agent needs {cfg.crop_size}×{cfg.crop_size}")
+            self_tok = self_tok + self.crop_proj(crop.flatten(-2))
+        pos = kin[..., 0:2]
+        # the type column goes through the type embedding; its slot carries the range instead
+        scaled = torch.cat(
+            [
+                pos / cfg.pos_scale_m,
+                kin[..., 2:4] / cfg.vel_scale_m_s,
+                kin[..., COL["radius"] : COL["radius"] + 1] / 10.0,
+                torch.linalg.vector_norm(pos, dim=-1, keepdim=True) / cfg.pos_scale_m,
+                kin[..., COL["confidence"] : COL["confidence"] + 1],
+            ],
+            -1,
+        )
+        tokens = self.kin_mlp(scaled)
+        tokens = torch.cat([self_tok.unsqueeze(1), tokens[:, 1:]], dim=1)
+        return tokens + self.type_emb(token_types(batch)) + relative_position_encoding(pos, cfg.d_model, cfg.pos_scale_m)
+
+
+def token_types(batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    """(B, T) type index in [0, N_TYPES): the kinematics type column, PAD where the mask is False."""
+    t = batch["kinematics"][..., COL["type"]].round().long().clamp(0, N_TYPES - 2)
+    return torch.where(batch["mask"], t, torch.full_like(t, PAD_INDEX))
+
+
+def _q_head(d_in: int, hidden: int) -> nn.Module:
+    return nn.Sequential(nn.LayerNorm(d_in), nn.Linear(d_in, hidden), nn.ReLU(), nn.Linear(hidden, N_ACTIONS))
+
+
+# ----------------------------------------------------------------------------- agents
+
+
+class AttentionAgent(nn.Module):
+    """Token embedding → L gated attention blocks → Q-head on the Self token (`ggt`, `transformer`)."""
+
+    def __init__(self, cfg: AgentConfig, gated: bool) -> None:
+        super().__init__()
+        self.cfg, self.gated = cfg, gated
+        self.embed = TokenEmbedding(cfg)
+        self.blocks = nn.ModuleList(GatedBlock(cfg.d_model, cfg.n_heads, cfg.ff_dim) for _ in range(cfg.n_layers))
+        self.norm = nn.LayerNorm(cfg.d_model)
+        self.q_head = _q_head(cfg.d_model, cfg.q_hidden)
+
+    def mask(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Additive attention mask (B, T, T) for this batch."""
+        valid = batch["mask"]
+        if self.gated:
+            adj = build_trg(batch["kinematics"], valid, batch.get("crop"), self.cfg.trg).adjacency
+        else:
+            adj = padding_adjacency(valid)
+        return attention_mask(adj, valid)
+
+    def forward_with_attention(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """Q (B, 9) and the attention weights of every layer, each (B, heads, T, T)."""
+        return self._run(batch, need_weights=True)
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self._run(batch, need_weights=False)[0]
+
+    def _run(self, batch: dict[str, torch.Tensor], need_weights: bool) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        x = self.embed(batch)
+        mask = self.mask(batch).repeat_interleave(self.cfg.n_heads, dim=0)
+        weights = []
+        for block in self.blocks:
+            x, w = block(x, mask, need_weights)
+            if w is not None:
+                weights.append(w)
+        return self.q_head(self.norm(x[:, 0])), weights
+
+
+class PooledAgent(nn.Module):
+    """`no_tf`: the same token embedding, no attention; Self ⊕ masked mean of the others → Q-head."""
+
+    def __init__(self, cfg: AgentConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.embed = TokenEmbedding(cfg)
+        self.q_head = _q_head(2 * cfg.d_model, cfg.q_hidden)
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        x = self.embed(batch)
+        others = batch["mask"].clone()
+        others[:, 0] = False
+        w = others.float().unsqueeze(-1)
+        pooled = (x * w).sum(1) / w.sum(1).clamp_min(1.0)
+        return self.q_head(torch.cat([x[:, 0], pooled], -1))
+
+
+class MLPAgent(nn.Module):
+    """`mlp`: the QMIX baseline agent, a plain MLP over the flattened frame (≈0.6 M parameters)."""
+
+    def __init__(self, cfg: AgentConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        d_in = cfg.feature_width + N_TOKENS * N_KIN + cfg.crop_size * cfg.crop_size
+        h = cfg.mlp_hidden
+        self.net = nn.Sequential(nn.Linear(d_in, h), nn.ReLU(), nn.Linear(h, h), nn.ReLU(), nn.Linear(h, N_ACTIONS))
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        cfg = self.cfg
+        kin = batch["kinematics"]
+        scale = torch.tensor([cfg.pos_scale_m, cfg.pos_scale_m, cfg.vel_scale_m_s, cfg.vel_scale_m_s, 10.0, 1.0, 1.0])
+        crop = batch.get("crop")
+        if crop is None:
+            crop = torch.full((kin.shape[0], cfg.crop_size, cfg.crop_size), -1.0)
+        x = torch.cat([batch["features"], (kin / scale).flatten(1), crop.flatten(1)], -1)
+        return self.net(x)
+
+
+VARIANTS: tuple[str, ...] = ("ggt", "transformer", "mlp", "no_tf", "vision_only", "sonar_only", "state_only")
+
+
+def build_agent(name: str, cfg: AgentConfig | None = None) -> nn.Module:
+    """An agent network by variant name; the returned module carries `.variant` and `.cfg`."""
+    cfg = dataclasses.replace(cfg) if cfg is not None else AgentConfig()
+    if name.endswith("_only"):
+        modality = name.removesuffix("_only")
+        if modality not in MODALITIES:
+            raise ValueError(f"unknown agent variant {name!r}; expected one of {VARIANTS}")
+        cfg.modalities = (modality,)
+    if name in ("ggt", "vision_only", "sonar_only", "state_only"):
+        agent: nn.Module = AttentionAgent(cfg, gated=True)
+    elif name == "transformer":
+        agent = AttentionAgent(cfg, gated=False)
+    elif name == "no_tf":
+        agent = PooledAgent(cfg)
+    elif name == "mlp":
+        agent = MLPAgent(cfg)
+    else:
+        raise ValueError(f"unknown agent variant {name!r}; expected one of {VARIANTS}")
+    agent.variant = name
+    return agent
+
+
+def count_parameters(agent: nn.Module) -> int:
+    return sum(p.numel() for p in agent.parameters())
