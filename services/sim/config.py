@@ -1,0 +1,295 @@
+"""Scenario parameters of the simulator (DESIGN §4): one typed dataclass, two named scenarios.
+
+Every number that shapes the world, the sensors or the reward lives here with a default and
+a one-line reason. `make_config("complex", current_speed=0.8)` builds a scenario with
+overrides; `parse_overrides(["current_speed=0.8"])` turns CLI `--set k=v` strings into them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """One scenario: map, fleet, obstacles, currents, sensors, reward. SI units unless named."""
+
+    name: str = "simple"
+    """Scenario name, carried into truth messages and recordings."""
+
+    # --- map and timing -----------------------------------------------------------------
+    map_w: float = 200.0
+    """Harbour width (x, east), metres."""
+    map_h: float = 200.0
+    """Harbour height (y, north), metres."""
+    cell_m: float = 5.0
+    """Coverage grid cell size: the DESIGN's 5 m cells."""
+    dt: float = 2.0
+    """Sim seconds per decision step (DESIGN §2)."""
+    substeps: int = 4
+    """Integration sub-steps per decision step: 0.5 s keeps turns smooth and contacts unmissed."""
+    episode_steps: int = 300
+    """Decision steps per episode before truncation."""
+    done_coverage: float = 0.99
+    """Coverage rate at which an episode terminates early (task complete)."""
+
+    # --- fleet ----------------------------------------------------------------------------
+    n_usv: int = 4
+    """Vessels in the fleet."""
+    usv_radius: float = 2.0
+    """Hull radius: a 3-5 m USV (PAPER operations context) as a 4 m disc."""
+    max_speed: float = 3.0
+    """Top speed through water (DESIGN §4)."""
+    cruise_speed: float = 2.5
+    """Speed of a motion primitive: leaves 0.5 m/s of authority to fight the current."""
+    max_accel: float = 0.5
+    """Bounded acceleration, m/s^2: 0 to cruise in 5 s, like a small electric hull."""
+    max_turn_rate: float = 0.6
+    """Bounded turn rate, rad/s (~34 deg/s): a full reversal takes about 5 s."""
+    controller_gain: float = 0.5
+    """Hold-station gain, 1/s: desired ground speed = gain x distance to the held point."""
+    energy_capacity: float = 4000.0
+    """Battery in energy units (sum of |v|^2 dt): ~60 % of it for an episode at cruise."""
+    start_spacing: float = 12.0
+    """Spacing of the launch slots along the south quay, metres."""
+    start_y: float = 8.0
+    """Distance of the launch slots from the south quay, metres."""
+
+    # --- obstacles ------------------------------------------------------------------------
+    n_obstacles: int = 15
+    """Obstacles per world (DESIGN §4)."""
+    obstacle_radius_min: float = 3.0
+    """Smallest obstacle radius, metres (DESIGN §4)."""
+    obstacle_radius_max: float = 8.0
+    """Largest obstacle radius, metres (DESIGN §4)."""
+    obstacle_drift_max: float = 0.0
+    """Largest obstacle drift speed, m/s: 0 = static obstacles."""
+    obstacle_walk_sigma: float = 0.05
+    """Random-walk std of obstacle velocity per step, m/s (only with drift_max > 0)."""
+    submerged_fraction: float = 0.0
+    """Share of obstacles below the surface: seen by sonar only."""
+    start_clearance: float = 25.0
+    """No obstacle centre closer than this to a launch slot, metres: no collision at t=0."""
+    safety_margin: float = 1.0
+    """Added to the sum of radii for a contact (DESIGN §4 collision rule), metres."""
+
+    # --- current field --------------------------------------------------------------------
+    current_speed: float = 0.0
+    """Uniform drift speed, m/s, random direction per episode (complex: 0.5)."""
+    vortex_speed: float = 0.0
+    """Peak tangential speed of the vortex, m/s (complex: 0.3, total 0.3-0.8 m/s)."""
+    vortex_radius: float = 60.0
+    """Radius of the vortex core where the tangential speed peaks, metres."""
+
+    # --- coverage and reward --------------------------------------------------------------
+    swath_radius: float = 7.5
+    """A cell is covered when its centre lies within this distance of a vessel (DESIGN §4)."""
+    w_cov: float = 100.0
+    """Reward per unit of coverage-rate increase: +1 per percentage point covered."""
+    w_col: float = 5.0
+    """Penalty per collision event: several times a step's coverage reward (~0.5-1)."""
+    w_energy: float = 0.001
+    """Penalty per (m/s)^2 of speed through water per vessel per step."""
+
+    # --- synergy metric -------------------------------------------------------------------
+    synergy_horizon_s: float = 10.0
+    """Look-ahead for proactive teammate avoidance (PAPER: 'a short horizon'), seconds."""
+    synergy_sensing_radius: float = 30.0
+    """Sensing radius within which newly covered cells count as efficient coverage, metres."""
+
+    # --- nav / GPS ------------------------------------------------------------------------
+    gps_sigma: float = 1.0
+    """GPS position noise std, metres (DESIGN §4)."""
+    velocity_sigma: float = 0.05
+    """Velocity noise std, m/s (GNSS Doppler)."""
+    heading_sigma: float = 0.02
+    """Heading noise std, rad (compass)."""
+    multipath_radius_min: float = 0.0
+    """Obstacles at least this large cause GPS multipath outages; 0 = none (complex: 6 m)."""
+    multipath_range: float = 15.0
+    """Distance from a large obstacle's edge within which multipath can strike, metres."""
+    multipath_prob: float = 0.5
+    """Chance of a GPS outage per fix while within multipath range."""
+
+    # --- sensor rates, timestamps, dropouts -----------------------------------------------
+    nav_period: int = 1
+    """Nav sample every this many decision steps (DESIGN §2)."""
+    camera_period: int = 1
+    """Camera frame every this many decision steps (DESIGN §2)."""
+    sonar_period: int = 2
+    """Sonar ping every this many decision steps (DESIGN §2: every second step)."""
+    radar_period: int = 1
+    """Radar sweep every this many decision steps (DESIGN §2)."""
+    stamp_jitter_s: float = 0.1
+    """Std of a sample's timestamp around the step time, s: well inside the ±25 % sync window."""
+    nav_dropout: float = 0.0
+    """Chance a nav sample is lost."""
+    camera_dropout: float = 0.0
+    """Chance a camera frame is lost."""
+    sonar_dropout: float = 0.0
+    """Chance a sonar ping is lost."""
+    radar_dropout: float = 0.0
+    """Chance a radar sweep is lost."""
+
+    # --- camera ---------------------------------------------------------------------------
+    camera_fov: float = 1.5707963267948966
+    """Horizontal field of view, rad (90 deg, DESIGN §5)."""
+    camera_range: float = 120.0
+    """Farthest object drawn, metres: beyond this it is under a pixel."""
+    camera_height: float = 1.5
+    """Camera height above the sea, metres: sets where objects meet the horizon."""
+    camera_noise: float = 4.0
+    """Pixel noise std, grey levels (simple: mild)."""
+    camera_glare: float = 0.0
+    """Strength of the sun-glare blob, 0-1 (complex: 0.6)."""
+    camera_turbidity: float = 0.0
+    """Contrast loss towards grey, 0-1 (complex: 0.35)."""
+    camera_tearing_prob: float = 0.0
+    """Chance a frame is torn (rows shifted from a row on) (complex: 0.1)."""
+
+    # --- sonar ----------------------------------------------------------------------------
+    sonar_fov: float = 2.2689280275926285
+    """Forward field of view, rad (130 deg, DESIGN §5)."""
+    sonar_range: float = 60.0
+    """Maximum range, metres (DESIGN §5)."""
+    sonar_points_per_target: int = 96
+    """Echo points per obstacle in view: above the DBSCAN min_points of 50 (PAPER)."""
+    sonar_range_sigma: float = 0.3
+    """Range noise std, metres."""
+    sonar_bearing_sigma: float = 0.01
+    """Bearing noise std, rad."""
+    sonar_miss_prob: float = 0.0
+    """Chance an obstacle in view gives no echo (complex: 10 % false negatives)."""
+    sonar_ghost_prob: float = 0.0
+    """Chance per true echo of an extra ghost cluster at a random place (complex: 5 %)."""
+    sonar_clutter_clusters: int = 0
+    """Fish schools per ping: loose clusters below min_points (complex: 3)."""
+    sonar_clutter_points: int = 30
+    """Points per fish school: below DBSCAN min_points, so a clutter filter removes them."""
+    submerged_depth: float = 1.5
+    """Depth of a submerged obstacle's top, metres: under the hull's draught of sight."""
+
+    # --- radar ----------------------------------------------------------------------------
+    radar_range: float = 30.0
+    """Radar range, metres (DESIGN §5)."""
+    radar_range_sigma: float = 0.5
+    """Radar range noise std, metres."""
+    radar_bearing_sigma: float = 0.02
+    """Radar bearing noise std, rad."""
+    radar_miss_prob: float = 0.02
+    """Chance a surface contact is not reported in a sweep."""
+
+    # --- global state ---------------------------------------------------------------------
+    state_grid: int = 10
+    """The mixer's state holds the coverage as a state_grid x state_grid block average."""
+
+    extra: dict[str, Any] = field(default_factory=dict, compare=False)
+    """Free-form notes carried with the config (never read by the sim)."""
+
+    def __post_init__(self) -> None:
+        problems = []
+        if self.n_usv < 1:
+            problems.append(f"n_usv={self.n_usv} must be >= 1")
+        if self.n_obstacles < 0:
+            problems.append(f"n_obstacles={self.n_obstacles} must be >= 0")
+        if not 0 < self.cruise_speed <= self.max_speed:
+            problems.append(f"cruise_speed={self.cruise_speed} must be in (0, max_speed={self.max_speed}]")
+        if self.obstacle_radius_min > self.obstacle_radius_max:
+            problems.append("obstacle_radius_min must not exceed obstacle_radius_max")
+        if self.substeps < 1 or self.episode_steps < 1:
+            problems.append("substeps and episode_steps must be >= 1")
+        for name in ("nav_period", "camera_period", "sonar_period", "radar_period"):
+            if getattr(self, name) < 1:
+                problems.append(f"{name}={getattr(self, name)} must be >= 1")
+        if self.map_w <= 0 or self.map_h <= 0 or self.cell_m <= 0:
+            problems.append("map_w, map_h and cell_m must be > 0")
+        if problems:
+            raise ValueError(f"scenario {self.name!r}: " + "; ".join(problems))
+
+    @property
+    def grid_shape(self) -> tuple[int, int]:
+        """(rows, cols) of the coverage grid: rows along y, cols along x."""
+        return int(round(self.map_h / self.cell_m)), int(round(self.map_w / self.cell_m))
+
+
+SCENARIOS: dict[str, ScenarioConfig] = {
+    "simple": ScenarioConfig(),
+    "complex": ScenarioConfig(
+        name="complex",
+        map_w=300.0,
+        map_h=300.0,
+        episode_steps=400,
+        n_usv=8,
+        n_obstacles=50,
+        obstacle_drift_max=0.5,
+        submerged_fraction=0.3,
+        current_speed=0.5,
+        vortex_speed=0.3,
+        gps_sigma=2.5,
+        multipath_radius_min=6.0,
+        camera_noise=8.0,
+        camera_glare=0.6,
+        camera_turbidity=0.35,
+        camera_tearing_prob=0.1,
+        sonar_miss_prob=0.1,
+        sonar_ghost_prob=0.05,
+        sonar_clutter_clusters=3,
+        nav_dropout=0.01,
+        camera_dropout=0.02,
+        sonar_dropout=0.05,
+        radar_dropout=0.02,
+    ),
+}
+
+
+def field_names() -> tuple[str, ...]:
+    return tuple(f.name for f in fields(ScenarioConfig) if f.name != "extra")
+
+
+def make_config(name: str = "complex", **overrides: Any) -> ScenarioConfig:
+    """The named scenario with `overrides` applied; unknown names raise ValueError."""
+    if name not in SCENARIOS:
+        raise ValueError(f"unknown scenario {name!r}; expected one of {sorted(SCENARIOS)}")
+    valid = field_names()
+    unknown = sorted(set(overrides) - set(valid))
+    if unknown:
+        raise ValueError(f"unknown scenario parameter(s) {unknown}; valid ones are: {', '.join(valid)}")
+    return replace(SCENARIOS[name], **overrides)
+
+
+def _coerce(name: str, typ: Any, text: str) -> Any:
+    typ = typ if isinstance(typ, str) else getattr(typ, "__name__", str(typ))
+    try:
+        if typ == "bool":
+            low = text.strip().lower()
+            if low in ("1", "true", "yes", "on"):
+                return True
+            if low in ("0", "false", "no", "off"):
+                return False
+            raise ValueError(text)
+        if typ == "int":
+            return int(text)
+        if typ == "float":
+            return float(text)
+        if typ == "str":
+            return text
+    except ValueError:
+        raise ValueError(f"--set {name}={text!r}: expected a {typ}") from None
+    raise ValueError(f"--set {name}: parameter of type {typ} cannot be set from the command line")
+
+
+def parse_overrides(items: list[str] | tuple[str, ...] | None) -> dict[str, Any]:
+    """`["current_speed=0.8", "n_usv=4"]` -> `{"current_speed": 0.8, "n_usv": 4}`, typed by field."""
+    types = {f.name: f.type for f in dataclasses.fields(ScenarioConfig) if f.name != "extra"}
+    out: dict[str, Any] = {}
+    for item in items or ():
+        if "=" not in item:
+            raise ValueError(f"override {item!r} must look like name=value, e.g. current_speed=0.8")
+        name, _, text = item.partition("=")
+        name = name.strip()
+        if name not in types:
+            raise ValueError(f"unknown scenario parameter {name!r}; valid ones are: {', '.join(types)}")
+        out[name] = _coerce(name, types[name], text.strip())
+    return out

@@ -1,0 +1,325 @@
+"""Sensor rendering for every vessel of B worlds at once: nav, camera, sonar, radar.
+
+Each renderer reads the world truth and the scenario's degradations and returns arrays
+over (B, N, ...); ragged outputs (sonar points, contacts) are flat rows with an `offsets`
+array of length B·N + 1 (rows of vessel a = b·N + i are `offsets[a]:offsets[a+1]`).
+Frames: sonar points in the sensor frame (x forward, y left, z up); bearings relative to the
+heading, counter-clockwise positive; camera column 0 is the left edge of the view.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.sim.config import ScenarioConfig
+from services.sim.world import World, wrap_angle
+
+IMG = 64
+HORIZON_ROW = 28.0
+"""Image row of the horizon: a little above the middle, so the sea near the bow shows."""
+TEAMMATE_HEIGHT_M = 1.5
+OBSTACLE_HEIGHT_FRAC = 0.35  # debris and buoys stand about a third of their radius out of the water
+NOISE_BANK = 16
+
+_rows = np.arange(IMG, dtype=np.float32)
+_SKY_TOP = np.array([95, 150, 210], np.float32)
+_SKY_LOW = np.array([185, 205, 228], np.float32)
+_SEA_NEAR = np.array([18, 48, 86], np.float32)
+_SEA_FAR = np.array([46, 88, 124], np.float32)
+
+
+def _background() -> np.ndarray:
+    """(64, 3) colour per image row: sky gradient above the horizon, sea below."""
+    t_sky = np.clip(_rows / HORIZON_ROW, 0, 1)[:, None]
+    t_sea = np.clip((_rows - HORIZON_ROW) / (IMG - HORIZON_ROW), 0, 1)[:, None]
+    sky = _SKY_TOP * (1 - t_sky) + _SKY_LOW * t_sky
+    sea = _SEA_FAR * (1 - t_sea) + _SEA_NEAR * t_sea
+    return np.where((_rows < HORIZON_ROW)[:, None], sky, sea).astype(np.float32)
+
+
+BACKGROUND = _background()
+
+
+@dataclass
+class Ragged:
+    """Flat rows (R, C) for B·N vessels, split by `offsets` (B·N + 1,)."""
+
+    rows: np.ndarray
+    offsets: np.ndarray
+
+    def of(self, a: int) -> np.ndarray:
+        return self.rows[self.offsets[a] : self.offsets[a + 1]]
+
+
+def _ragged(agent: np.ndarray, rows: np.ndarray, n_agents: int) -> Ragged:
+    order = np.argsort(agent, kind="stable")
+    counts = np.bincount(agent, minlength=n_agents)
+    offsets = np.zeros(n_agents + 1, dtype=np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    return Ragged(rows[order], offsets)
+
+
+@dataclass
+class SensorState:
+    """What the sensors remember between samples (per episode)."""
+
+    nav_est_BN2: np.ndarray  # last GPS/dead-reckoned position estimate
+    sun_az_B: np.ndarray  # sun azimuth for glare
+    obj_colour_BM3: np.ndarray  # colour of each obstacle
+    noise_bank: np.ndarray  # (NOISE_BANK, 64, 64, 3) float32, unit std
+    seq: dict[str, np.ndarray] = field(default_factory=dict)  # samples taken per stream (B, N)
+
+
+def new_sensor_state(cfg: ScenarioConfig, w: World, rng: np.random.Generator) -> SensorState:
+    B, M = w.obs_r_BM.shape
+    N = w.pos_BN2.shape[1]
+    grey = rng.uniform(90, 200, size=(B, M, 1))
+    tint = rng.uniform(0.7, 1.3, size=(B, M, 3))
+    colours = np.clip(grey * tint * np.array([1.1, 0.85, 0.6]), 0, 255).astype(np.float32)  # rust / buoy hues
+    return SensorState(
+        nav_est_BN2=w.pos_BN2.copy(),
+        sun_az_B=rng.uniform(-np.pi, np.pi, size=B),
+        obj_colour_BM3=colours,
+        noise_bank=rng.standard_normal((NOISE_BANK, IMG, IMG, 3)).astype(np.float32),
+        seq={s: np.zeros((B, N), dtype=np.int64) for s in ("nav", "camera", "sonar", "radar")},
+    )
+
+
+# ----------------------------------------------------------------------------- nav
+
+
+def render_nav(cfg: ScenarioConfig, w: World, st: SensorState, rng: np.random.Generator) -> np.ndarray:
+    """(B, N, 8): x, y, heading, speed, vx, vy, energy (remaining fraction), gps_valid."""
+    B, N = w.heading_BN.shape
+    vel = w.vel_BN2 + rng.normal(0.0, cfg.velocity_sigma, (B, N, 2))
+    fix = w.pos_BN2 + rng.normal(0.0, cfg.gps_sigma, (B, N, 2))
+    valid = np.ones((B, N), dtype=bool)
+    if cfg.multipath_radius_min > 0 and w.obs_r_BM.shape[1]:
+        big = w.obs_r_BM >= cfg.multipath_radius_min
+        edge = np.linalg.norm(w.pos_BN2[:, :, None] - w.obs_pos_BM2[:, None], axis=-1) - w.obs_r_BM[:, None]
+        near = ((edge < cfg.multipath_range) & big[:, None]).any(axis=2)
+        valid = ~(near & (rng.random((B, N)) < cfg.multipath_prob))
+    dead_reckoned = st.nav_est_BN2 + vel * cfg.dt * cfg.nav_period
+    est = np.where(valid[..., None], fix, dead_reckoned)
+    st.nav_est_BN2 = est
+    heading = wrap_angle(w.heading_BN + rng.normal(0.0, cfg.heading_sigma, (B, N)))
+    energy = np.clip(1.0 - w.energy_used_BN / cfg.energy_capacity, 0.0, 1.0)
+    return np.concatenate(
+        [est, heading[..., None], np.linalg.norm(vel, axis=-1, keepdims=True), vel, energy[..., None], valid[..., None]],
+        axis=-1,
+    )
+
+
+# ----------------------------------------------------------------------------- shared geometry
+
+
+def _surface_objects(cfg: ScenarioConfig, w: World, st: SensorState):
+    """Surface obstacles and teammates: pos (B,O,2), radius (B,O), height (B,O), colour (B,O,3), surface (B,O)."""
+    B, N = w.heading_BN.shape
+    pos = np.concatenate([w.obs_pos_BM2, w.pos_BN2], axis=1)
+    r = np.concatenate([w.obs_r_BM, np.full((B, N), cfg.usv_radius)], axis=1)
+    h = np.concatenate([w.obs_r_BM * OBSTACLE_HEIGHT_FRAC, np.full((B, N), TEAMMATE_HEIGHT_M)], axis=1)
+    team_col = np.broadcast_to(np.array([235, 235, 240], np.float32), (B, N, 3))
+    col = np.concatenate([st.obj_colour_BM3, team_col], axis=1)
+    surface = np.concatenate([~w.obs_sub_BM, np.ones((B, N), dtype=bool)], axis=1)
+    return pos, r, h, col, surface
+
+
+def _not_self(B: int, N: int, M: int) -> np.ndarray:
+    """(1, N, M + N) False where the target is the observing vessel itself."""
+    mask = np.ones((1, N, M + N), dtype=bool)
+    mask[0, np.arange(N), M + np.arange(N)] = False
+    return mask
+
+
+def _relative(w: World, pos_BO2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Range (B,N,O) and bearing relative to each vessel's heading (B,N,O) of every target."""
+    rel = pos_BO2[:, None, :, :] - w.pos_BN2[:, :, None, :]
+    d = np.hypot(rel[..., 0], rel[..., 1])
+    bearing = wrap_angle(np.arctan2(rel[..., 1], rel[..., 0]) - w.heading_BN[..., None])
+    return d, bearing
+
+
+# ----------------------------------------------------------------------------- radar
+
+
+def render_radar(cfg: ScenarioConfig, w: World, st: SensorState, rng: np.random.Generator, on_BN: np.ndarray) -> Ragged:
+    """Surface contacts within range: rows (range m, bearing rad, radius m)."""
+    B, N = w.heading_BN.shape
+    M = w.obs_r_BM.shape[1]
+    pos, r, _, _, surface = _surface_objects(cfg, w, st)
+    d, brg = _relative(w, pos)
+    seen = (d < cfg.radar_range) & surface[:, None, :] & _not_self(B, N, M) & on_BN[..., None]
+    seen &= rng.random(seen.shape) >= cfg.radar_miss_prob
+    b, i, t = np.nonzero(seen)
+    rows = np.stack(
+        [
+            np.maximum(d[b, i, t] + rng.normal(0, cfg.radar_range_sigma, b.size), 0.0),
+            wrap_angle(brg[b, i, t] + rng.normal(0, cfg.radar_bearing_sigma, b.size)),
+            r[b, t],
+        ],
+        axis=1,
+    ).astype(np.float32)
+    return _ragged(b * N + i, rows, B * N)
+
+
+# ----------------------------------------------------------------------------- sonar
+
+
+def render_sonar(
+    cfg: ScenarioConfig, w: World, rng: np.random.Generator, on_BN: np.ndarray, points: bool = True
+) -> tuple[Ragged, Ragged]:
+    """(points (x, y, z) in the sensor frame, contacts (range, bearing, radius) incl. ghosts).
+
+    Obstacles (surface and submerged) and teammates' hulls in the 130° / 60 m fan echo from
+    the arc facing the vessel; misses, ghost clusters and fish-school clutter per the scenario.
+    """
+    B, N = w.heading_BN.shape
+    M = w.obs_r_BM.shape[1]
+    K = cfg.sonar_points_per_target
+    tpos = np.concatenate([w.obs_pos_BM2, w.pos_BN2], axis=1)
+    tr = np.concatenate([w.obs_r_BM, np.full((B, N), cfg.usv_radius)], axis=1)
+    tsub = np.concatenate([w.obs_sub_BM, np.zeros((B, N), dtype=bool)], axis=1)
+    d, brg = _relative(w, tpos)
+    half = np.arcsin(np.clip(tr[:, None, :] / np.maximum(d, 1e-6), 0, 1))
+    seen = (d - tr[:, None, :] < cfg.sonar_range) & (np.abs(brg) < cfg.sonar_fov / 2 + half)
+    seen &= _not_self(B, N, M) & on_BN[..., None]
+    seen &= rng.random(seen.shape) >= cfg.sonar_miss_prob
+    b, i, t = np.nonzero(seen)
+    agent = b * N + i
+    surf_range = np.maximum(d[b, i, t] - tr[b, t], 0.0)
+    contacts = [
+        np.stack(
+            [
+                surf_range + rng.normal(0, cfg.sonar_range_sigma, b.size),
+                wrap_angle(brg[b, i, t] + rng.normal(0, cfg.sonar_bearing_sigma, b.size)),
+                tr[b, t],
+            ],
+            axis=1,
+        )
+    ]
+    contact_agent = [agent]
+    ghost = rng.random(b.size) < cfg.sonar_ghost_prob
+    g_agent = agent[ghost]
+    g_rng = rng.uniform(5.0, cfg.sonar_range, g_agent.size)
+    g_brg = rng.uniform(-cfg.sonar_fov / 2, cfg.sonar_fov / 2, g_agent.size)
+    g_r = rng.uniform(1.5, 4.0, g_agent.size)
+    contacts.append(np.stack([g_rng, g_brg, g_r], axis=1))
+    contact_agent.append(g_agent)
+    contact_rows = np.concatenate(contacts).astype(np.float32)
+    contact_rag = _ragged(np.concatenate(contact_agent), contact_rows, B * N)
+    if not points:
+        return Ragged(np.zeros((0, 3), np.float32), np.zeros(B * N + 1, np.int64)), contact_rag
+
+    # True echoes: K points on the visible arc of each target circle, in world coordinates.
+    P = b.size
+    c = tpos[b, t]  # (P, 2)
+    me = w.pos_BN2[b, i]
+    back = np.arctan2(me[:, 1] - c[:, 1], me[:, 0] - c[:, 0])
+    vis = np.arccos(np.clip(tr[b, t] / np.maximum(d[b, i, t], 1e-6), 0, 1))
+    phi = back[:, None] + rng.uniform(-1, 1, (P, K)) * vis[:, None]
+    px = c[:, 0:1] + tr[b, t][:, None] * np.cos(phi)
+    py = c[:, 1:2] + tr[b, t][:, None] * np.sin(phi)
+    hd = w.heading_BN[b, i][:, None]
+    dx, dy = px - me[:, 0:1], py - me[:, 1:2]
+    xs = np.cos(hd) * dx + np.sin(hd) * dy
+    ys = -np.sin(hd) * dx + np.cos(hd) * dy
+    sub = tsub[b, t][:, None]
+    z = np.where(sub, rng.uniform(-cfg.submerged_depth - 2.5, -cfg.submerged_depth, (P, K)), rng.uniform(-1.5, 0.5, (P, K)))
+    rho = np.hypot(xs, ys) + rng.normal(0, cfg.sonar_range_sigma, (P, K))
+    beta = np.arctan2(ys, xs) + rng.normal(0, cfg.sonar_bearing_sigma, (P, K))
+    pts_agent = [np.repeat(agent, K)]
+    pts = [np.stack([rho, beta, z], axis=-1).reshape(-1, 3)]
+
+    # Ghost clusters: dense like a real target (they survive a clutter filter), at random places.
+    G = g_agent.size
+    if G:
+        gx = g_rng[:, None] + rng.normal(0, 1, (G, K)) * g_r[:, None] / 2
+        gb = g_brg[:, None] + rng.normal(0, 1, (G, K)) * (g_r / g_rng)[:, None] / 2
+        pts.append(np.stack([gx, gb, rng.uniform(-3.0, 0.0, (G, K))], axis=-1).reshape(-1, 3))
+        pts_agent.append(np.repeat(g_agent, K))
+    # Fish schools: loose clusters of few points (a DBSCAN with min_points ~50 drops them).
+    C, Q = cfg.sonar_clutter_clusters, cfg.sonar_clutter_points
+    if C and Q:
+        pinged = np.flatnonzero(on_BN.ravel())
+        f_agent = np.repeat(pinged, C)
+        F = f_agent.size
+        f_rng = rng.uniform(5.0, cfg.sonar_range, F)
+        f_brg = rng.uniform(-cfg.sonar_fov / 2, cfg.sonar_fov / 2, F)
+        fr = f_rng[:, None] + rng.normal(0, 2.5, (F, Q))
+        fb = f_brg[:, None] + rng.normal(0, 2.5, (F, Q)) / f_rng[:, None]
+        pts.append(np.stack([fr, fb, rng.uniform(-8.0, -2.0, (F, Q))], axis=-1).reshape(-1, 3))
+        pts_agent.append(np.repeat(f_agent, Q))
+    polar = np.concatenate(pts)
+    all_agent = np.concatenate(pts_agent)
+    keep = (polar[:, 0] > 0) & (polar[:, 0] <= cfg.sonar_range) & (np.abs(polar[:, 1]) <= cfg.sonar_fov / 2)
+    polar, all_agent = polar[keep], all_agent[keep]
+    xyz = np.stack([polar[:, 0] * np.cos(polar[:, 1]), polar[:, 0] * np.sin(polar[:, 1]), polar[:, 2]], axis=1)
+    return _ragged(all_agent, xyz.astype(np.float32), B * N), contact_rag
+
+
+# ----------------------------------------------------------------------------- camera
+
+
+def render_camera(cfg: ScenarioConfig, w: World, st: SensorState, rng: np.random.Generator) -> np.ndarray:
+    """(B, N, 64, 64, 3) uint8 forward views: sky, sea, surface obstacles and teammates."""
+    B, N = w.heading_BN.shape
+    M = w.obs_r_BM.shape[1]
+    fov = cfg.camera_fov
+    pos, r, h, col, surface = _surface_objects(cfg, w, st)
+    d, brg = _relative(w, pos)
+    d = d.astype(np.float32)
+    alpha = np.arctan2(r[:, None, :], d).astype(np.float32)
+    vis = surface[:, None, :] & _not_self(B, N, M) & (d < cfg.camera_range) & (np.abs(brg) < fov / 2 + alpha)
+    # Column centres as bearings (left edge = +fov/2), then which object is nearest per column.
+    col_ang = (fov / 2 - (np.arange(IMG, dtype=np.float32) + 0.5) * fov / IMG).astype(np.float32)
+    covers = np.abs(wrap_angle(col_ang - brg[..., None].astype(np.float32))) < alpha[..., None]
+    depth = np.where(covers & vis[..., None], d[..., None], np.float32(np.inf))  # (B, N, O, 64)
+    near = depth.argmin(axis=2)  # (B, N, 64)
+    dn = np.take_along_axis(depth, near[:, :, None, :], axis=2)[:, :, 0, :]
+    hit = np.isfinite(dn)
+    dn = np.where(hit, dn, 1.0)
+    f = (IMG / 2) / np.tan(fov / 2)
+    hn = np.take_along_axis(np.broadcast_to(h[:, None, :], depth.shape[:3]), near, axis=2)
+    top = HORIZON_ROW - f * (hn - cfg.camera_height) / dn
+    bottom = HORIZON_ROW + f * cfg.camera_height / dn
+    in_obj = hit[:, :, None, :] & (_rows[:, None] >= top[:, :, None, :] - 0.5) & (_rows[:, None] <= bottom[:, :, None, :])
+    colour = np.take_along_axis(
+        np.broadcast_to(col[:, None, :, None, :], (B, N, col.shape[1], 1, 3)), near[:, :, None, :, None], axis=2
+    )[:, :, 0]  # (B, N, 64, 3)
+    haze = np.clip(dn / cfg.camera_range, 0, 1)[..., None] * 0.6
+    colour = colour * (1 - haze) + _SKY_LOW * haze
+    img = np.where(in_obj[..., None], colour[:, :, None, :, :], BACKGROUND[None, None, :, None, :])  # (B,N,64,64,3)
+
+    if cfg.camera_glare > 0:
+        sun = wrap_angle(st.sun_az_B[:, None] - w.heading_BN)  # (B, N)
+        xs = (fov / 2 - sun) / fov * IMG
+        gx = np.exp(-((np.arange(IMG)[None, None, :] - xs[..., None]) ** 2) / (2 * 9.0**2))  # (B, N, 64)
+        gy = np.exp(-((_rows - (HORIZON_ROW - 6)) ** 2) / (2 * 10.0**2))
+        streak = np.exp(-((np.arange(IMG)[None, None, :] - xs[..., None]) ** 2) / (2 * 2.5**2))
+        glare = gx[:, :, None, :] * gy[:, None] + streak[:, :, None, :] * (_rows > HORIZON_ROW)[:, None] * 0.6
+        img = img + (cfg.camera_glare * 255.0 * glare).astype(np.float32)[..., None]
+    if cfg.camera_turbidity > 0:
+        img = img * (1 - cfg.camera_turbidity) + 128.0 * cfg.camera_turbidity
+    if cfg.camera_noise > 0:
+        pick = rng.integers(0, NOISE_BANK, size=(B, N))
+        shift = rng.integers(0, IMG, size=(B, N))
+        img = img + cfg.camera_noise * _noise(st, pick, shift)
+    if cfg.camera_tearing_prob > 0:
+        torn = np.flatnonzero(rng.random(B * N) < cfg.camera_tearing_prob)
+        if torn.size:
+            flat = img.reshape(B * N, IMG, IMG, 3)
+            row0 = rng.integers(8, IMG - 8, torn.size)
+            shift = rng.integers(4, 17, torn.size)
+            cols = np.arange(IMG)
+            idx = np.where(_rows[None, :, None] >= row0[:, None, None], (cols + shift[:, None, None]) % IMG, cols)
+            flat[torn] = np.take_along_axis(flat[torn], np.broadcast_to(idx[..., None], (torn.size, IMG, IMG, 3)), axis=2)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def _noise(st: SensorState, pick: np.ndarray, shift: np.ndarray) -> np.ndarray:
+    """Unit-std pixel noise per vessel from the bank, rolled by a random number of rows."""
+    rows = (np.arange(IMG)[None, None, :] + shift[..., None]) % IMG  # (B, N, 64)
+    return st.noise_bank[pick[..., None], rows]

@@ -1,0 +1,257 @@
+"""World state and physics of B independent harbours, advanced together with NumPy.
+
+Shapes: B worlds, N vessels, M obstacles, H×W coverage cells. No Python loop over vessels
+or obstacles: every update is an array operation over (B, N, ...) or (B, M, ...).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.sim.config import ScenarioConfig
+
+# Action k >= 1 steers towards heading (k-1)·45°; row 0 (hold) is unused.
+ACTION_DIRS = np.array([[0.0, 0.0]] + [[np.cos(k * np.pi / 4), np.sin(k * np.pi / 4)] for k in range(8)])
+HOLD = 0
+
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """Angle wrapped to [-pi, pi)."""
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def start_slots(cfg: ScenarioConfig) -> np.ndarray:
+    """(N, 2) launch slots along the south quay, centred, `start_spacing` apart."""
+    i = np.arange(cfg.n_usv, dtype=np.float64)
+    x = cfg.map_w / 2 + (i - (cfg.n_usv - 1) / 2) * cfg.start_spacing
+    x = np.clip(x, cfg.usv_radius + 1, cfg.map_w - cfg.usv_radius - 1)
+    return np.stack([x, np.full_like(x, cfg.start_y)], axis=1)
+
+
+@dataclass
+class World:
+    """Mutable state of B worlds (all arrays float64 unless noted)."""
+
+    pos_BN2: np.ndarray
+    heading_BN: np.ndarray
+    speed_BN: np.ndarray  # speed through water
+    vel_BN2: np.ndarray  # velocity over ground (water velocity + current)
+    wp_BN2: np.ndarray  # waypoint of the current action
+    action_BN: np.ndarray  # int
+    energy_used_BN: np.ndarray  # sum |v_water|^2 dt
+    path_len_BN: np.ndarray  # distance over ground
+    obs_pos_BM2: np.ndarray
+    obs_vel_BM2: np.ndarray
+    obs_r_BM: np.ndarray
+    obs_sub_BM: np.ndarray  # bool: submerged
+    drift_B2: np.ndarray  # uniform current
+    vortex_c_B2: np.ndarray
+    vortex_sign_B: np.ndarray
+    cover_BHW: np.ndarray  # bool
+    passable_BHW: np.ndarray  # bool
+    contact_obs_BNM: np.ndarray  # bool, in contact now
+    contact_usv_BNN: np.ndarray  # bool, in contact now (symmetric)
+    collisions_BN: np.ndarray  # int, cumulative contact events per vessel
+    start_BN2: np.ndarray
+
+
+def new_world(cfg: ScenarioConfig, batch: int, rng: np.random.Generator) -> World:
+    """Sample B fresh worlds: obstacles clear of the launch slots, current field, empty coverage."""
+    B, N, M = batch, cfg.n_usv, cfg.n_obstacles
+    start = np.broadcast_to(start_slots(cfg), (B, N, 2)).copy()
+    r = rng.uniform(cfg.obstacle_radius_min, cfg.obstacle_radius_max, size=(B, M))
+    # Oversample candidate centres and keep the first M that clear the launch area.
+    K = max(4 * M, 16)
+    lo = cfg.obstacle_radius_max + 2.0
+    cand = np.stack(
+        [rng.uniform(lo, cfg.map_w - lo, size=(B, K)), rng.uniform(lo, cfg.map_h - lo, size=(B, K))], axis=-1
+    )
+    d = np.linalg.norm(cand[:, :, None, :] - start[:, None, :, :], axis=-1).min(axis=2)  # (B, K)
+    ok = d > cfg.start_clearance + cfg.obstacle_radius_max
+    order = np.argsort(~ok, axis=1, kind="stable")[:, :M]  # valid ones first
+    obs_pos = np.take_along_axis(cand, order[..., None], axis=1)
+    sub = rng.random((B, M)) < cfg.submerged_fraction
+    ang = rng.uniform(-np.pi, np.pi, size=(B, M))
+    spd = rng.uniform(0.0, cfg.obstacle_drift_max, size=(B, M))
+    obs_vel = np.stack([np.cos(ang), np.sin(ang)], axis=-1) * spd[..., None]
+
+    da = rng.uniform(-np.pi, np.pi, size=B)
+    drift = np.stack([np.cos(da), np.sin(da)], axis=-1) * cfg.current_speed
+    vortex_c = np.stack([rng.uniform(0.25, 0.75, B) * cfg.map_w, rng.uniform(0.35, 0.75, B) * cfg.map_h], axis=-1)
+    vortex_sign = np.where(rng.random(B) < 0.5, -1.0, 1.0)
+
+    H, W = cfg.grid_shape
+    if cfg.obstacle_drift_max > 0:
+        passable = np.ones((B, H, W), dtype=bool)  # drifting obstacles block no cell for good
+    else:
+        cy = (np.arange(H) + 0.5) * cfg.cell_m
+        cx = (np.arange(W) + 0.5) * cfg.cell_m
+        centres = np.stack(np.meshgrid(cx, cy), axis=-1).reshape(-1, 2)  # (H*W, 2) x, y
+        inside = np.linalg.norm(centres[None, :, None, :] - obs_pos[:, None, :, :], axis=-1) < r[:, None, :]
+        passable = (~inside.any(axis=2)).reshape(B, H, W)  # a cell under a static obstacle is not water
+
+    heading = np.full((B, N), np.pi / 2)
+    return World(
+        pos_BN2=start.copy(),
+        heading_BN=heading,
+        speed_BN=np.zeros((B, N)),
+        vel_BN2=np.zeros((B, N, 2)),
+        wp_BN2=start.copy(),
+        action_BN=np.zeros((B, N), dtype=np.int64),
+        energy_used_BN=np.zeros((B, N)),
+        path_len_BN=np.zeros((B, N)),
+        obs_pos_BM2=obs_pos,
+        obs_vel_BM2=obs_vel,
+        obs_r_BM=r,
+        obs_sub_BM=sub,
+        drift_B2=drift,
+        vortex_c_B2=vortex_c,
+        vortex_sign_B=vortex_sign,
+        cover_BHW=np.zeros((B, H, W), dtype=bool),
+        passable_BHW=passable,
+        contact_obs_BNM=np.zeros((B, N, M), dtype=bool),
+        contact_usv_BNN=np.zeros((B, N, N), dtype=bool),
+        collisions_BN=np.zeros((B, N), dtype=np.int64),
+        start_BN2=start,
+    )
+
+
+def current_at(cfg: ScenarioConfig, w: World, p_BX2: np.ndarray) -> np.ndarray:
+    """Current velocity (B, X, 2) at points (B, X, 2): uniform drift plus a Rankine vortex."""
+    out = np.broadcast_to(w.drift_B2[:, None, :], p_BX2.shape).copy()
+    if cfg.vortex_speed > 0:
+        rel = p_BX2 - w.vortex_c_B2[:, None, :]
+        dist = np.linalg.norm(rel, axis=-1)
+        R = cfg.vortex_radius
+        prof = np.where(dist < R, dist / R, R / np.maximum(dist, 1e-9)) * cfg.vortex_speed
+        tang = np.stack([-rel[..., 1], rel[..., 0]], axis=-1) / np.maximum(dist, 1e-9)[..., None]
+        out += tang * (prof * w.vortex_sign_B[:, None])[..., None]
+    return out
+
+
+def set_actions(cfg: ScenarioConfig, w: World, actions_BN: np.ndarray) -> None:
+    """Turn motion primitives into waypoints: hold = the current position, move = far ahead."""
+    a = np.asarray(actions_BN, dtype=np.int64)
+    lookahead = 2.0 * cfg.cruise_speed * cfg.dt  # beyond the step so it is never reached within it
+    w.wp_BN2 = np.where((a == HOLD)[..., None], w.pos_BN2, w.pos_BN2 + ACTION_DIRS[a] * lookahead)
+    w.action_BN = a
+
+
+def integrate(cfg: ScenarioConfig, w: World, h: float) -> None:
+    """One sub-step of h seconds: waypoint controller, rate limits, current drift, map walls."""
+    to = w.wp_BN2 - w.pos_BN2
+    d = np.linalg.norm(to, axis=-1)
+    unit = to / np.maximum(d, 1e-9)[..., None]
+    hold = w.action_BN == HOLD
+    want_g = np.where(hold, np.minimum(cfg.cruise_speed, cfg.controller_gain * d), cfg.cruise_speed)
+    cur = current_at(cfg, w, w.pos_BN2)
+    want_w = unit * want_g[..., None] - cur  # water-relative velocity that gives the wanted ground track
+    want_spd = np.minimum(np.linalg.norm(want_w, axis=-1), cfg.max_speed)
+    want_hdg = np.where(want_spd > 0.05, np.arctan2(want_w[..., 1], want_w[..., 0]), w.heading_BN)
+    err = wrap_angle(want_hdg - w.heading_BN)
+    max_turn = cfg.max_turn_rate * h
+    w.heading_BN = wrap_angle(w.heading_BN + np.clip(err, -max_turn, max_turn))
+    # Slow down while pointing away from where we want to go; no reversing.
+    want_spd = want_spd * np.clip(np.cos(err), 0.0, 1.0)
+    max_dv = cfg.max_accel * h
+    w.speed_BN = np.clip(w.speed_BN + np.clip(want_spd - w.speed_BN, -max_dv, max_dv), 0.0, cfg.max_speed)
+    v_water = np.stack([np.cos(w.heading_BN), np.sin(w.heading_BN)], axis=-1) * w.speed_BN[..., None]
+    w.vel_BN2 = v_water + cur
+    old = w.pos_BN2
+    new = old + w.vel_BN2 * h
+    r = cfg.usv_radius
+    new[..., 0] = np.clip(new[..., 0], r, cfg.map_w - r)
+    new[..., 1] = np.clip(new[..., 1], r, cfg.map_h - r)
+    new = _push_out_of_obstacles(cfg, w, new)
+    w.path_len_BN += np.linalg.norm(new - old, axis=-1)
+    w.energy_used_BN += w.speed_BN**2 * h
+    w.pos_BN2 = new
+
+
+def _push_out_of_obstacles(cfg: ScenarioConfig, w: World, p_BN2: np.ndarray) -> np.ndarray:
+    """Hulls do not pass through obstacles: project a penetrating hull onto the contact circle."""
+    if w.obs_r_BM.shape[1] == 0:
+        return p_BN2
+    rel = p_BN2[:, :, None, :] - w.obs_pos_BM2[:, None, :, :]  # (B, N, M, 2)
+    dist = np.linalg.norm(rel, axis=-1)
+    reach = w.obs_r_BM[:, None, :] + cfg.usv_radius
+    pen = np.clip(reach - dist, 0.0, None)
+    push = rel / np.maximum(dist, 1e-9)[..., None] * pen[..., None]
+    return p_BN2 + push.sum(axis=2)
+
+
+def move_obstacles(cfg: ScenarioConfig, w: World, h: float, rng: np.random.Generator | None) -> None:
+    """Drift obstacles (random walk on velocity, capped speed, bounce off the quays)."""
+    if cfg.obstacle_drift_max <= 0 or w.obs_r_BM.shape[1] == 0:
+        return
+    if rng is not None:
+        w.obs_vel_BM2 = w.obs_vel_BM2 + rng.normal(0.0, cfg.obstacle_walk_sigma, w.obs_vel_BM2.shape)
+        spd = np.linalg.norm(w.obs_vel_BM2, axis=-1, keepdims=True)
+        w.obs_vel_BM2 = w.obs_vel_BM2 * np.minimum(1.0, cfg.obstacle_drift_max / np.maximum(spd, 1e-9))
+    p = w.obs_pos_BM2 + w.obs_vel_BM2 * h
+    lim = np.array([cfg.map_w, cfg.map_h])
+    r = w.obs_r_BM[..., None]
+    low, high = p < r, p > lim - r
+    w.obs_vel_BM2 = np.where(low | high, -w.obs_vel_BM2, w.obs_vel_BM2)
+    w.obs_pos_BM2 = np.clip(p, r, lim - r)
+
+
+def contact_events(cfg: ScenarioConfig, w: World) -> np.ndarray:
+    """Update contact states; return new contact events per world (B,) (rising edges only).
+
+    A vessel–obstacle event counts once; a vessel–vessel event counts once for the pair
+    (and once in each vessel's own tally).
+    """
+    B, N = w.pos_BN2.shape[:2]
+    margin = cfg.safety_margin
+    d_o = np.linalg.norm(w.pos_BN2[:, :, None, :] - w.obs_pos_BM2[:, None, :, :], axis=-1)
+    c_o = d_o < (w.obs_r_BM[:, None, :] + cfg.usv_radius + margin)
+    new_o = c_o & ~w.contact_obs_BNM
+    w.contact_obs_BNM = c_o
+    d_u = np.linalg.norm(w.pos_BN2[:, :, None, :] - w.pos_BN2[:, None, :, :], axis=-1)
+    c_u = d_u < (2 * cfg.usv_radius + margin)
+    c_u &= ~np.eye(N, dtype=bool)[None]
+    new_u = c_u & ~w.contact_usv_BNN
+    w.contact_usv_BNN = c_u
+    per_usv = new_o.sum(axis=2) + new_u.sum(axis=2)
+    w.collisions_BN += per_usv
+    return new_o.sum(axis=(1, 2)) + np.triu(new_u, 1).sum(axis=(1, 2))
+
+
+class CoverageStencil:
+    """Cells whose centre lies within the swath radius of a point, as flat grid indices."""
+
+    def __init__(self, cfg: ScenarioConfig):
+        self.cell = cfg.cell_m
+        self.H, self.W = cfg.grid_shape
+        self.radius = cfg.swath_radius
+        k = int(np.ceil(cfg.swath_radius / cfg.cell_m + 0.5))
+        off = np.arange(-k, k + 1)
+        self.drow, self.dcol = (a.ravel() for a in np.meshgrid(off, off, indexing="ij"))  # (K,)
+
+    def cells(self, p_BX2: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(flat index (B, X, K), valid (B, X, K), centre x, centre y) of candidate cells near points."""
+        row0 = np.floor(p_BX2[..., 1] / self.cell).astype(np.int64)
+        col0 = np.floor(p_BX2[..., 0] / self.cell).astype(np.int64)
+        row = row0[..., None] + self.drow
+        col = col0[..., None] + self.dcol
+        cx = (col + 0.5) * self.cell
+        cy = (row + 0.5) * self.cell
+        inside = (row >= 0) & (row < self.H) & (col >= 0) & (col < self.W)
+        near = (cx - p_BX2[..., 0:1]) ** 2 + (cy - p_BX2[..., 1:2]) ** 2 <= self.radius**2
+        flat = np.clip(row, 0, self.H - 1) * self.W + np.clip(col, 0, self.W - 1)
+        return flat, inside & near, cx, cy
+
+    def mark(self, cover_BHW: np.ndarray, p_BX2: np.ndarray) -> None:
+        """Mark every cell within the swath of each point as covered (in place)."""
+        flat, valid, _, _ = self.cells(p_BX2)
+        B = cover_BHW.shape[0]
+        b = np.broadcast_to(np.arange(B)[:, None, None], flat.shape)
+        cover_BHW.reshape(B, -1)[b[valid], flat[valid]] = True
+
+
+def covered_count(w: World) -> np.ndarray:
+    """Covered passable cells per world (B,)."""
+    return (w.cover_BHW & w.passable_BHW).sum(axis=(1, 2))
