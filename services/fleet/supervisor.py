@@ -67,9 +67,10 @@ class Supervisor:
     def _start(self, child: Child) -> None:
         log = open(self.log_dir / f"{child.spec.name}.log", "ab", buffering=0)
         log.write(f"\n=== start {time.strftime('%H:%M:%S')} (restart {child.restarts}) ===\n".encode())
+        env = dict(self.env, FLEET_PROCESS=child.spec.name)
         child.proc = subprocess.Popen(
             child.spec.argv(self.python), stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            env=self.env, start_new_session=True,
+            env=env, start_new_session=True,
         )
         log.close()
         child.started_at = time.monotonic()

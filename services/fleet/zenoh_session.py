@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 import zenoh
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+ENV_PROCESS = "FLEET_PROCESS"
+"""Set by the supervisor to the process name (`policy-3`); becomes a recognisable Zenoh id."""
 ENV_USER = "FLEET_ZENOH_USER"
 ENV_PASSWORD = "FLEET_ZENOH_PASSWORD"
 LEASE_MS = 1000
@@ -41,6 +43,11 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
     conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
     conf.insert_json5("transport/link/tx/lease", str(settings.lease_ms))
     conf.insert_json5("transport/link/tx/keep_alive", "4")
+    if settings.mode == "router":
+        conf.insert_json5("adminspace", '{enabled: true, permissions: {read: true, write: false}}')
+    process = os.environ.get(ENV_PROCESS)
+    if process and settings.mode == "client":
+        conf.insert_json5("id", json.dumps(process_zid(process)))
     user, password = os.environ.get(ENV_USER), os.environ.get(ENV_PASSWORD)
     if user and password and settings.mode == "client":
         # Per-vessel credentials of the access-controlled deployment (deploy/, services.fleet.acl).
@@ -49,6 +56,30 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
     for path, value in settings.extra.items():
         conf.insert_json5(path, value if isinstance(value, str) else json.dumps(value))
     return conf
+
+
+_KINDS = ("sim", "perception", "policy", "shore", "planner", "trainer", "recorder", "operator")
+
+
+def process_zid(name: str) -> str:
+    """A Zenoh id that names its process: `f1` + kind digit + usv (4 hex) + 8 random hex.
+
+    The router's admin space lists subscribers by Zenoh id; with these ids a test can tell
+    which fleet process declared what (`parse_process_zid`).
+    """
+    kind, _, usv = name.partition("-")
+    k = _KINDS.index(kind) if kind in _KINDS else 0xF
+    return f"f1{k:x}{int(usv) if usv.isdigit() else 0xFFFF:04x}{os.urandom(4).hex()}"
+
+
+def parse_process_zid(zid: str) -> str | None:
+    """Inverse of `process_zid` (`None` for an id that is not one of ours)."""
+    zid = str(zid)
+    if len(zid) != 15 or not zid.startswith("f1"):
+        return None
+    k, usv = int(zid[2], 16), int(zid[3:7], 16)
+    kind = _KINDS[k] if k < len(_KINDS) else "other"
+    return kind if usv == 0xFFFF else f"{kind}-{usv}"
 
 
 def open_session(settings: ZenohSettings) -> zenoh.Session:
