@@ -48,9 +48,11 @@ class SonarConfig:
     sor_std_ratio: float = 2.0
     """SOR: drop points whose mean neighbour distance exceeds mean + ratio·std."""
     dbscan_eps_m: float = 1.5
-    """DBSCAN neighbourhood radius: about the spacing of returns on a 3–8 m obstacle."""
-    dbscan_min_points: int = 10
-    """Clusters with fewer points are clutter or ghosts (paper's 50 is for denser clouds; see the benchmark)."""
+    """DBSCAN neighbourhood radius: a few times the spacing of echoes along an 8 m obstacle's arc."""
+    dbscan_min_points: int = 6
+    """DBSCAN core-point density (neighbours within eps, itself included)."""
+    min_cluster_points: int = 30
+    """Clusters with fewer points are dropped as clutter (a target echoes ~96, a fish school 30 loose ones)."""
     voxel_m: float = 0.5
     """Voxel size of the down-sampling before the fixed-count rule."""
     n_points: int = 1024
@@ -77,10 +79,9 @@ class TrackerConfig:
     """Hits before a track is reported (a single ghost does not become an entity)."""
     max_misses: int = 3
     """Decisions without a hit before a track is dropped (sonar comes every second step)."""
-    teammate_size_m: tuple[float, float] = (3.0, 5.5)
-    """Radar size band of a teammate (USV hulls are 3–5 m long); see `tracking.is_teammate_size`."""
-    teammate_min_speed: float = 0.8
-    """Contacts in the size band moving faster than debris drifts (≤0.5 m/s) are teammates too."""
+    teammate_size_m: tuple[float, float] = (1.5, 2.5)
+    """Radar radius band of a teammate: hulls are of known size (usv_radius ± 0.5 m, see `from_scenario`);
+    obstacles are 3–8 m, so the band never admits one."""
     init_vel_std: float = 1.5
     """Initial velocity uncertainty of a new track (m/s)."""
 
@@ -125,6 +126,7 @@ class PerceptionConfig:
             map_w=float(scenario.map_w),
             map_h=float(scenario.map_h),
             usv_radius=float(scenario.usv_radius),
+            tracker=replace(base.tracker, teammate_size_m=(float(scenario.usv_radius) - 0.5, float(scenario.usv_radius) + 0.5)),
             max_speed=float(scenario.max_speed),
             gps_sigma=float(scenario.gps_sigma),
             velocity_sigma=float(scenario.velocity_sigma),

@@ -144,6 +144,29 @@ BACKENDS = {
 # ----------------------------------------------------------------------------- chain
 
 
+def arc_centre(xy_K2: np.ndarray, sensor_xy: tuple[float, float]) -> tuple[float, float, float]:
+    """Centre and radius of a round target from echoes on the arc that faces the sensor.
+
+    The radius is the half-width across the line of sight; the centre lies behind the
+    echoes' centroid by r·sin(v)/v, v = arccos(r/d) the visible half-angle of the arc.
+    """
+    centroid = xy_K2.mean(axis=0)
+    los = centroid - np.asarray(sensor_xy, float)
+    d = float(np.linalg.norm(los))
+    if d < 1e-6 or len(xy_K2) < 3:
+        return float(centroid[0]), float(centroid[1]), 0.5
+    u = los / d
+    across = (xy_K2 - centroid) @ np.array([-u[1], u[0]])
+    r = max(0.5, float(np.percentile(across, 95) - np.percentile(across, 5)) / 2 / 0.9)
+    for _ in range(2):
+        v = float(np.arccos(np.clip(r / max(d + r * 0.5, r + 1e-6), 0.0, 1.0)))
+        r = max(0.5, float(np.percentile(across, 95) - np.percentile(across, 5)) / 2 / 0.9 / max(np.sin(v), 0.3))
+    v = float(np.arccos(np.clip(r / max(d + r * 0.5, r + 1e-6), 0.0, 1.0)))
+    back = r * (np.sin(v) / v if v > 1e-6 else 1.0)
+    centre = centroid + u * back
+    return float(centre[0]), float(centre[1]), r
+
+
 def fixed_count(points_N3: np.ndarray, n: int) -> np.ndarray:
     """Deterministic fixed-size cloud: sort by (x, y, z); more than n -> evenly spaced picks;
     fewer -> repeat cyclically (a max-pooling PointNet is blind to repeats); none -> zeros."""
@@ -177,22 +200,20 @@ def process_sweep(
         keep = np.zeros(len(world), bool)
         for lab in range(int(labels.max(initial=-1)) + 1):
             sel = labels == lab
-            if sel.sum() < cfg.dbscan_min_points:
+            if sel.sum() < cfg.min_cluster_points:
                 continue
             keep |= sel
-            c = world[sel]
-            centre = c[:, :2].mean(axis=0)
-            clusters.append((centre[0], centre[1], float(np.linalg.norm(c[:, :2] - centre, axis=1).max())))
+            clusters.append(arc_centre(world[sel, :2], pose_xyh[:2]))
             sizes.append(int(sel.sum()))
         world = world[keep]
     elif len(world):
-        # Without DBSCAN every point is its own contact candidate: group by a coarse grid instead.
+        # Without DBSCAN, contacts come from a coarse grid over every surviving point.
         keys = np.floor(world[:, :2] / (2 * cfg.dbscan_eps_m)).astype(np.int64)
         _, inv = np.unique(keys, axis=0, return_inverse=True)
+        inv = inv.ravel()
         for lab in range(int(inv.max()) + 1):
-            c = world[inv.ravel() == lab]
-            centre = c[:, :2].mean(axis=0)
-            clusters.append((centre[0], centre[1], float(np.linalg.norm(c[:, :2] - centre, axis=1).max())))
+            c = world[inv == lab, :2]
+            clusters.append(arc_centre(c, pose_xyh[:2]))
             sizes.append(len(c))
     n_db = len(world)
     down = voxel(world, cfg.voxel_m) if len(world) else world
