@@ -86,6 +86,8 @@ CATALOGUE: tuple[KeyEntry, ...] = (
     KeyEntry("fleet/<run>/sim/usv/<i>/radar", "sim", "perception-i, recorder", "every decision step", "radar"),
     KeyEntry("fleet/<run>/sim/truth", "sim", "recorder, shore (overlay only)", "every decision step", "truth"),
     KeyEntry("fleet/<run>/sim/clock", "sim", "perception-i, shore, recorder", "every decision step", "clock"),
+    KeyEntry("fleet/<run>/sim/control", "fault injector (`fleet up --faults`)", "sim", "on demand", "JSON sensor fault"),
+    KeyEntry("fleet/<run>/faults", "fault injector", "recorder, shore", "on demand", "JSON fault event"),
     KeyEntry("fleet/<run>/usv/<i>/entities", "perception-i", "policy-i, recorder", "every decision step", "entity_frame"),
     KeyEntry("fleet/<run>/usv/<i>/action", "policy-i", "sim, recorder", "every decision step", "action"),
     KeyEntry("fleet/<run>/usv/<i>/beacon", "policy-i", "shore (through the uplink emulator)", "1 Hz sim time", "beacon"),

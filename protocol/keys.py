@@ -45,6 +45,14 @@ class Keys:
         """Tick announcements of the sim (step index and sim time)."""
         return f"{self.root}/sim/clock"
 
+    def sim_control(self) -> str:
+        """Fault injector -> sim: JSON sensor-stream faults (drop / delay one vessel's stream)."""
+        return f"{self.root}/sim/control"
+
+    def fault_events(self) -> str:
+        """Every fault the injector fires or clears, as JSON (recorded; shown on the map)."""
+        return f"{self.root}/faults"
+
     # --- per-vessel processes ----------------------------------------------------
     def entities(self, usv: int) -> str:
         return f"{self.root}/usv/{_usv(usv)}/entities"
