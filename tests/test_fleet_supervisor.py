@@ -63,3 +63,18 @@ def test_killed_child_comes_back(tmp_path):
     second = sup.children["policy-0"].proc.pid
     sup.stop_all()
     assert second != first
+
+
+def test_suspended_child_stays_down_until_resumed(tmp_path):
+    sup = _sup([_child("router-1", 60)], tmp_path)
+    sup.start_all()
+    sup.suspend("router-1")
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 2.0:
+        sup.poll()
+        time.sleep(0.1)
+    assert sup.children["router-1"].proc is None and sup.children["router-1"].restarts == 0
+    sup.resume("router-1")
+    sup.poll()
+    assert sup.children["router-1"].proc is not None
+    sup.stop_all()

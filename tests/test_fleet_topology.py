@@ -44,3 +44,18 @@ def test_compose_publishes_shore_ports_and_puts_trainer_under_a_profile():
     compose = render_compose()["services"]
     assert compose["shore"]["ports"] == ["8080:8080", "8000:8000"]
     assert compose["trainer"]["profiles"] == ["train"]
+
+
+def test_vessel_routers_sit_between_the_main_router_and_each_vessel():
+    from services.fleet.topology import vessel_router_endpoint
+
+    opts = FleetOptions(n_usv=3, router="tcp/127.0.0.1:7447", vessel_routers=True)
+    topo = {s.name: s for s in fleet_topology(opts)}
+    for i in range(3):
+        ep = vessel_router_endpoint(opts, i)
+        assert ep == f"tcp/127.0.0.1:{7448 + i}"
+        assert topo[f"router-{i}"].args == ("--listen", ep, "--connect", "tcp/127.0.0.1:7447")
+        for kind in ("perception", "policy"):
+            args = topo[f"{kind}-{i}"].args
+            assert args[args.index("--router") + 1] == ep
+    assert topo["sim"].args[topo["sim"].args.index("--router") + 1] == "tcp/127.0.0.1:7447"

@@ -32,6 +32,7 @@ class Child:
     started_at: float = 0.0
     restarts: int = 0
     restarts_in_row: int = 0
+    suspended: bool = False
     next_start_at: float = 0.0
     exit_codes: list[int] = field(default_factory=list)
 
@@ -87,7 +88,7 @@ class Supervisor:
         ended = None
         for child in self.children.values():
             if child.proc is None:
-                if not self.stopping.is_set() and now >= child.next_start_at:
+                if not self.stopping.is_set() and not child.suspended and now >= child.next_start_at:
                     self._start(child)
                 continue
             code = child.proc.poll()
@@ -99,7 +100,7 @@ class Supervisor:
                 self._event(child.spec.name, f"exited with code {code}")
                 ended = child.spec.name
                 continue
-            if self.stopping.is_set():
+            if self.stopping.is_set() or child.suspended:
                 continue
             if now - child.started_at > HEALTHY_S:
                 child.restarts_in_row = 0
@@ -116,6 +117,20 @@ class Supervisor:
         if child.proc is not None:
             self._event(name, f"fault injection: signal {sig}")
             os.killpg(child.proc.pid, sig)
+
+    def suspend(self, name: str) -> None:
+        """Fault injection: kill one child and keep it down until `resume`."""
+        child = self.children[name]
+        child.suspended = True
+        if child.proc is not None:
+            self._event(name, "fault injection: stopped (held down)")
+            os.killpg(child.proc.pid, signal.SIGKILL)
+
+    def resume(self, name: str) -> None:
+        child = self.children[name]
+        child.suspended = False
+        child.next_start_at = 0.0
+        self._event(name, "fault cleared: starting again")
 
     def run_until(self, should_stop: Callable[[], bool], period_s: float = 0.2) -> str:
         """Supervise until `should_stop()`, a stop request, or a non-restartable child ends."""

@@ -32,6 +32,8 @@ class FleetOptions:
     api_port: int = 8000
     overrides: tuple[str, ...] = ()
     shore: bool = True
+    vessel_routers: bool = False
+    """A Zenoh router in front of each vessel's processes, so a fault can cut sim <-> vessel for real."""
     python: str = field(default=sys.executable)
 
 
@@ -50,8 +52,14 @@ class ProcessSpec:
         return [python, "-m", self.module, *self.args]
 
 
+def vessel_router_endpoint(opts: FleetOptions, usv: int) -> str:
+    """Loopback endpoint of vessel `usv`'s own router: the main router's port + 1 + usv."""
+    host, _, port = opts.router.rpartition(":")
+    return f"{host}:{int(port) + 1 + usv}"
+
+
 def fleet_topology(opts: FleetOptions) -> list[ProcessSpec]:
-    """Sim, then perception-i and policy-i for every vessel, then the shore station."""
+    """Sim, then (router-i,) perception-i and policy-i for every vessel, then the shore station."""
     common = ("--router", opts.router, "--run", opts.run)
     sets = tuple(a for kv in opts.overrides for a in ("--set", kv))
     sim_args = (
@@ -62,20 +70,25 @@ def fleet_topology(opts: FleetOptions) -> list[ProcessSpec]:
         sim_args += ("--record", opts.record)
     procs = [ProcessSpec("sim", "services.sim", sim_args, "sim", restart=False)]
     for i in range(opts.n_usv):
+        vessel = common
+        if opts.vessel_routers:
+            endpoint = vessel_router_endpoint(opts, i)
+            procs.append(ProcessSpec(
+                f"router-{i}", "services.fleet.router", ("--listen", endpoint, "--connect", opts.router), "router", usv=i,
+            ))
+            vessel = ("--router", endpoint, "--run", opts.run)
         procs.append(ProcessSpec(
             f"perception-{i}", "services.perception",
-            (*common, "--usv", str(i), "--scenario", opts.scenario, *sets), "perception", usv=i,
+            (*vessel, "--usv", str(i), "--scenario", opts.scenario, *sets), "perception", usv=i,
         ))
         procs.append(ProcessSpec(
             f"policy-{i}", "services.policy",
-            (*common, "--usv", str(i), "--bundle", opts.bundle, "--scenario", opts.scenario, *sets), "policy", usv=i,
+            (*vessel, "--usv", str(i), "--bundle", opts.bundle, "--scenario", opts.scenario, *sets), "policy", usv=i,
         ))
     if opts.shore:
         shore_args = (
             *common, "--n-usv", str(opts.n_usv), "--scenario", opts.scenario, *sets,
             "--host", opts.map_host, "--map-port", str(opts.map_port), "--api-port", str(opts.api_port),
         )
-        if opts.faults:
-            shore_args += ("--faults", opts.faults)
         procs.append(ProcessSpec("shore", "services.shore_station", shore_args, "shore"))
     return procs

@@ -35,6 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--record", default=None, metavar="FILE.mcap", help="record every channel to an MCAP file")
     p.add_argument("--faults", default=None, metavar="FILE", help="fault scenario file (YAML) to play during the run")
     p.add_argument("--no-shore", action="store_true", help="do not start the shore station")
+    p.add_argument("--vessel-routers", action="store_true", help="a Zenoh router per vessel (on by default when --faults cuts a vessel)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="K=V", help="scenario override, e.g. current_speed=0.8")
     p.add_argument("--dry-run", action="store_true", help="print the topology as JSON and exit")
 
@@ -48,23 +49,37 @@ def options_from_args(args: argparse.Namespace) -> FleetOptions:
         overrides.append(f"n_usv={n_usv}")
     record = str(Path(args.record).resolve()) if args.record else None
     faults = str(Path(args.faults).resolve()) if args.faults else None
+    vessel_routers = bool(args.vessel_routers)
+    if faults:
+        from services.fleet.faults import load_faults
+
+        vessel_routers |= any(f.kind == "vessel_cut" for f in load_faults(faults, n_usv))
     return FleetOptions(
         scenario=args.scenario, n_usv=n_usv, run=args.run, router=f"tcp/127.0.0.1:{args.router_port}",
         mode=args.mode, rate=args.rate, seed=args.seed, episodes=args.episodes, bundle=args.bundle,
         record=record, faults=faults, map_host=args.host, map_port=args.map_port, api_port=args.api_port,
-        overrides=tuple(overrides), shore=not args.no_shore,
+        overrides=tuple(overrides), shore=not args.no_shore, vessel_routers=vessel_routers,
     )
 
 
 def run(args: argparse.Namespace) -> int:
-    opts = replace(options_from_args(args), python=sys.executable)
+    from services.fleet.faults import FaultFileError
+
+    try:
+        opts = replace(options_from_args(args), python=sys.executable)
+    except FaultFileError as exc:
+        print(f"fleet up: {exc}", file=sys.stderr)
+        return 2
     specs = fleet_topology(opts)
     if args.dry_run:
         print(json.dumps([{"name": s.name, "argv": s.argv("python")} for s in specs], indent=2))
         return 0
 
+    from protocol.keys import Keys
+    from services.fleet.fault_player import FaultPlayer
+    from services.fleet.faults import load_faults
     from services.fleet.supervisor import Supervisor
-    from services.fleet.zenoh_session import open_session, router_settings
+    from services.fleet.zenoh_session import ZenohSettings, open_session, router_settings
 
     log_dir = Path("runs") / opts.run / "logs"
     router = open_session(router_settings(opts.router))
@@ -78,13 +93,24 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     print(f"[fleet] router {opts.router}; {len(specs)} processes; logs in {log_dir}/", flush=True)
     sup.start_all()
+    control = open_session(ZenohSettings(connect=(opts.router,))) if opts.faults else None
+    player = None
+    if opts.faults:
+        shore_api = f"http://{opts.map_host}:{opts.api_port}" if opts.shore else None
+        player = FaultPlayer(load_faults(opts.faults, opts.n_usv), control, Keys(opts.run), sup, shore_api)
+        player.start()
+        print(f"[fleet] playing fault scenario {opts.faults}", flush=True)
     if opts.shore:
         print(f"[fleet] map: http://{opts.map_host}:{opts.map_port}   API: http://{opts.map_host}:{opts.api_port}/docs", flush=True)
     t0 = time.monotonic()
     try:
         why = sup.run_until(lambda: bool(args.duration) and time.monotonic() - t0 > args.duration)
     finally:
+        if player is not None:
+            player.stop()
         sup.stop_all()
+        if control is not None:
+            control.close()
         router.close()
     summary = sup.summary()
     restarts = {k: v["restarts"] for k, v in summary.items() if v["restarts"]}
