@@ -35,7 +35,7 @@ assert max(t for t in TokenType if t != TokenType.PAD) == PAD_INDEX - 1
 class AgentConfig:
     """Hyper-parameters of an agent network; saved in every policy bundle."""
 
-    feature_dims: dict[str, int] = field(default_factory=lambda: {"vision": 128, "sonar": 128, "state": 32})
+    feature_dims: dict[str, int] = field(default_factory=lambda: {"vision": 128, "sonar": 64, "state": 32})
     """Widths of the [vision | sonar | state] slices of the Self feature (perception's feature spec)."""
     feature_spec: str = ""
     """Feature-spec id the network was trained on; frames with another id are refused."""
@@ -51,8 +51,8 @@ class AgentConfig:
     """Hidden width of the kinematics MLP embedding teammates and obstacles."""
     q_hidden: int = 128
     """Hidden width of the Q-head MLP."""
-    mlp_hidden: int = 512
-    """Hidden width of the two layers of the `mlp` (QMIX) agent: ≈0.6 M parameters at default widths."""
+    mlp_hidden: int = 530
+    """Hidden width of the two layers of the `mlp` (QMIX) agent: 0.60 M parameters at default widths (paper ≈0.6 M)."""
     crop_size: int = 16
     """Side of `EntityFrame.coverage_crop` in cells (docs/contracts.md)."""
     use_crop: bool = True

@@ -1,0 +1,1 @@
+"""Per-vessel policy: Tactical Relational Graph, Graph-Gated Transformer, Q-head, bundles, decisions (DESIGN §6)."""

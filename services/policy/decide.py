@@ -1,0 +1,304 @@
+"""Entity frame → Action: greedy policy, failsafe, shore commands, safety shield, live swap.
+
+Pure library code (no Zenoh): the policy service and in-process collectors share it.
+Order of rules per frame, first match wins:
+1. failsafe hold (FAILSAFE) — feature spec of the frame ≠ the policy's, nav missing, or
+   camera, sonar and radar all missing (the vessel cannot see), or non-finite features;
+2. shore HOLD (HOLD_COMMANDED) until RESUME;
+3. shore RETURN_TO_START (RETURNING): steer the primitive nearest the bearing to the
+   first nav fix this vessel had, hold within `arrival_radius_m` of it;
+4. the policy's greedy action (argmax Q).
+Rules 3 and 4 then pass the runtime safety shield (SHIELD_VETO when it changes the action).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from protocol.messages import N_ACTIONS, Action, ActionFlag, Command, EntityFrame, StreamFlag
+from services.policy.bundle import LoadedBundle
+from services.policy.model import frames_to_batch
+from services.policy.trg import COL, cpa, ground_velocity
+
+EXTEROCEPTION_MISSING = StreamFlag.CAMERA_MISSING | StreamFlag.SONAR_MISSING | StreamFlag.RADAR_MISSING
+
+
+@dataclass(frozen=True)
+class ShieldConfig:
+    """Runtime assurance: constant-velocity CPA of every tracked contact under each candidate action."""
+
+    enabled: bool = True
+    """On when deployed; collectors in training pass enabled=False."""
+    safety_distance_m: float = 4.0
+    """Predicted surface-to-surface CPA below this is unsafe: the sim's 1 m collision margin plus 3 m for noise and current."""
+    horizon_s: float = 10.0
+    """Look-ahead: five 2 s decision steps, time to turn away at cruise speed."""
+    cruise_speed_m_s: float = 2.5
+    """Speed of the heading primitives (the sim's cruise speed); hold is taken as zero ground speed."""
+
+
+@dataclass(frozen=True)
+class DeciderConfig:
+    shield: ShieldConfig = field(default_factory=ShieldConfig)
+    arrival_radius_m: float = 5.0
+    """Return-to-start holds once this close to the start position (one coverage cell)."""
+
+
+class Policy(Protocol):
+    """What a Decider drives: a learned bundle or a classical baseline."""
+
+    name: str
+    """Bundle string published in every Action (`ggt-qmix-complex@3`, `baseline:boustrophedon`)."""
+    feature_spec: str | None
+    """Feature-spec id the policy needs; None = any (baselines read kinematics and nav only)."""
+
+    def evaluate(self, frames: Sequence[EntityFrame], batch: dict[str, torch.Tensor]) -> tuple[np.ndarray, np.ndarray | None]:
+        """(scores (B, 9) ranking the actions, Q-values (B, 9) or None)."""
+        ...
+
+
+class LearnedPolicy:
+    """A loaded policy bundle; scores are its Q-values."""
+
+    def __init__(self, bundle: LoadedBundle) -> None:
+        self.bundle = bundle
+        self.name = bundle.ref
+        self.feature_spec: str | None = bundle.feature_spec
+        self.feature_width = bundle.agent.cfg.feature_width
+
+    def evaluate(self, frames: Sequence[EntityFrame], batch: dict[str, torch.Tensor]) -> tuple[np.ndarray, np.ndarray | None]:
+        with torch.inference_mode():
+            q = self.bundle.agent(batch).float().numpy()
+        return q, q
+
+
+class BaselinePolicy:
+    """A classical baseline from `services.policy.baselines`; its chosen action scores 1, the rest 0."""
+
+    def __init__(self, name: str, baseline) -> None:
+        self.name = f"baseline:{name}"
+        self.feature_spec: str | None = None
+        self.feature_width = None
+        self.baseline = baseline
+
+    def evaluate(self, frames: Sequence[EntityFrame], batch: dict[str, torch.Tensor]) -> tuple[np.ndarray, np.ndarray | None]:
+        actions = np.asarray(self.baseline.decide(list(frames)), dtype=np.int64).reshape(len(frames))
+        scores = np.zeros((len(frames), N_ACTIONS), np.float32)
+        scores[np.arange(len(frames)), np.clip(actions, 0, N_ACTIONS - 1)] = 1.0
+        return scores, None
+
+
+def action_velocities(speed_m_s: float) -> np.ndarray:
+    """(9, 2) commanded ground velocity per action: hold = 0, action k ≥ 1 heads (k-1)·45°."""
+    ang = np.arange(N_ACTIONS - 1) * (math.pi / 4)
+    v = np.zeros((N_ACTIONS, 2), np.float32)
+    v[1:, 0], v[1:, 1] = np.cos(ang) * speed_m_s, np.sin(ang) * speed_m_s
+    return v
+
+
+def shield_margins(kin_BTK: torch.Tensor, valid_BT: torch.Tensor, cfg: ShieldConfig) -> np.ndarray:
+    """(B, 9) worst predicted surface CPA over tracked contacts for each action (+inf when none closes).
+
+    Each contact keeps its ground velocity; Self takes the action's velocity. A contact whose
+    range does not shrink within the horizon is never a threat (opening or matched speed).
+    """
+    v_a = torch.as_tensor(action_velocities(cfg.cruise_speed_m_s))  # (A, 2)
+    pos = kin_BTK[:, None, 1:, 0:2]  # (B, 1, T-1, 2)
+    rel_v = ground_velocity(kin_BTK)[:, None, 1:] - v_a[None, :, None]  # (B, A, T-1, 2)
+    tcpa, _, closing = cpa(pos.expand_as(rel_v), rel_v, 1e-3)
+    t = tcpa.clamp(max=cfg.horizon_s)
+    dmin = torch.linalg.vector_norm(pos + rel_v * t.unsqueeze(-1), dim=-1)
+    radii = (kin_BTK[:, 1:, COL["radius"]] + kin_BTK[:, :1, COL["radius"]]).unsqueeze(1)
+    margin = torch.where(closing & valid_BT[:, None, 1:], dmin - radii, torch.full_like(dmin, math.inf))
+    return margin.amin(-1).numpy()
+
+
+def shield_choose(scores_BA: np.ndarray, margins_BA: np.ndarray, cfg: ShieldConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(actions, vetoed): best-scored safe action; when none is safe, the one keeping the widest margin."""
+    greedy = scores_BA.argmax(-1)
+    safe = margins_BA >= cfg.safety_distance_m
+    masked = np.where(safe, scores_BA, -np.inf)
+    best_safe = masked.argmax(-1)
+    # no safe action: widest margin, then best score among equals
+    widest = np.lexsort((-scores_BA, -margins_BA), axis=-1)[:, 0] if scores_BA.size else greedy
+    any_safe = safe.any(-1)
+    chosen = np.where(safe[np.arange(len(greedy)), greedy], greedy, np.where(any_safe, best_safe, widest))
+    return chosen, chosen != greedy
+
+
+def failsafe_reason(frame: EntityFrame, feature_spec: str | None, feature_width: int | None) -> str | None:
+    """Why this frame must not reach the policy, or None. Names are the counter keys."""
+    if feature_spec is not None and frame.feature_spec != feature_spec:
+        return "feature_spec_mismatch"
+    if frame.flags & StreamFlag.NAV_MISSING:
+        return "nav_missing"
+    if frame.flags & EXTEROCEPTION_MISSING == EXTEROCEPTION_MISSING:
+        return "sensors_missing"
+    if feature_width is not None and frame.features.shape != (feature_width,):
+        return "feature_width_mismatch"
+    if not (np.isfinite(frame.features).all() and np.isfinite(frame.nav).all()):
+        return "non_finite_input"
+    return None
+
+
+@dataclass
+class _VesselState:
+    mode: Command = Command.RESUME
+    start_xy: tuple[float, float] | None = None
+
+
+class Decider:
+    """Turns entity frames into Actions for one or more vessels; thread-safe stage/rollback of policies."""
+
+    def __init__(self, policy: Policy, cfg: DeciderConfig = DeciderConfig()) -> None:
+        self.cfg = cfg
+        self._active: Policy = policy
+        self._previous: Policy | None = None
+        self._pending: Policy | None = None
+        self._lock = threading.Lock()
+        self._swapped = False
+        self._vessels: dict[int, _VesselState] = {}
+        self.counters: Counter[str] = Counter()
+
+    # --- policy slots ----------------------------------------------------------------
+    @property
+    def policy(self) -> Policy:
+        return self._active
+
+    @property
+    def pending(self) -> Policy | None:
+        return self._pending
+
+    def stage(self, policy: Policy) -> None:
+        """Make `policy` active from the next decision on (already loaded: switching costs nothing)."""
+        with self._lock:
+            self._pending = policy
+
+    def rollback(self) -> str:
+        """Cancel a staged swap, or stage the previous policy again; returns the name that will act."""
+        with self._lock:
+            if self._pending is not None:
+                self._pending = None
+                return self._active.name
+            if self._previous is None:
+                raise RuntimeError(f"nothing to roll back to: {self._active.name} is the only policy this process has run")
+            self._pending = self._previous
+            return self._previous.name
+
+    def _apply_pending(self) -> None:
+        with self._lock:
+            if self._pending is not None:
+                self._previous, self._active, self._pending = self._active, self._pending, None
+                self._swapped = True
+                self.counters["swaps"] += 1
+
+    # --- shore commands ----------------------------------------------------------------
+    def command(self, command: int, usv: int = 0) -> None:
+        """Apply a shore command (HOLD, RESUME, RETURN_TO_START) to vessel `usv`."""
+        self._vessel(usv).mode = Command(command)
+        self.counters[f"command_{Command(command).name.lower()}"] += 1
+
+    def mode(self, usv: int = 0) -> Command:
+        return self._vessel(usv).mode
+
+    def start_position(self, usv: int = 0) -> tuple[float, float] | None:
+        return self._vessel(usv).start_xy
+
+    def _vessel(self, usv: int) -> _VesselState:
+        return self._vessels.setdefault(int(usv), _VesselState())
+
+    # --- decisions ---------------------------------------------------------------------
+    def decide(self, frame: EntityFrame) -> Action:
+        return self.decide_batch([frame])[0]
+
+    def decide_batch(self, frames: Sequence[EntityFrame]) -> list[Action]:
+        """One Action per frame (same order); one policy evaluation for the whole batch."""
+        t0 = time.perf_counter()
+        self._apply_pending()
+        policy = self._active
+        n = len(frames)
+        actions = np.zeros(n, np.int64)
+        flags = np.zeros(n, np.int64)
+        q_out: list[np.ndarray] = [np.zeros(0, np.float32)] * n
+        scores = np.zeros((n, N_ACTIONS), np.float32)
+        steer = np.zeros(n, bool)  # frames whose action passes the shield
+        learned: list[int] = []
+        for i, f in enumerate(frames):
+            st = self._vessel(f.usv)
+            if st.start_xy is None and not f.flags & StreamFlag.NAV_MISSING and np.isfinite(f.nav[:2]).all():
+                st.start_xy = (float(f.nav[0]), float(f.nav[1]))
+            reason = failsafe_reason(f, policy.feature_spec, getattr(policy, "feature_width", None))
+            if reason is not None:
+                flags[i] |= ActionFlag.FAILSAFE
+                self.counters["failsafe"] += 1
+                self.counters[f"failsafe_{reason}"] += 1
+            elif st.mode == Command.HOLD:
+                flags[i] |= ActionFlag.HOLD_COMMANDED
+            elif st.mode == Command.RETURN_TO_START:
+                flags[i] |= ActionFlag.RETURNING
+                scores[i], steer[i] = self._return_scores(f, st)
+            else:
+                learned.append(i)
+                steer[i] = True
+        batch = None
+        if learned or steer.any():
+            idx = np.flatnonzero(steer) if not learned else np.union1d(learned, np.flatnonzero(steer))
+            batch = frames_to_batch([frames[i] for i in idx])
+            pos = {int(j): k for k, j in enumerate(idx)}
+            if learned:
+                sub = {k: v[[pos[i] for i in learned]] for k, v in batch.items()}
+                s, q = policy.evaluate([frames[i] for i in learned], sub)
+                scores[learned] = s
+                if q is not None:
+                    for k, i in enumerate(learned):
+                        q_out[i] = q[k].astype(np.float32)
+            sel = scores[idx]
+            if self.cfg.shield.enabled:
+                margins = shield_margins(batch["kinematics"], batch["mask"], self.cfg.shield)
+                chosen, vetoed = shield_choose(sel, margins, self.cfg.shield)
+                flags[idx[vetoed]] |= ActionFlag.SHIELD_VETO
+                self.counters["shield_vetoes"] += int(vetoed.sum())
+            else:
+                chosen = sel.argmax(-1)
+            actions[idx] = chosen
+        if self._swapped:
+            flags |= ActionFlag.SWAPPED
+            self._swapped = False
+        self.counters["decisions"] += n
+        latency_ms = (time.perf_counter() - t0) * 1e3
+        return [
+            Action(
+                usv=int(f.usv),
+                seq=int(f.seq),
+                stamp_s=float(f.stamp_s),
+                action=int(actions[i]),
+                flags=int(flags[i]),
+                latency_ms=float(latency_ms),
+                bundle=policy.name,
+                q_values=q_out[i],
+            )
+            for i, f in enumerate(frames)
+        ]
+
+    def _return_scores(self, frame: EntityFrame, st: _VesselState) -> tuple[np.ndarray, bool]:
+        """Scores ranking the primitives by how well they point home; (hold-only, False) once arrived."""
+        s = np.full(N_ACTIONS, -2.0, np.float32)
+        if st.start_xy is None:
+            s[0] = 0.0
+            return s, False
+        dx, dy = st.start_xy[0] - float(frame.nav[0]), st.start_xy[1] - float(frame.nav[1])
+        if math.hypot(dx, dy) <= self.cfg.arrival_radius_m:
+            s[0] = 0.0
+            return s, False
+        bearing = math.atan2(dy, dx)
+        s[1:] = np.cos(bearing - np.arange(N_ACTIONS - 1) * (math.pi / 4))
+        return s, True
