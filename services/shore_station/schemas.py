@@ -1,0 +1,214 @@
+"""Pydantic schemas of the shore API: what `GET /fleet` and friends return and accept."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from services.shore_station.picture import CoverageView, VesselView
+
+Prob = Field(default=None, ge=0.0, le=1.0, allow_inf_nan=False)
+Seconds = Field(default=None, ge=0.0, le=3600.0, allow_inf_nan=False)
+
+
+class StatusOut(BaseModel):
+    """The last status frame heard from a vessel."""
+
+    seq: int
+    time_s: int
+    mode: str
+    energy_frac: float | None
+    coverage: float | None
+    vetoes_recent: int
+    vetoes_total: int
+    alarms: list[str]
+    bundle: str
+    age_s: float | None = Field(description="sim seconds since it was received")
+
+
+class LinkCountersOut(BaseModel):
+    """Counted by the shore from what arrived (lost = sequence gaps)."""
+
+    received: int
+    lost: int
+    duplicates: int
+    reordered: int
+    corrupt: int
+    status_received: int
+    rx_bps: float = Field(description="bits/s received over the last window, incl. per-frame overhead")
+    cap_bps: float
+
+
+class VesselOut(BaseModel):
+    """The shore's view of one vessel: last fix, dead-reckoned estimate, state, link, status."""
+
+    usv: int
+    state: Literal["unknown", "live", "stale", "lost"]
+    t_s: float
+    fix_s: float | None
+    age_s: float | None
+    missed: int
+    x: float | None = Field(description="dead-reckoned east position, m")
+    y: float | None = Field(description="dead-reckoned north position, m")
+    fix_x: float | None
+    fix_y: float | None
+    heading: float | None
+    sog: float | None
+    cog: float | None
+    radius_m: float | None = Field(description="uncertainty circle around (x, y)")
+    flags: list[str]
+    link: LinkCountersOut
+    status: StatusOut | None
+    truth_error_m: float | None = None
+    truth_inside: bool | None = None
+
+    @classmethod
+    def of(cls, v: VesselView) -> VesselOut:
+        c = v.counters
+        s = v.status
+        status = None
+        if s is not None:
+            status = StatusOut(
+                seq=s.seq, time_s=s.time_s, mode=s.mode.name, energy_frac=s.energy_frac, coverage=s.coverage,
+                vetoes_recent=s.vetoes_recent, vetoes_total=s.vetoes_total,
+                alarms=[a.name for a in type(s.alarms) if a in s.alarms and a.name], bundle=s.bundle, age_s=v.status_age_s,
+            )  # fmt: skip
+        return cls(
+            usv=v.usv, state=v.state, t_s=v.t_s, fix_s=v.fix_s, age_s=v.age_s, missed=v.missed, x=v.x, y=v.y,
+            fix_x=v.fix_x, fix_y=v.fix_y, heading=v.heading, sog=v.sog, cog=v.cog, radius_m=v.radius_m, flags=v.flags,
+            link=LinkCountersOut(
+                received=c.received, lost=c.lost, duplicates=c.duplicates, reordered=c.reordered, corrupt=c.corrupt,
+                status_received=c.status_received, rx_bps=v.rx_bps, cap_bps=v.cap_bps,
+            ),
+            status=status, truth_error_m=v.truth_error_m, truth_inside=v.truth_inside,
+        )  # fmt: skip
+
+
+class CoverageOut(BaseModel):
+    """Shore-side coverage from beacon trails; the truth fields are null without the truth channel."""
+
+    rate: float
+    cells_covered: int
+    cells: int
+    truth_rate: float | None = None
+    truth_rate_reported: float | None = None
+    rate_error: float | None = None
+    iou: float | None = None
+    false_covered: int | None = None
+    missed: int | None = None
+
+    @classmethod
+    def of(cls, c: CoverageView) -> CoverageOut:
+        return cls(**c.__dict__)
+
+
+class FleetOut(BaseModel):
+    t_s: float
+    n_usv: int
+    counts: dict[str, int] = Field(description="vessels per state")
+    coverage: CoverageOut
+    vessels: list[VesselOut]
+
+
+class LinkParamsOut(BaseModel):
+    bandwidth_bps: float
+    overhead_bytes: int
+    queue_bytes: int
+    latency_s: float
+    jitter_s: float
+    loss: float
+    ge_p_good_bad: float
+    ge_p_bad_good: float
+    ge_loss_bad: float
+    corrupt: float
+    duplicate: float
+    reorder: float
+    reorder_delay_s: float
+    up: bool
+
+
+class LinkDirectionOut(BaseModel):
+    params: LinkParamsOut
+    in_outage: bool
+    stats: dict[str, int] = Field(description="emulator counters: offered, on_air, delivered, dropped_queue, lost_*, ...")
+
+
+class VesselLinkOut(BaseModel):
+    usv: int
+    up: LinkDirectionOut
+    down: LinkDirectionOut
+
+
+class LinkOut(BaseModel):
+    t_s: float
+    links: list[VesselLinkOut]
+
+
+class LinkParamsIn(BaseModel):
+    """Link parameters to change; omitted ones keep their value."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    bandwidth_bps: float | None = Field(default=None, gt=0.0, le=1e9, allow_inf_nan=False)
+    overhead_bytes: int | None = Field(default=None, ge=0, le=65535)
+    queue_bytes: int | None = Field(default=None, ge=0, le=10_000_000)
+    latency_s: float | None = Seconds
+    jitter_s: float | None = Seconds
+    loss: float | None = Prob
+    ge_p_good_bad: float | None = Prob
+    ge_p_bad_good: float | None = Prob
+    ge_loss_bad: float | None = Prob
+    corrupt: float | None = Prob
+    duplicate: float | None = Prob
+    reorder: float | None = Prob
+    reorder_delay_s: float | None = Seconds
+    up: bool | None = None
+
+
+class FaultIn(BaseModel):
+    """A fault to inject now (or at `at_s` if later): change parameters, cut for a while, or restore."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    direction: Literal["up", "down", "both"] = "both"
+    set: LinkParamsIn | None = None
+    cut_s: float | None = Field(default=None, gt=0.0, le=86400.0, allow_inf_nan=False, description="outage length, s")
+    restore: bool = False
+    at_s: float | None = Field(default=None, ge=0.0, le=1e7, allow_inf_nan=False, description="sim time; default now")
+
+
+class FaultOut(BaseModel):
+    usv: int
+    at_s: float
+    direction: str
+    set: dict[str, float | int | bool]
+    cut_s: float | None
+    restore: bool
+
+
+class CommandIn(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    command: Literal["hold", "resume", "return"]
+
+
+class CommandOut(BaseModel):
+    usv: int
+    seq: int
+    command: str
+    sent_s: float = Field(description="sim time it went on the downlink (it may still be lost there)")
+
+
+class HealthOut(BaseModel):
+    ok: bool
+    t_s: float
+    n_usv: int
+    frames_in: int
+    zenoh: bool
+    map_url: str | None
+    episode: int
+
+
+class ErrorOut(BaseModel):
+    detail: str

@@ -1,0 +1,168 @@
+"""The station's state in one place: links, picture, sim clock, commands. No I/O of its own.
+
+`service.py` feeds it frames from Zenoh and publishes what it hands back; the API and the
+map read it and send commands through it. Every method takes the lock, so the loop thread,
+HTTP threads and viser callbacks can share one `Station`.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import threading
+from collections import deque
+from dataclasses import dataclass, field
+
+from protocol.codec import encode
+from protocol.messages import Command, ShoreCommand, Truth
+from services.shore_station.link import FaultEvent, LinkBank, LinkParams
+from services.shore_station.picture import FleetPicture, PictureConfig
+
+COMMAND_NAMES = {"hold": Command.HOLD, "resume": Command.RESUME, "return": Command.RETURN_TO_START}
+
+
+@dataclass(frozen=True)
+class StationConfig:
+    """Settings of the station as a whole."""
+
+    n_usv: int = 4
+    """Vessels in the fleet: their links and tracks exist from the start."""
+    seed: int = 0
+    """Seed of every link emulator: same seed + same frames = same faults."""
+    link: LinkParams = field(default_factory=LinkParams)
+    picture: PictureConfig = field(default_factory=PictureConfig)
+    max_extrapolation_s: float = 2.0
+    """How far the station's sim clock runs ahead of the last tick it heard (one decision step)."""
+    episode_reset_s: float = 5.0
+    """A sim clock jumping back more than this is a new episode: the picture starts afresh."""
+
+
+class SimClock:
+    """The station's estimate of sim time between ticks: last tick + rate x wall time, capped."""
+
+    def __init__(self, max_extrapolation_s: float = 2.0) -> None:
+        self.max_extrapolation_s = max_extrapolation_s
+        self.stamp_s: float | None = None
+        self.wall_s = 0.0
+        self.rate = 1.0
+        self.from_clock = False
+
+    def observe(self, stamp_s: float, wall_s: float, is_clock: bool) -> None:
+        """A sim time seen at a wall time: a sim tick (`is_clock`) or a frame's stamp."""
+        if is_clock:
+            if self.from_clock and self.stamp_s is not None and wall_s > self.wall_s and stamp_s > self.stamp_s:
+                self.rate = 0.7 * self.rate + 0.3 * (stamp_s - self.stamp_s) / (wall_s - self.wall_s)
+            self.stamp_s, self.wall_s, self.from_clock = float(stamp_s), float(wall_s), True
+        elif self.stamp_s is None or stamp_s > self.now(wall_s):
+            self.stamp_s, self.wall_s = float(stamp_s), float(wall_s)  # never behind a frame already sent
+
+    def now(self, wall_s: float) -> float:
+        if self.stamp_s is None:
+            return 0.0
+        ahead = min(self.rate * max(0.0, wall_s - self.wall_s), self.max_extrapolation_s)
+        return self.stamp_s + ahead
+
+
+class Station:
+    """Links + picture + clock + command counter behind one lock."""
+
+    def __init__(self, config: StationConfig | None = None) -> None:
+        self.config = c = config or StationConfig()
+        self.lock = threading.RLock()
+        self.clock = SimClock(c.max_extrapolation_s)
+        self.links = LinkBank(c.n_usv, c.link, c.seed)
+        self.picture = FleetPicture(c.picture, c.n_usv)
+        self.truth: Truth | None = None
+        self.truth_wall_s: float | None = None
+        self._cmd_seq = itertools.count(1)
+        self.commands: deque[dict] = deque(maxlen=100)
+        self.faults: deque[dict] = deque(maxlen=100)
+        self.delivered_log: deque[tuple[int, float, float]] | None = None
+        self.frames_in = 0
+        self.episode = 0
+
+    @property
+    def n_usv(self) -> int:
+        return self.config.n_usv
+
+    def known(self, usv: int) -> bool:
+        return 0 <= usv < self.config.n_usv
+
+    def now(self, wall_s: float) -> float:
+        with self.lock:
+            return self.clock.now(wall_s)
+
+    # ---------------------------------------------------------------- inputs
+    def on_uplink(self, usv: int, frame: bytes, stamp_s: float | None, wall_s: float) -> None:
+        """A frame a vessel put on the air at sim time `stamp_s` (None: now by the station's clock)."""
+        with self.lock:
+            if not self.known(usv):
+                return
+            if stamp_s is None or not math.isfinite(stamp_s):
+                stamp_s = self.clock.now(wall_s)
+            else:
+                self.clock.observe(stamp_s, wall_s, is_clock=False)
+            self.frames_in += 1
+            self.links.link(usv).up.send(stamp_s, frame)
+
+    def on_clock(self, stamp_s: float, wall_s: float) -> None:
+        with self.lock:
+            if self.clock.stamp_s is not None and stamp_s < self.clock.stamp_s - self.config.episode_reset_s:
+                self._new_episode()
+            self.clock.observe(stamp_s, wall_s, is_clock=True)
+
+    def on_truth(self, truth: Truth, wall_s: float) -> None:
+        with self.lock:
+            self.truth, self.truth_wall_s = truth, wall_s
+            self.picture.on_truth(truth)
+
+    def _new_episode(self) -> None:
+        self.episode += 1
+        self.clock = SimClock(self.config.max_extrapolation_s)
+        self.picture = FleetPicture(self.config.picture, self.config.n_usv)
+        old = self.links
+        self.links = LinkBank(self.config.n_usv, self.config.link, self.config.seed + self.episode)
+        for u, vl in old.links.items():  # faults set by the operator outlive the episode
+            for name in ("up", "down"):
+                getattr(self.links.link(u), name).params = getattr(vl, name).params
+
+    # ---------------------------------------------------------------- loop
+    def tick(self, wall_s: float) -> list[tuple[int, bytes]]:
+        """Advance every link to now: uplink deliveries go into the picture, downlink frames come back."""
+        out: list[tuple[int, bytes]] = []
+        with self.lock:
+            t = self.clock.now(wall_s)
+            for usv, vl in self.links.links.items():
+                for d in vl.up.poll(t):
+                    kind = self.picture.on_frame(usv, d.arrive_s, d.frame)
+                    if self.delivered_log is not None and kind == "beacon":
+                        self.delivered_log.append((usv, d.sent_s, wall_s))
+                out += [(usv, d.frame) for d in vl.down.poll(t)]
+        return out
+
+    # ---------------------------------------------------------------- operator
+    def command(self, usv: int, name: str, wall_s: float) -> dict:
+        """Queue a supervisory command on `usv`'s downlink; KeyError / ValueError say what is wrong."""
+        if name not in COMMAND_NAMES:
+            raise ValueError(f"command {name!r} must be one of {sorted(COMMAND_NAMES)}")
+        with self.lock:
+            if not self.known(usv):
+                raise KeyError(f"usv {usv} is not in this fleet (0..{self.n_usv - 1})")
+            t = self.clock.now(wall_s)
+            msg = ShoreCommand(usv=usv, seq=next(self._cmd_seq) % 2**32, stamp_s=t, command=int(COMMAND_NAMES[name]))
+            self.links.link(usv).down.send(t, encode(msg))
+            rec = {"usv": usv, "seq": msg.seq, "command": name, "sent_s": t}
+            self.commands.append(rec)
+            return rec
+
+    def fault(self, ev: FaultEvent, wall_s: float) -> FaultEvent:
+        """Apply a fault now (or at `ev.at_s` if later); ValueError / KeyError say what is wrong."""
+        with self.lock:
+            if ev.usv is not None and not self.known(ev.usv):
+                raise KeyError(f"usv {ev.usv} is not in this fleet (0..{self.n_usv - 1})")
+            t = self.clock.now(wall_s)
+            ev = FaultEvent(max(ev.at_s, t), ev.usv, ev.direction, dict(ev.set), ev.cut_s, ev.restore)
+            self.links.apply(ev)
+            self.faults.append({"at_s": ev.at_s, "usv": ev.usv, "direction": ev.direction, "set": ev.set,
+                                "cut_s": ev.cut_s, "restore": ev.restore})  # fmt: skip
+            return ev
