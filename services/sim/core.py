@@ -33,6 +33,7 @@ from services.sim import metrics, sensors
 from services.sim.config import ScenarioConfig
 from services.sim.world import (
     CoverageStencil,
+    NearPairs,
     contact_events,
     covered_count,
     integrate,
@@ -127,11 +128,14 @@ class BatchedSim:
         h = cfg.dt / cfg.substeps
         coll = np.zeros(self.batch, dtype=np.int64)
         energy = np.zeros((self.batch, self.n_usv))
+        near = NearPairs(cfg, w)
         for s in range(cfg.substeps):
             move_obstacles(cfg, w, h, self._rng if s == 0 else None)
-            integrate(cfg, w, h)
-            coll += contact_events(cfg, w)
-            self.stencil.mark(w.cover_BHW, w.pos_BN2)
+            integrate(cfg, w, h, near)
+            coll += contact_events(cfg, w, near)
+            if s % 2 == 1 or s == cfg.substeps - 1:
+                # Every second sub-step: marks <= 4 m apart, far inside the 7.5 m swath radius.
+                self.stencil.mark(w.cover_BHW, w.pos_BN2)
             energy += w.speed_BN**2 / cfg.substeps
         gain = covered_count(w) - count0
         energy_B = energy.sum(axis=1)
@@ -199,18 +203,24 @@ class BatchedSim:
             agent = np.repeat(np.arange(self.batch * self.n_usv), np.diff(rag.offsets))
             rows = rag.rows.astype(np.float64)
             ang = flat[agent, 2] + rows[:, 1]
-            xy = flat[agent, 0:2] + (rows[:, 0] + rows[:, 2])[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
-            kind = TokenType.OBSTACLE_SURFACE if stream == "radar" else TokenType.OBSTACLE_SUBMERGED
-            self._contact_world[stream] = (agent, np.concatenate([xy, rows[:, 2:3], np.full((len(agent), 1), kind)], 1))
+            centre_range = rows[:, 0] + (rows[:, 2] if stream == "sonar" else 0.0)  # sonar ranges the near surface
+            xy = flat[agent, 0:2] + centre_range[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+            # Neither sensor gives identity; a contact the size of a hull is taken for a teammate.
+            other = TokenType.OBSTACLE_SURFACE if stream == "radar" else TokenType.OBSTACLE_SUBMERGED
+            small = rows[:, 2] <= self.cfg.usv_radius + 0.5
+            kind = np.where(small, float(TokenType.TEAMMATE), float(other))[:, None]
+            self._contact_world[stream] = (agent, np.concatenate([xy, rows[:, 2:3], kind], 1))
 
     def vessel_view(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """What each vessel knows, as entity-frame arrays over all B·N vessels.
 
         Returns nav (B·N, 7) per `NAV_COLUMNS` (its own noisy estimate), contact kinematics
-        (B·N, 15, 7) per `KINEMATICS_COLUMNS` from its latest radar and sonar samples (no
-        identity: teammates look like surface contacts), and their validity mask (B·N, 15).
+        (B·N, 15, 7) per `KINEMATICS_COLUMNS` from its latest radar and sonar samples, nearest
+        first (radar contacts of hull size typed as teammates), and their validity mask (B·N, 15).
         """
         A = self.batch * self.n_usv
+        if "nav" not in self.streams:
+            raise ValueError("vessel_view needs the nav stream: create the sim with sensors=True or including 'nav'")
         nav = self._last_nav if self._samples.get("nav") is None else self._samples["nav"]["data"].reshape(A, -1)
         self._last_nav = nav
         kin = np.zeros((A, MAX_CONTACTS, N_KIN), dtype=np.float32)

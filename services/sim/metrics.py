@@ -47,11 +47,15 @@ def efficient_coverage(
     flat, valid, cx, cy = stencil.cells(p1)  # (B, N, K)
     b = np.arange(B)[:, None, None]
     fresh = valid & ~before_BHW.reshape(B, -1)[b, flat] & passable_BHW.reshape(B, -1)[b, flat]
-    d_all = np.hypot(cx[..., None] - p1[:, None, None, :, 0], cy[..., None] - p1[:, None, None, :, 1])  # (B,N,K,N)
-    own = np.take_along_axis(d_all, np.arange(N)[None, :, None, None], axis=3)[..., 0]
-    others = np.where(np.eye(N, dtype=bool)[None, :, None, :], np.inf, d_all).min(axis=3)
-    mine = (own < others) & (own <= cfg.synergy_sensing_radius)
-    return (fresh & mine).any(axis=2)
+    bb, ii, kk = np.nonzero(fresh)
+    fx, fy = cx[bb, ii, kk], cy[bb, ii, kk]
+    d2 = (fx[:, None] - p1[bb, :, 0]) ** 2 + (fy[:, None] - p1[bb, :, 1]) ** 2  # (F, N) to every vessel
+    own = d2[np.arange(bb.size), ii]
+    d2[np.arange(bb.size), ii] = np.inf
+    mine = (own < d2.min(axis=1, initial=np.inf)) & (own <= cfg.synergy_sensing_radius**2)
+    out = np.zeros((B, N), dtype=bool)
+    out[bb[mine], ii[mine]] = True
+    return out
 
 
 def path_efficiency(cfg: ScenarioConfig, newly_covered_cells: np.ndarray, path_len_m: np.ndarray) -> np.ndarray:

@@ -19,8 +19,8 @@ from services.sim.world import World, wrap_angle
 IMG = 64
 HORIZON_ROW = 28.0
 """Image row of the horizon: a little above the middle, so the sea near the bow shows."""
-TEAMMATE_HEIGHT_M = 1.5
-OBSTACLE_HEIGHT_FRAC = 0.35  # debris and buoys stand about a third of their radius out of the water
+TEAMMATE_HEIGHT_M = 2.5  # hull plus mast and superstructure
+OBSTACLE_HEIGHT_FRAC = 0.8  # pontoons, buoys and debris stand about their radius out of the water
 NOISE_BANK = 16
 
 _rows = np.arange(IMG, dtype=np.float32)
@@ -68,7 +68,7 @@ class SensorState:
     nav_est_BN2: np.ndarray  # last GPS/dead-reckoned position estimate
     sun_az_B: np.ndarray  # sun azimuth for glare
     obj_colour_BM3: np.ndarray  # colour of each obstacle
-    noise_bank: np.ndarray  # (NOISE_BANK, 64, 64, 3) float32, unit std
+    noise_bank: np.ndarray  # (NOISE_BANK, 64, 64) int16 luminance noise, std camera_noise
     seq: dict[str, np.ndarray] = field(default_factory=dict)  # samples taken per stream (B, N)
 
 
@@ -82,7 +82,7 @@ def new_sensor_state(cfg: ScenarioConfig, w: World, rng: np.random.Generator) ->
         nav_est_BN2=w.pos_BN2.copy(),
         sun_az_B=rng.uniform(-np.pi, np.pi, size=B),
         obj_colour_BM3=colours,
-        noise_bank=rng.standard_normal((NOISE_BANK, IMG, IMG, 3)).astype(np.float32),
+        noise_bank=np.round(rng.standard_normal((NOISE_BANK, IMG, IMG)) * cfg.camera_noise).astype(np.int16),
         seq={s: np.zeros((B, N), dtype=np.int64) for s in ("nav", "camera", "sonar", "radar")},
     )
 
@@ -264,62 +264,83 @@ def render_sonar(
 
 
 def render_camera(cfg: ScenarioConfig, w: World, st: SensorState, rng: np.random.Generator) -> np.ndarray:
-    """(B, N, 64, 64, 3) uint8 forward views: sky, sea, surface obstacles and teammates."""
+    """(B, N, 64, 64, 3) uint8 forward views: sky, sea, surface obstacles and teammates.
+
+    Each visible object spans the image columns of its angular width; per column the
+    nearest one is drawn from its top down to its waterline (a z-buffer over columns).
+    """
     B, N = w.heading_BN.shape
     M = w.obs_r_BM.shape[1]
+    A = B * N
     fov = cfg.camera_fov
     pos, r, h, col, surface = _surface_objects(cfg, w, st)
     d, brg = _relative(w, pos)
-    d = d.astype(np.float32)
-    alpha = np.arctan2(r[:, None, :], d).astype(np.float32)
+    alpha = np.arctan2(r[:, None, :], d)
     vis = surface[:, None, :] & _not_self(B, N, M) & (d < cfg.camera_range) & (np.abs(brg) < fov / 2 + alpha)
-    # Column centres as bearings (left edge = +fov/2), then which object is nearest per column.
-    col_ang = (fov / 2 - (np.arange(IMG, dtype=np.float32) + 0.5) * fov / IMG).astype(np.float32)
-    covers = np.abs(wrap_angle(col_ang - brg[..., None].astype(np.float32))) < alpha[..., None]
-    depth = np.where(covers & vis[..., None], d[..., None], np.float32(np.inf))  # (B, N, O, 64)
-    near = depth.argmin(axis=2)  # (B, N, 64)
-    dn = np.take_along_axis(depth, near[:, :, None, :], axis=2)[:, :, 0, :]
-    hit = np.isfinite(dn)
-    dn = np.where(hit, dn, 1.0)
+    b, i, o = np.nonzero(vis)
+    px_per_rad = IMG / fov
+    centre = (fov / 2 - brg[b, i, o]) * px_per_rad - 0.5
+    half = alpha[b, i, o] * px_per_rad
+    lo = np.maximum(np.ceil(centre - half), 0).astype(np.int64)
+    hi = np.minimum(np.floor(centre + half), IMG - 1).astype(np.int64)
+    n_cols = np.maximum(hi - lo + 1, 0)
+    pair = np.repeat(np.arange(b.size), n_cols)
+    first = np.repeat(np.cumsum(n_cols) - n_cols, n_cols)
+    column = lo[pair] + np.arange(pair.size) - first
+    slot = (b[pair] * N + i[pair]) * IMG + column
+    # z-buffer: the nearest pair per (vessel, column) via one min over (depth_cm, pair) keys.
+    depth_cm = np.minimum(d[b, i, o] * 100, 2**30).astype(np.int64)
+    key = np.full(A * IMG, np.iinfo(np.int64).max, dtype=np.int64)
+    np.minimum.at(key, slot, (depth_cm[pair] << 24) | pair)
+    hit = key != np.iinfo(np.int64).max
+    win = np.where(hit, key & (2**24 - 1), 0)
+    dn = np.where(hit, d[b, i, o][win] if b.size else 1.0, 1.0)
+    hn = h[b, o][win] if b.size else np.zeros(A * IMG)
     f = (IMG / 2) / np.tan(fov / 2)
-    hn = np.take_along_axis(np.broadcast_to(h[:, None, :], depth.shape[:3]), near, axis=2)
-    top = HORIZON_ROW - f * (hn - cfg.camera_height) / dn
-    bottom = HORIZON_ROW + f * cfg.camera_height / dn
-    in_obj = hit[:, :, None, :] & (_rows[:, None] >= top[:, :, None, :] - 0.5) & (_rows[:, None] <= bottom[:, :, None, :])
-    colour = np.take_along_axis(
-        np.broadcast_to(col[:, None, :, None, :], (B, N, col.shape[1], 1, 3)), near[:, :, None, :, None], axis=2
-    )[:, :, 0]  # (B, N, 64, 3)
-    haze = np.clip(dn / cfg.camera_range, 0, 1)[..., None] * 0.6
-    colour = colour * (1 - haze) + _SKY_LOW * haze
-    img = np.where(in_obj[..., None], colour[:, :, None, :, :], BACKGROUND[None, None, :, None, :])  # (B,N,64,64,3)
+    top = np.where(hit, HORIZON_ROW - f * (hn - cfg.camera_height) / dn, np.inf).reshape(A, 1, IMG)
+    bottom = np.where(hit, HORIZON_ROW + f * cfg.camera_height / dn, -np.inf).reshape(A, 1, IMG)
+    colour = col[b, o][win] if b.size else np.zeros((A * IMG, 3), np.float32)
+    haze = (np.minimum(dn / cfg.camera_range, 1.0) * 0.6)[:, None]
+    colour = (colour * (1 - haze) + _SKY_LOW * haze).reshape(A, 1, IMG, 3)
+    background = BACKGROUND
+    if cfg.camera_turbidity > 0:  # contrast loss is linear, so apply it to the palette, not the pixels
+        t = cfg.camera_turbidity
+        colour, background = colour * (1 - t) + 128.0 * t, background * (1 - t) + 128.0 * t
+    rows = _rows[None, :, None]
+    in_obj = (rows >= top - 0.5) & (rows <= bottom)  # (A, 64, 64)
+    img = np.array(np.broadcast_to(background.astype(np.int16)[None, :, None, :], (A, IMG, IMG, 3)))
+    np.copyto(img, np.broadcast_to(colour.astype(np.int16), img.shape), where=in_obj[..., None])
 
+    # Additive degradations on one (A, 64, 64) luminance field: sun glare and sensor noise.
+    field = None
     if cfg.camera_glare > 0:
-        sun = wrap_angle(st.sun_az_B[:, None] - w.heading_BN)  # (B, N)
-        xs = (fov / 2 - sun) / fov * IMG
-        gx = np.exp(-((np.arange(IMG)[None, None, :] - xs[..., None]) ** 2) / (2 * 9.0**2))  # (B, N, 64)
-        gy = np.exp(-((_rows - (HORIZON_ROW - 6)) ** 2) / (2 * 10.0**2))
-        streak = np.exp(-((np.arange(IMG)[None, None, :] - xs[..., None]) ** 2) / (2 * 2.5**2))
-        glare = gx[:, :, None, :] * gy[:, None] + streak[:, :, None, :] * (_rows > HORIZON_ROW)[:, None] * 0.6
-        img = img + (cfg.camera_glare * 255.0 * glare).astype(np.float32)[..., None]
-    if cfg.camera_turbidity > 0:
-        img = img * (1 - cfg.camera_turbidity) + 128.0 * cfg.camera_turbidity
+        sun = wrap_angle(st.sun_az_B[:, None] - w.heading_BN).reshape(A)
+        xs = (fov / 2 - sun) * px_per_rad
+        cols = np.arange(IMG, dtype=np.float32)[None, :]
+        gx = np.exp(-((cols - xs[:, None]) ** 2) / (2 * 9.0**2)).astype(np.float32)
+        streak = np.exp(-((cols - xs[:, None]) ** 2) / (2 * 2.5**2)).astype(np.float32)
+        gy = np.exp(-((_rows - (HORIZON_ROW - 6)) ** 2) / (2 * 10.0**2)).astype(np.float32)
+        sea = ((_rows > HORIZON_ROW) * 0.6).astype(np.float32)
+        glare = gx[:, None, :] * gy[None, :, None] + streak[:, None, :] * sea[None, :, None]
+        field = (cfg.camera_glare * 255.0 * glare).astype(np.int16)
     if cfg.camera_noise > 0:
-        pick = rng.integers(0, NOISE_BANK, size=(B, N))
-        shift = rng.integers(0, IMG, size=(B, N))
-        img = img + cfg.camera_noise * _noise(st, pick, shift)
+        noise = _noise(st, rng.integers(0, NOISE_BANK, size=A), rng.integers(0, IMG, size=A))
+        field = noise if field is None else field + noise
+    if field is not None:
+        img += field[..., None]
     if cfg.camera_tearing_prob > 0:
-        torn = np.flatnonzero(rng.random(B * N) < cfg.camera_tearing_prob)
+        torn = np.flatnonzero(rng.random(A) < cfg.camera_tearing_prob)
         if torn.size:
-            flat = img.reshape(B * N, IMG, IMG, 3)
             row0 = rng.integers(8, IMG - 8, torn.size)
             shift = rng.integers(4, 17, torn.size)
-            cols = np.arange(IMG)
-            idx = np.where(_rows[None, :, None] >= row0[:, None, None], (cols + shift[:, None, None]) % IMG, cols)
-            flat[torn] = np.take_along_axis(flat[torn], np.broadcast_to(idx[..., None], (torn.size, IMG, IMG, 3)), axis=2)
-    return np.clip(img, 0, 255).astype(np.uint8)
+            cols_i = np.arange(IMG)
+            idx = np.where(_rows[None, :, None] >= row0[:, None, None], (cols_i + shift[:, None, None]) % IMG, cols_i)
+            img[torn] = np.take_along_axis(img[torn], np.broadcast_to(idx[..., None], (torn.size, IMG, IMG, 3)), axis=2)
+    np.clip(img, 0, 255, out=img)
+    return img.astype(np.uint8).reshape(B, N, IMG, IMG, 3)
 
 
 def _noise(st: SensorState, pick: np.ndarray, shift: np.ndarray) -> np.ndarray:
-    """Unit-std pixel noise per vessel from the bank, rolled by a random number of rows."""
-    rows = (np.arange(IMG)[None, None, :] + shift[..., None]) % IMG  # (B, N, 64)
-    return st.noise_bank[pick[..., None], rows]
+    """(A, 64, 64) int16 luminance noise per vessel from the bank, rolled by a random number of rows."""
+    rows = (np.arange(IMG)[None, :] + shift[:, None]) % IMG  # (A, 64)
+    return st.noise_bank[pick[:, None], rows]

@@ -139,7 +139,7 @@ def set_actions(cfg: ScenarioConfig, w: World, actions_BN: np.ndarray) -> None:
     w.action_BN = a
 
 
-def integrate(cfg: ScenarioConfig, w: World, h: float) -> None:
+def integrate(cfg: ScenarioConfig, w: World, h: float, near: NearPairs) -> None:
     """One sub-step of h seconds: waypoint controller, rate limits, current drift, map walls."""
     to = w.wp_BN2 - w.pos_BN2
     d = np.linalg.norm(to, axis=-1)
@@ -152,34 +152,55 @@ def integrate(cfg: ScenarioConfig, w: World, h: float) -> None:
     want_hdg = np.where(want_spd > 0.05, np.arctan2(want_w[..., 1], want_w[..., 0]), w.heading_BN)
     err = wrap_angle(want_hdg - w.heading_BN)
     max_turn = cfg.max_turn_rate * h
-    w.heading_BN = wrap_angle(w.heading_BN + np.clip(err, -max_turn, max_turn))
+    w.heading_BN = wrap_angle(w.heading_BN + np.minimum(np.maximum(err, -max_turn), max_turn))
     # Slow down while pointing away from where we want to go; no reversing.
-    want_spd = want_spd * np.clip(np.cos(err), 0.0, 1.0)
+    want_spd = want_spd * np.maximum(np.cos(err), 0.0)
     max_dv = cfg.max_accel * h
-    w.speed_BN = np.clip(w.speed_BN + np.clip(want_spd - w.speed_BN, -max_dv, max_dv), 0.0, cfg.max_speed)
+    dv = np.minimum(np.maximum(want_spd - w.speed_BN, -max_dv), max_dv)
+    w.speed_BN = np.minimum(np.maximum(w.speed_BN + dv, 0.0), cfg.max_speed)
     v_water = np.stack([np.cos(w.heading_BN), np.sin(w.heading_BN)], axis=-1) * w.speed_BN[..., None]
     w.vel_BN2 = v_water + cur
     old = w.pos_BN2
     new = old + w.vel_BN2 * h
     r = cfg.usv_radius
-    new[..., 0] = np.clip(new[..., 0], r, cfg.map_w - r)
-    new[..., 1] = np.clip(new[..., 1], r, cfg.map_h - r)
-    new = _push_out_of_obstacles(cfg, w, new)
+    new = np.minimum(np.maximum(new, r), np.array([cfg.map_w - r, cfg.map_h - r]))
+    new = _push_out_of_obstacles(cfg, w, new, near)
     w.path_len_BN += np.linalg.norm(new - old, axis=-1)
     w.energy_used_BN += w.speed_BN**2 * h
     w.pos_BN2 = new
 
 
-def _push_out_of_obstacles(cfg: ScenarioConfig, w: World, p_BN2: np.ndarray) -> np.ndarray:
+class NearPairs:
+    """Vessel–obstacle pairs that can touch within one decision step (broad phase, once per step).
+
+    A vessel moves at most (max_speed + current) · dt and an obstacle at most drift · dt, so
+    every other pair is surely apart for the whole step; sub-steps check only these pairs.
+    """
+
+    def __init__(self, cfg: ScenarioConfig, w: World):
+        slack = (cfg.max_speed + cfg.current_speed + cfg.vortex_speed + cfg.obstacle_drift_max) * cfg.dt + 1.0
+        d = np.linalg.norm(w.pos_BN2[:, :, None, :] - w.obs_pos_BM2[:, None, :, :], axis=-1)
+        reach = w.obs_r_BM[:, None, :] + cfg.usv_radius + cfg.safety_margin + slack
+        self.b, self.i, self.m = np.nonzero(d < reach)
+
+    def distances(self, w: World) -> tuple[np.ndarray, np.ndarray]:
+        """(vector obstacle -> vessel (P, 2), distance (P,)) for the near pairs now."""
+        rel = w.pos_BN2[self.b, self.i] - w.obs_pos_BM2[self.b, self.m]
+        return rel, np.sqrt((rel**2).sum(-1))
+
+
+def _push_out_of_obstacles(cfg: ScenarioConfig, w: World, p_BN2: np.ndarray, near: NearPairs) -> np.ndarray:
     """Hulls do not pass through obstacles: project a penetrating hull onto the contact circle."""
-    if w.obs_r_BM.shape[1] == 0:
+    if near.b.size == 0:
         return p_BN2
-    rel = p_BN2[:, :, None, :] - w.obs_pos_BM2[:, None, :, :]  # (B, N, M, 2)
-    dist = np.linalg.norm(rel, axis=-1)
-    reach = w.obs_r_BM[:, None, :] + cfg.usv_radius
-    pen = np.clip(reach - dist, 0.0, None)
-    push = rel / np.maximum(dist, 1e-9)[..., None] * pen[..., None]
-    return p_BN2 + push.sum(axis=2)
+    rel = p_BN2[near.b, near.i] - w.obs_pos_BM2[near.b, near.m]
+    dist = np.sqrt((rel**2).sum(-1))
+    pen = np.maximum(w.obs_r_BM[near.b, near.m] + cfg.usv_radius - dist, 0.0)
+    if not pen.any():
+        return p_BN2
+    out = p_BN2.copy()
+    np.add.at(out, (near.b, near.i), rel / np.maximum(dist, 1e-9)[:, None] * pen[:, None])
+    return out
 
 
 def move_obstacles(cfg: ScenarioConfig, w: World, h: float, rng: np.random.Generator | None) -> None:
@@ -195,10 +216,10 @@ def move_obstacles(cfg: ScenarioConfig, w: World, h: float, rng: np.random.Gener
     r = w.obs_r_BM[..., None]
     low, high = p < r, p > lim - r
     w.obs_vel_BM2 = np.where(low | high, -w.obs_vel_BM2, w.obs_vel_BM2)
-    w.obs_pos_BM2 = np.clip(p, r, lim - r)
+    w.obs_pos_BM2 = np.minimum(np.maximum(p, r), lim - r)
 
 
-def contact_events(cfg: ScenarioConfig, w: World) -> np.ndarray:
+def contact_events(cfg: ScenarioConfig, w: World, near: NearPairs) -> np.ndarray:
     """Update contact states; return new contact events per world (B,) (rising edges only).
 
     A vessel–obstacle event counts once; a vessel–vessel event counts once for the pair
@@ -206,17 +227,18 @@ def contact_events(cfg: ScenarioConfig, w: World) -> np.ndarray:
     """
     B, N = w.pos_BN2.shape[:2]
     margin = cfg.safety_margin
-    d_o = np.linalg.norm(w.pos_BN2[:, :, None, :] - w.obs_pos_BM2[:, None, :, :], axis=-1)
-    c_o = d_o < (w.obs_r_BM[:, None, :] + cfg.usv_radius + margin)
+    _, d_o = near.distances(w)
+    touching = d_o < w.obs_r_BM[near.b, near.m] + cfg.usv_radius + margin
+    c_o = np.zeros_like(w.contact_obs_BNM)
+    c_o[near.b, near.i, near.m] = touching
     new_o = c_o & ~w.contact_obs_BNM
     w.contact_obs_BNM = c_o
-    d_u = np.linalg.norm(w.pos_BN2[:, :, None, :] - w.pos_BN2[:, None, :, :], axis=-1)
-    c_u = d_u < (2 * cfg.usv_radius + margin)
+    rel = w.pos_BN2[:, :, None, :] - w.pos_BN2[:, None, :, :]
+    c_u = (rel**2).sum(-1) < (2 * cfg.usv_radius + margin) ** 2
     c_u &= ~np.eye(N, dtype=bool)[None]
     new_u = c_u & ~w.contact_usv_BNN
     w.contact_usv_BNN = c_u
-    per_usv = new_o.sum(axis=2) + new_u.sum(axis=2)
-    w.collisions_BN += per_usv
+    w.collisions_BN += new_o.sum(axis=2) + new_u.sum(axis=2)
     return new_o.sum(axis=(1, 2)) + np.triu(new_u, 1).sum(axis=(1, 2))
 
 
@@ -241,7 +263,7 @@ class CoverageStencil:
         cy = (row + 0.5) * self.cell
         inside = (row >= 0) & (row < self.H) & (col >= 0) & (col < self.W)
         near = (cx - p_BX2[..., 0:1]) ** 2 + (cy - p_BX2[..., 1:2]) ** 2 <= self.radius**2
-        flat = np.clip(row, 0, self.H - 1) * self.W + np.clip(col, 0, self.W - 1)
+        flat = np.minimum(np.maximum(row, 0), self.H - 1) * self.W + np.minimum(np.maximum(col, 0), self.W - 1)
         return flat, inside & near, cx, cy
 
     def mark(self, cover_BHW: np.ndarray, p_BX2: np.ndarray) -> None:
@@ -254,4 +276,5 @@ class CoverageStencil:
 
 def covered_count(w: World) -> np.ndarray:
     """Covered passable cells per world (B,)."""
-    return (w.cover_BHW & w.passable_BHW).sum(axis=(1, 2))
+    B = w.cover_BHW.shape[0]
+    return np.count_nonzero((w.cover_BHW & w.passable_BHW).reshape(B, -1), axis=1)

@@ -1,0 +1,299 @@
+"""Classical coverage baselines: honest opponents for the learned policy.
+
+Both planners see only what a vessel knows — its own noisy nav estimate, its radar/sonar
+contacts (relative position, radius, type), its own coverage belief (built from its own
+track and the teammates it sees), the map bounds, its index and the fleet size — and act
+through the same 9 motion primitives, dynamics and noise as the learned policy.
+
+* `Boustrophedon`: the map is cut into one vertical strip per vessel; each sweeps its strip
+  in north–south lanes spaced 1.8 swath radii apart (10 % overlap), with reactive avoidance.
+* `Frontier`: partitioned frontier exploration, the stronger online baseline. We chose it
+  over DARP + spanning-tree coverage because DARP/STC plan offline on a known, static
+  occupancy grid: in the complex harbour obstacles drift, currents and avoidance push
+  vessels off their tour, GPS drifts, and without communication a vessel cannot re-run a
+  joint division. Frontier exploration re-plans every step from the vessel's own belief, so
+  it fills the gaps its detours leave; it keeps DARP's main idea — an equal-area, fixed
+  division of the map known to every vessel from its index alone (a near-square block
+  grid) — and only leaves its own region for uncovered cells elsewhere once it believes its
+  region done, avoiding cells near teammates it sees.
+
+Two entry points share one core (`act`): `act_sim(sim)` for the batched in-sim path of
+`./fleet sim`, and `decide(frames)` over entity frames for the policy service.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+
+from protocol.messages import N_ACTIONS, EntityFrame, TokenType
+from services.sim.config import ScenarioConfig
+from services.sim.world import CoverageStencil
+
+HEADINGS = np.arange(8) * (np.pi / 4)
+"""Heading of action k+1, radians counter-clockwise from east."""
+LOOKAHEAD_M = 15.0
+"""How far ahead a heading is checked for contacts: ~5 s at cruise, more than a stop needs."""
+CLEARANCE_M = 4.0
+"""Wanted gap between hulls / obstacle edges along the look-ahead, metres."""
+EDGE_M = 4.0
+"""Keep this far inside the quays."""
+REACHED_M = 6.0
+"""A waypoint counts as reached within this distance (noisy GPS, 2.5 m sigma)."""
+STUCK_STEPS = 40
+"""A frontier target not reached in this many steps is abandoned (likely blocked)."""
+
+
+def avoid(desired_A: np.ndarray, nav_A7: np.ndarray, kin_AK7: np.ndarray, mask_AK: np.ndarray, cfg: ScenarioConfig) -> np.ndarray:
+    """Reactive avoidance: the action (1..8) nearest the desired heading whose look-ahead is clear.
+
+    A heading is blocked when its 15 m segment passes a contact closer than the clearance,
+    or leaves the harbour; if every heading is blocked, take the one with the most room.
+    """
+    u = np.stack([np.cos(HEADINGS), np.sin(HEADINGS)], axis=1)  # (8, 2)
+    rel = kin_AK7[:, None, :, 0:2].astype(np.float64)  # (A, 1, K, 2)
+    along = np.clip((rel * u[None, :, None, :]).sum(-1), 0.0, LOOKAHEAD_M)  # (A, 8, K)
+    gap = np.linalg.norm(rel - along[..., None] * u[None, :, None, :], axis=-1)
+    gap = gap - kin_AK7[:, None, :, 4] - cfg.usv_radius
+    gap = np.where(mask_AK[:, None, :], gap, np.inf).min(axis=2, initial=np.inf)  # (A, 8)
+    ahead = nav_A7[:, None, 0:2] + u[None] * LOOKAHEAD_M * 0.6
+    inside = (
+        (ahead[..., 0] > EDGE_M) & (ahead[..., 0] < cfg.map_w - EDGE_M) & (ahead[..., 1] > EDGE_M) & (ahead[..., 1] < cfg.map_h - EDGE_M)
+    )
+    turn = np.abs((HEADINGS[None, :] - desired_A[:, None] + np.pi) % (2 * np.pi) - np.pi)  # (A, 8)
+    blocked = (gap < CLEARANCE_M) | ~inside
+    cost = turn + np.where(blocked, 10.0 + np.clip(CLEARANCE_M - gap, 0, 20), 0.0)
+    return cost.argmin(axis=1) + 1
+
+
+class _Planner:
+    """State per vessel slot (slot = b·n_usv + usv) and the shared belief bookkeeping."""
+
+    name = "planner"
+
+    def __init__(self, cfg: ScenarioConfig, batch: int = 1):
+        self.cfg = cfg
+        self.n_usv = cfg.n_usv
+        self.slots = batch * cfg.n_usv
+        self.stencil = CoverageStencil(cfg)
+        self.obstacle_stencil = CoverageStencil(replace(cfg, swath_radius=cfg.obstacle_radius_max))
+        H, W = cfg.grid_shape
+        self.belief = np.zeros((self.slots, H, W), dtype=bool)
+        self.blocked = np.zeros((self.slots, H, W), dtype=bool)
+        cy = (np.arange(H) + 0.5) * cfg.cell_m
+        cx = (np.arange(W) + 0.5) * cfg.cell_m
+        self.cell_xy = np.stack(np.meshgrid(cx, cy), axis=-1).reshape(-1, 2)  # (H*W, 2)
+
+    def reset(self) -> None:
+        self.belief[:] = False
+        self.blocked[:] = False
+
+    def _observe(self, slot: np.ndarray, nav: np.ndarray, kin: np.ndarray, mask: np.ndarray) -> None:
+        """Mark the own swath and seen teammates' swaths covered; cells under obstacles blocked."""
+        team = mask & (kin[:, :, 5] == TokenType.TEAMMATE)
+        pts = np.concatenate([nav[:, None, 0:2], nav[:, None, 0:2] + kin[:, :, 0:2]], axis=1)  # (A, 1+K, 2)
+        valid = np.concatenate([np.ones((len(slot), 1), bool), team], axis=1)
+        flat, ok, _, _ = self.stencil.cells(pts)
+        ok &= valid[..., None]
+        rows = np.broadcast_to(slot[:, None, None], flat.shape)
+        self.belief.reshape(self.slots, -1)[rows[ok], flat[ok]] = True
+        obst = mask & (kin[:, :, 5] != TokenType.TEAMMATE)
+        if obst.any():
+            a, k = np.nonzero(obst)
+            centre = nav[a, 0:2] + kin[a, k, 0:2]
+            flat, ok, cx, cy = self.obstacle_stencil.cells(centre[None])  # (1, P, K')
+            ok &= (cx - centre[None, :, 0:1]) ** 2 + (cy - centre[None, :, 1:2]) ** 2 < kin[a, k, 4][None, :, None] ** 2
+            rows = np.broadcast_to(slot[a][None, :, None], flat.shape)
+            self.blocked.reshape(self.slots, -1)[rows[ok], flat[ok]] = True
+
+    def act(self, slot: np.ndarray, nav: np.ndarray, kin: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """Actions (A,) for vessels in `slot` (A,) from nav (A, 7), contacts (A, K, 7), mask (A, K)."""
+        slot = np.asarray(slot, dtype=np.int64)
+        nav = np.asarray(nav, dtype=np.float64)
+        kin = np.asarray(kin, dtype=np.float64)
+        mask = np.asarray(mask, dtype=bool)
+        self._observe(slot, nav, kin, mask)
+        desired = self._desired_heading(slot, nav)
+        return avoid(desired, nav, kin, mask, self.cfg)
+
+    def _desired_heading(self, slot: np.ndarray, nav: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    # --- entry points -------------------------------------------------------------------
+    def act_sim(self, sim) -> np.ndarray:
+        """Batched in-sim path: actions (B, n_usv) from what every vessel of `sim` knows now."""
+        nav, kin, mask = sim.vessel_view()
+        slot = np.arange(sim.batch * sim.n_usv)
+        return self.act(slot, nav, kin, mask).reshape(sim.batch, sim.n_usv)
+
+    def decide(self, frames: list[EntityFrame]) -> np.ndarray:
+        """Actions (len(frames),) from entity frames of vessels of one world (slot = frame.usv)."""
+        if not frames:
+            return np.zeros(0, dtype=np.int64)
+        slot = np.array([f.usv for f in frames], dtype=np.int64)
+        if slot.max() >= self.slots:
+            raise ValueError(f"frame from usv {slot.max()} but this planner was built for {self.n_usv} vessels")
+        nav = np.stack([np.asarray(f.nav, np.float64) for f in frames])
+        kin = np.stack([np.asarray(f.kinematics, np.float64) for f in frames])
+        types = np.stack([np.asarray(f.types) for f in frames])
+        mask = np.stack([np.asarray(f.mask, bool) for f in frames]) & (types != TokenType.SELF) & (types != TokenType.PAD)
+        kin = kin.copy()
+        kin[:, :, 5] = types  # the token type is authoritative
+        return self.act(slot, nav, kin, mask)
+
+
+class Boustrophedon(_Planner):
+    """Partitioned boustrophedon: one vertical strip per vessel, north–south lanes."""
+
+    name = "boustrophedon"
+
+    def __init__(self, cfg: ScenarioConfig, batch: int = 1):
+        super().__init__(cfg, batch)
+        strip = cfg.map_w / cfg.n_usv
+        lane = 1.8 * cfg.swath_radius
+        n_lanes = max(1, math.ceil(strip / lane))
+        lanes_x = np.arange(n_lanes) * min(lane, strip / n_lanes) + min(lane, strip / n_lanes) / 2  # (L,)
+        y_lo, y_hi = cfg.swath_radius * 0.8, cfg.map_h - cfg.swath_radius * 0.8
+        wps = []
+        for k in range(n_lanes):  # lane k runs north when even, south when odd
+            ys = (y_lo, y_hi) if k % 2 == 0 else (y_hi, y_lo)
+            wps += [(lanes_x[k], ys[0]), (lanes_x[k], ys[1])]
+        tour = np.array(wps)  # (2L, 2) in strip coordinates
+        offsets = np.arange(cfg.n_usv) * strip
+        self.tours = tour[None] + np.stack([offsets, np.zeros_like(offsets)], axis=1)[:, None]  # (N, 2L, 2)
+        self.wp_idx = np.zeros(self.slots, dtype=np.int64)
+
+    def reset(self) -> None:
+        super().reset()
+        self.wp_idx[:] = 0
+
+    def _desired_heading(self, slot: np.ndarray, nav: np.ndarray) -> np.ndarray:
+        usv = slot % self.n_usv
+        n_wp = self.tours.shape[1]
+        for _ in range(2):  # at most two waypoints can be passed in one step
+            idx = np.minimum(self.wp_idx[slot], n_wp - 1)
+            wp = self.tours[usv, idx]
+            reached = np.linalg.norm(wp - nav[:, 0:2], axis=1) < REACHED_M
+            # A lane end also counts as reached once the vessel is level with it (drift, detours).
+            lane_end = (idx % 2 == 1) & (np.abs(wp[:, 1] - nav[:, 1]) < REACHED_M)
+            self.wp_idx[slot] = np.where(reached | lane_end, self.wp_idx[slot] + 1, self.wp_idx[slot])
+        done = self.wp_idx[slot] >= n_wp
+        idx = np.minimum(self.wp_idx[slot], n_wp - 1)
+        wp = np.where(done[:, None], self.tours[usv, 0], self.tours[usv, idx])  # tour done: start again
+        self.wp_idx[slot] = np.where(done, 0, self.wp_idx[slot])
+        to = wp - nav[:, 0:2]
+        return np.arctan2(to[:, 1], to[:, 0])
+
+
+def block_regions(cfg: ScenarioConfig) -> np.ndarray:
+    """(N, H, W) bool: an equal-area near-square block division of the grid, one block per vessel."""
+    N = cfg.n_usv
+    H, W = cfg.grid_shape
+    nx = max(d for d in range(1, N + 1) if N % d == 0 and d * d <= N * cfg.map_w / cfg.map_h) if N > 1 else 1
+    ny = N // nx
+    rows = np.minimum(np.arange(H) * ny // H, ny - 1)
+    cols = np.minimum(np.arange(W) * nx // W, nx - 1)
+    owner = rows[:, None] * nx + cols[None, :]  # vessels 0..nx-1 (launched west to east) get the south row
+    return owner[None] == np.arange(N)[:, None, None]
+
+
+class Frontier(_Planner):
+    """Partitioned frontier exploration over the vessel's own coverage belief."""
+
+    name = "frontier"
+
+    def __init__(self, cfg: ScenarioConfig, batch: int = 1):
+        super().__init__(cfg, batch)
+        self.regions = block_regions(cfg).reshape(cfg.n_usv, -1)  # (N, H*W)
+        self.target = np.full(self.slots, -1, dtype=np.int64)
+        self.age = np.zeros(self.slots, dtype=np.int64)
+
+    def reset(self) -> None:
+        super().reset()
+        self.target[:] = -1
+        self.age[:] = 0
+
+    def _desired_heading(self, slot: np.ndarray, nav: np.ndarray) -> np.ndarray:
+        belief = self.belief[slot].reshape(len(slot), -1)
+        blocked = self.blocked[slot].reshape(len(slot), -1)
+        open_ = ~belief & ~blocked  # (A, H*W)
+        cur = self.target[slot]
+        have = cur >= 0
+        still = have & open_[np.arange(len(slot)), np.maximum(cur, 0)] & (self.age[slot] < STUCK_STEPS)
+        stale = have & ~still & (self.age[slot] >= STUCK_STEPS)
+        if stale.any():  # a target we could not reach is marked blocked in our belief
+            self.blocked.reshape(self.slots, -1)[slot[stale], cur[stale]] = True
+        need = ~still
+        if need.any():
+            s = np.flatnonzero(need)
+            self.target[slot[s]] = self._choose(slot[s], nav[s], open_[s])
+            self.age[slot[s]] = 0
+        self.age[slot] += 1
+        tgt = self.target[slot]
+        xy = np.where((tgt >= 0)[:, None], self.cell_xy[np.maximum(tgt, 0)], nav[:, 0:2])
+        to = xy - nav[:, 0:2]
+        hdg = np.arctan2(to[:, 1], to[:, 0])
+        return np.where(tgt >= 0, hdg, nav[:, 2])
+
+    def _choose(self, slot: np.ndarray, nav: np.ndarray, open_: np.ndarray) -> np.ndarray:
+        """Nearest open cell, own region first, preferring cells ahead (fewer turns)."""
+        usv = slot % self.n_usv
+        rel = self.cell_xy[None] - nav[:, None, 0:2]  # (A, C, 2)
+        dist = np.hypot(rel[..., 0], rel[..., 1])
+        turn = np.abs((np.arctan2(rel[..., 1], rel[..., 0]) - nav[:, 2:3] + np.pi) % (2 * np.pi) - np.pi)
+        cost = dist + 8.0 * turn + np.where(self.regions[usv], 0.0, 1e4)
+        # A cell the swath would cover from here is no goal; aim a little beyond it.
+        cost = np.where(open_ & (dist > self.cfg.swath_radius * 0.5), cost, np.inf)
+        best = cost.argmin(axis=1)
+        found = np.isfinite(cost[np.arange(len(slot)), best])
+        return np.where(found, best, -1)
+
+
+class RandomPolicy:
+    """Uniformly random primitives (seeded): the floor every planner must beat."""
+
+    name = "random"
+
+    def __init__(self, cfg: ScenarioConfig, batch: int = 1, seed: int = 0):
+        self.cfg, self.batch = cfg, batch
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self) -> None:
+        pass
+
+    def act_sim(self, sim) -> np.ndarray:
+        return self.rng.integers(0, N_ACTIONS, size=(sim.batch, sim.n_usv))
+
+    def decide(self, frames: list[EntityFrame]) -> np.ndarray:
+        return self.rng.integers(0, N_ACTIONS, size=len(frames))
+
+
+class HoldPolicy:
+    """Every vessel holds station: zero coverage gain, the failsafe's behaviour."""
+
+    name = "hold"
+
+    def __init__(self, cfg: ScenarioConfig, batch: int = 1, seed: int = 0):
+        self.cfg, self.batch = cfg, batch
+
+    def reset(self) -> None:
+        pass
+
+    def act_sim(self, sim) -> np.ndarray:
+        return np.zeros((sim.batch, sim.n_usv), dtype=np.int64)
+
+    def decide(self, frames: list[EntityFrame]) -> np.ndarray:
+        return np.zeros(len(frames), dtype=np.int64)
+
+
+POLICIES = {"boustrophedon": Boustrophedon, "frontier": Frontier, "random": RandomPolicy, "hold": HoldPolicy}
+
+
+def make_policy(name: str, cfg: ScenarioConfig, batch: int = 1, seed: int = 0):
+    """A baseline by name (`boustrophedon`, `frontier`, `random`, `hold`)."""
+    if name not in POLICIES:
+        raise ValueError(f"unknown baseline {name!r}; expected one of {sorted(POLICIES)}")
+    cls = POLICIES[name]
+    return cls(cfg, batch, seed) if name in ("random", "hold") else cls(cfg, batch)
