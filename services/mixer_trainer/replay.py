@@ -12,7 +12,7 @@
 
 Columns (N agents, T = 16 tokens, K = 7 kinematics, F features, C crop side, S state):
 `features` (N, F) f32, `kinematics` (N, T, K) f32, `mask` (N, T) bool, `crop` (N, C, C)
-f16 (values -1/0/1 are exact), `self_vel` (N, 2) f32, `state` (S,) f32, the same six again
+f16 (values -1/0/1 are exact), `state` (S,) f32, the same five again
 as `next_*`, `actions` (N,) u8, `reward` f32 (n-step return), `discount` f32 (γ^k or 0).
 """
 
@@ -24,7 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-FRAME_COLUMNS = ("features", "kinematics", "mask", "crop", "self_vel", "state")
+FRAME_COLUMNS = ("features", "kinematics", "mask", "crop", "state")
+"""What one step stores per side (obs / next): exactly what a `TransitionRecord` carries."""
 
 
 @dataclass(frozen=True)
@@ -45,7 +46,6 @@ class TransitionShape:
             "kinematics": ((n, self.n_tokens, self.n_kin), np.dtype(np.float32)),
             "mask": ((n, self.n_tokens), np.dtype(np.bool_)),
             "crop": ((n, self.crop_size, self.crop_size), np.dtype(np.float16)),
-            "self_vel": ((n, 2), np.dtype(np.float32)),
             "state": ((self.state_dim,), np.dtype(np.float32)),
         }
         cols = dict(frame)
@@ -136,7 +136,7 @@ class ReplayBuffer:
 
     def add(self, batch: dict[str, np.ndarray]) -> np.ndarray:
         """Append M transitions (every column with a leading M); returns their slots."""
-        m = len(batch["reward"])
+        m = len(batch["reward"]) if batch else 0
         if m == 0:
             return np.zeros(0, dtype=np.int64)
         missing = set(self.cols) - set(batch)
@@ -205,9 +205,12 @@ class NStepAccumulator:
         self.n_envs, self.n_step, self.gamma = n_envs, n_step, gamma
         self.pending: list[list[dict[str, np.ndarray]]] = [[] for _ in range(n_envs)]
 
-    def push(self, step: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    def push(self, step: dict[str, np.ndarray], live_E: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Add one step of every env (`live_E` False: that env's episode is over, skip it)."""
         out: list[dict[str, np.ndarray]] = []
         for e in range(self.n_envs):
+            if live_E is not None and not live_E[e]:
+                continue
             t = {k: v[e] for k, v in step.items()}
             q = self.pending[e]
             q.append(t)

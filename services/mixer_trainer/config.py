@@ -1,0 +1,174 @@
+"""Typed training configuration on four separate axes (algorithm, task, model, experiment).
+
+Every run saves its `TrainConfig` as JSON (`config.json` in the run folder); `diff` lists
+the fields two configs disagree on, one `axis.field: a -> b` line each.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+@dataclass
+class AlgorithmConfig:
+    """Value-decomposition Q-learning (QMIX/VDN/IQL) with double-Q, n-step, PER, soft targets."""
+
+    mixer: str = "qmix"
+    """`qmix` (monotonic hypernetwork mixer), `vdn` (sum) or `iql` (no mixer)."""
+    gamma: float = 0.99
+    """Discount per decision step (2 s): a horizon of ~100 steps, a quarter of a complex episode."""
+    n_step: int = 3
+    """n-step returns: propagate the sparse coverage reward faster than 1-step TD."""
+    lr: float = 5e-4
+    """Adam learning rate (pymarl QMIX default)."""
+    adam_eps: float = 1e-5
+    """Adam epsilon; larger than torch's default to damp early steps with tiny second moments."""
+    grad_clip_norm: float = 10.0
+    """Global gradient-norm clip (pymarl default)."""
+    huber_delta: float = 1.0
+    """Huber loss threshold on the TD error."""
+    tau: float = 0.01
+    """Soft target update rate per learner update (target ← τ·online + (1-τ)·target)."""
+    batch_size: int = 32
+    """Transitions per update (each holds every agent's frame)."""
+    buffer_capacity: int = 60_000
+    """Replay capacity in transitions; larger than a full complex run collects, so nothing is evicted."""
+    per_alpha: float = 0.6
+    """Priority exponent α (Schaul et al.)."""
+    per_beta_start: float = 0.4
+    """Importance-weight exponent β at the start, annealed linearly to 1 over the run."""
+    per_eps: float = 1e-3
+    """Added to |δ| so no transition gets zero priority."""
+    learning_starts: int = 1_000
+    """Environment steps collected before the first update."""
+    updates_per_collect: int = 1
+    """Learner updates after each batched collection step (one step of every env)."""
+    eps_start: float = 1.0
+    """ε-greedy at the start."""
+    eps_end: float = 0.05
+    """ε-greedy after annealing."""
+    exploration_fraction: float = 0.5
+    """Share of the step budget over which ε anneals linearly (CleanRL's convention)."""
+    mixing_embed_dim: int = 32
+    """QMIX hidden width (pymarl default)."""
+    hypernet_embed: int = 64
+    """QMIX hypernetwork hidden width (pymarl default)."""
+
+
+@dataclass
+class TaskConfig:
+    """Which scenario, how it is collected."""
+
+    scenario: str = "simple"
+    """Scenario name for `services.sim.config.make_config`."""
+    overrides: dict[str, str] = field(default_factory=dict)
+    """`field=value` overrides of the scenario (typed by `parse_overrides`)."""
+    n_envs: int = 4
+    """Worlds stepped together by the batched collector; more amortises torch calls, fewer keeps the step budget fresh."""
+    perception: str = "fast"
+    """Perception setting for collection (`fast` where perception offers one; see docs/training.md)."""
+    shards: bool = True
+    """Write the collected transitions as MCAP shards under the run folder."""
+    shard_records: int = 2_000
+    """Transitions per shard file before rotating to the next."""
+
+
+@dataclass
+class ModelConfig:
+    """The agent network."""
+
+    agent: str = "ggt"
+    """Agent variant for `services.policy.model.build_agent`."""
+    agent_overrides: dict[str, Any] = field(default_factory=dict)
+    """Fields of `AgentConfig` to change (e.g. {"n_layers": 2}); feature dims come from perception."""
+
+
+@dataclass
+class ExperimentConfig:
+    """Seed, budget, outputs."""
+
+    seed: int = 0
+    """Seeds torch, numpy and the simulator, once, up front."""
+    budget_steps: int = 40_000
+    """Environment steps (decision steps of one world) to collect in total."""
+    out: str = ""
+    """Run folder; empty means runs/<scenario>-<agent>-<mixer>-s<seed>."""
+    bundle_name: str = ""
+    """Name to publish the bundle under; empty means <agent>-<mixer>-<scenario>."""
+    registry: str = "models"
+    """Policy registry folder the bundle is published into."""
+    checkpoint_every: int = 5_000
+    """Environment steps between resumable checkpoints."""
+    log_every: int = 200
+    """Environment steps between CSV/TensorBoard rows of the training losses."""
+    eval_episodes: int = 5
+    """Greedy episodes on held-out seeds at the end, for the bundle's evaluation card."""
+    eval_seed: int = 1_000
+    """First held-out seed for the evaluation card (training seeds are below it)."""
+    torch_threads: int = 1
+    """torch intra-op threads; the machine's 2 cores are shared."""
+
+
+@dataclass
+class TrainConfig:
+    """The whole run: the four axes."""
+
+    algorithm: AlgorithmConfig = field(default_factory=AlgorithmConfig)
+    task: TaskConfig = field(default_factory=TaskConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        axes = {f.name: f.type for f in dataclasses.fields(cls)}
+        kinds = {"algorithm": AlgorithmConfig, "task": TaskConfig, "model": ModelConfig, "experiment": ExperimentConfig}
+        unknown = set(d) - set(axes)
+        if unknown:
+            raise ValueError(f"train config has unknown axes {sorted(unknown)}; known: {sorted(axes)}")
+        parts = {}
+        for axis, kind in kinds.items():
+            sub = d.get(axis, {})
+            known = {f.name for f in dataclasses.fields(kind)}
+            bad = set(sub) - known
+            if bad:
+                raise ValueError(f"train config {axis} has unknown fields {sorted(bad)}; known: {sorted(known)}")
+            parts[axis] = kind(**sub)
+        return cls(**parts)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> TrainConfig:
+        return cls.from_dict(json.loads(Path(path).read_text()))
+
+    def diff(self, other: TrainConfig) -> list[str]:
+        """`axis.field: mine -> theirs` for every field that differs."""
+        a, b = self.to_dict(), other.to_dict()
+        return [
+            f"{axis}.{name}: {a[axis][name]!r} -> {b[axis][name]!r}"
+            for axis in a
+            for name in a[axis]
+            if a[axis][name] != b[axis][name]
+        ]
+
+    def with_overrides(self, pairs: list[str]) -> TrainConfig:
+        """A copy with `axis.field=value` pairs applied (value parsed as JSON, else kept as text)."""
+        d = self.to_dict()
+        for pair in pairs:
+            key, sep, raw = pair.partition("=")
+            axis, _, name = key.partition(".")
+            if not sep or axis not in d or name not in d[axis]:
+                raise ValueError(f"override {pair!r} must be axis.field=value with a known field, e.g. algorithm.lr=0.001")
+            try:
+                d[axis][name] = json.loads(raw)
+            except json.JSONDecodeError:
+                d[axis][name] = raw
+        return TrainConfig.from_dict(d)

@@ -1,0 +1,131 @@
+"""Held-out evaluation: greedy episodes of a policy (or a classical baseline) and a mean ± std table.
+
+Each seed is one episode of one world (`BatchedSim(batch=1)` reset with that seed), run
+through the same sim + perception code as training. A policy here is anything with
+`actions(frames: list[EntityFrame]) -> (N,) actions` for the N vessels of the world.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+
+from protocol.messages import EntityFrame
+from services.policy.model import frames_to_batch
+
+METRICS = ("coverage_rate", "collisions", "synergy", "path_efficiency", "energy", "return", "steps")
+"""Columns of the evaluation table (docs/metrics.md defines the first five)."""
+
+ActFn = Callable[[list[EntityFrame]], np.ndarray]
+
+
+def greedy_actions(agent: torch.nn.Module) -> ActFn:
+    """argmax-Q actions of a learned agent (no exploration, no shield)."""
+
+    def act(frames: list[EntityFrame]) -> np.ndarray:
+        with torch.inference_mode():
+            return agent(frames_to_batch(frames)).argmax(-1).numpy()
+
+    return act
+
+
+def baseline_actions(name: str, scenario_cfg) -> ActFn:
+    """A classical baseline from `services.policy.baselines` (owned by the sim engineer)."""
+    from services.policy import baselines
+
+    make = getattr(baselines, "make_baseline", None) or getattr(baselines, "get_baseline", None)
+    if make is not None:
+        b = make(name, scenario_cfg) if _takes_two(make) else make(name)
+    else:
+        table = getattr(baselines, "BASELINES", {})
+        if name not in table:
+            raise ValueError(f"unknown baseline {name!r}; known: {sorted(table)}")
+        b = table[name](scenario_cfg) if callable(table[name]) else table[name]
+    return lambda frames: np.asarray(b.decide(list(frames)), dtype=np.int64).reshape(len(frames))
+
+
+def _take_count(fn) -> int:
+    import inspect
+
+    try:
+        return len(inspect.signature(fn).parameters)
+    except (TypeError, ValueError):
+        return 1
+
+
+def _takes_two(fn) -> bool:
+    return _take_count(fn) >= 2
+
+
+def run_episodes(
+    act: ActFn,
+    scenario_cfg,
+    seeds: Sequence[int],
+    encoders,
+    perception_settings=None,
+    on_episode: Callable[[dict], None] | None = None,
+    reset_hook: Callable[[], None] | None = None,
+) -> list[dict]:
+    """One greedy episode per seed; returns the per-episode metrics (with `seed` and `return`)."""
+    from services.perception.pipeline import BatchedPerception
+    from services.sim.core import BatchedSim
+
+    sim = BatchedSim(scenario_cfg, batch=1, seed=int(seeds[0]) if len(seeds) else 0, sensors=True)
+    perception = BatchedPerception(sim.n_usv, 1, scenario_cfg, encoders, perception_settings)
+    rows = []
+    for seed in seeds:
+        sim.reset(seed=int(seed))
+        perception.reset()
+        if reset_hook is not None:
+            reset_hook()
+        ret = 0.0
+        while True:
+            frames = perception.step(float(sim.time_s), sim.sensor_messages_batch(0))
+            actions = np.asarray(act(frames), dtype=np.int64).reshape(1, sim.n_usv)
+            res = sim.step(actions)
+            ret += float(res.reward_B[0])
+            if res.done_B[0] or res.truncated_B[0]:
+                break
+        row = {"seed": int(seed), "return": ret, **sim.episode_metrics(0)}
+        rows.append(row)
+        if on_episode is not None:
+            on_episode(row)
+    return rows
+
+
+def summarize(rows: list[dict]) -> dict[str, dict[str, float]]:
+    """{metric: {mean, std, min, max}} over episodes (population std, ddof 0)."""
+    out = {}
+    for m in METRICS:
+        v = np.array([r[m] for r in rows if m in r], dtype=np.float64)
+        if len(v):
+            out[m] = {"mean": float(v.mean()), "std": float(v.std()), "min": float(v.min()), "max": float(v.max())}
+    return out
+
+
+def markdown_table(name: str, summary: dict[str, dict[str, float]], n_episodes: int) -> str:
+    """One Markdown row per metric, `mean ± std`."""
+    lines = [f"| {name} ({n_episodes} episodes) | mean ± std |", "|---|---|"]
+    for m, s in summary.items():
+        scale, unit = (100.0, " %") if m == "coverage_rate" else (1.0, "")
+        lines.append(f"| {m} | {s['mean'] * scale:.3g} ± {s['std'] * scale:.2g}{unit} |")
+    return "\n".join(lines)
+
+
+def parse_seeds(text: str) -> list[int]:
+    """`1000-1019` or `1,2,5` or `7` → list of seeds."""
+    seeds: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        if "-" in part:
+            a, b = part.split("-", 1)
+            if int(b) < int(a):
+                raise ValueError(f"seed range {part!r} runs backwards")
+            seeds.extend(range(int(a), int(b) + 1))
+        elif part:
+            seeds.append(int(part))
+    if not seeds:
+        raise ValueError(f"no seeds in {text!r}; write e.g. 1000-1019")
+    return seeds

@@ -1,0 +1,140 @@
+"""The TD learner: shared agent network + mixer, double-Q n-step targets, Huber loss, Adam, soft targets.
+
+One update, top to bottom (`Learner.update`):
+1. Q_i(o_i, ·) for every agent of the sampled transitions (one shared agent, B·N frames);
+   the chosen actions' values Q_i(o_i, a_i).
+2. Double-Q per agent (IGM): a*_i = argmax_a Q_i(o'_i, a) with the online network,
+   valued by the target network Q̄_i(o'_i, a*_i).
+3. Mix: Q_tot = mixer(Q_i, s), target y = R^(n) + γ^n·(1 - done)·mixer̄(Q̄_i, s') (the
+   discount column already holds γ^k, or 0 after a terminal step). IQL: per-agent targets.
+4. Loss = mean_b w_b · Huber(Q_tot − y); clip the gradient norm; Adam; τ-soft target update;
+   |δ| back to the replay as new priorities.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from services.mixer_trainer.config import AlgorithmConfig
+from services.mixer_trainer.mixers import build_mixer
+from services.policy.model import AgentConfig, batch_from_arrays, build_agent
+
+
+def agent_batch(cols: dict[str, np.ndarray], prefix: str = "") -> dict[str, torch.Tensor]:
+    """The agent's input dict for every agent of every transition: leading dim B·N."""
+    feats = cols[prefix + "features"]
+    b, n = feats.shape[:2]
+    return batch_from_arrays(
+        feats.reshape(b * n, -1),
+        cols[prefix + "kinematics"].reshape(b * n, *cols[prefix + "kinematics"].shape[2:]),
+        cols[prefix + "mask"].reshape(b * n, -1),
+        cols[prefix + "crop"].astype(np.float32).reshape(b * n, *cols[prefix + "crop"].shape[2:]),
+    )
+
+
+class Learner:
+    """Online and target agent + mixer, the optimiser, and `update` (see the module docstring)."""
+
+    def __init__(self, cfg: AlgorithmConfig, agent_name: str, agent_cfg: AgentConfig, n_agents: int, state_dim: int) -> None:
+        self.cfg, self.n_agents, self.state_dim = cfg, n_agents, state_dim
+        self.agent = build_agent(agent_name, agent_cfg)
+        self.mixer = build_mixer(cfg.mixer, n_agents, state_dim, cfg.mixing_embed_dim, cfg.hypernet_embed)
+        self.target_agent = copy.deepcopy(self.agent)
+        self.target_mixer = copy.deepcopy(self.mixer)
+        for p in self._target_params():
+            p.requires_grad_(False)
+        self.optimizer = torch.optim.Adam(self._online_params(), lr=cfg.lr, eps=cfg.adam_eps)
+        self.updates = 0
+
+    def _online_params(self) -> list[nn.Parameter]:
+        return list(self.agent.parameters()) + (list(self.mixer.parameters()) if self.mixer is not None else [])
+
+    def _target_params(self) -> list[nn.Parameter]:
+        return list(self.target_agent.parameters()) + (list(self.target_mixer.parameters()) if self.target_mixer is not None else [])
+
+    @torch.no_grad()
+    def act_q(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Online Q (M, 9) for M frames (collection)."""
+        self.agent.eval()
+        return self.agent(batch)
+
+    def update(self, cols: dict[str, np.ndarray], weights_B: np.ndarray) -> dict[str, float | np.ndarray]:
+        """One gradient step on a replay sample; returns losses and |δ| (B,) for the priorities."""
+        cfg = self.cfg
+        self.agent.train()
+        b, n = cols["actions"].shape
+        obs, nxt = agent_batch(cols), agent_batch(cols, "next_")
+        q_BNA = self.agent(obs).view(b, n, -1)
+        actions_BN = torch.as_tensor(cols["actions"].astype(np.int64))
+        q_taken_BN = q_BNA.gather(-1, actions_BN.unsqueeze(-1)).squeeze(-1)
+        with torch.no_grad():  # the next frames need no backward: two no-grad passes, not one graph
+            best_BN = self.agent(nxt).view(b, n, -1).argmax(-1, keepdim=True)
+            q_next_BN = self.target_agent(nxt).view(b, n, -1).gather(-1, best_BN).squeeze(-1)
+            reward_B = torch.as_tensor(cols["reward"], dtype=torch.float32)
+            discount_B = torch.as_tensor(cols["discount"], dtype=torch.float32)
+        weights = torch.as_tensor(weights_B, dtype=torch.float32)
+        if self.mixer is not None:
+            state_BS = torch.as_tensor(cols["state"], dtype=torch.float32)
+            q_tot_B = self.mixer(q_taken_BN, state_BS).squeeze(-1)
+            with torch.no_grad():
+                next_state_BS = torch.as_tensor(cols["next_state"], dtype=torch.float32)
+                target_B = reward_B + discount_B * self.target_mixer(q_next_BN, next_state_BS).squeeze(-1)
+            td_B = q_tot_B - target_B
+            loss = (weights * F.huber_loss(q_tot_B, target_B, reduction="none", delta=cfg.huber_delta)).mean()
+            td_abs = td_B.detach().abs()
+            q_mean = q_tot_B.detach().mean()
+        else:  # IQL: every agent regresses on the shared reward with its own bootstrap
+            target_BN = reward_B.unsqueeze(1) + discount_B.unsqueeze(1) * q_next_BN
+            per_agent = F.huber_loss(q_taken_BN, target_BN, reduction="none", delta=cfg.huber_delta).mean(1)
+            loss = (weights * per_agent).mean()
+            td_abs = (q_taken_BN - target_BN).detach().abs().mean(1)
+            q_mean = q_taken_BN.detach().mean()
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = nn.utils.clip_grad_norm_(self._online_params(), cfg.grad_clip_norm)
+        self.optimizer.step()
+        self._soft_update()
+        self.updates += 1
+        return {"td_loss": float(loss.detach()), "q_mean": float(q_mean), "grad_norm": float(grad_norm), "td_abs": td_abs.numpy()}
+
+    @torch.no_grad()
+    def _soft_update(self) -> None:
+        tau = self.cfg.tau
+        for tp, p in zip(self._target_params(), self._online_params()):
+            tp.mul_(1.0 - tau).add_(p, alpha=tau)
+
+    def state_dict(self) -> dict:
+        return {
+            "agent": self.agent.state_dict(),
+            "target_agent": self.target_agent.state_dict(),
+            "mixer": self.mixer.state_dict() if self.mixer is not None else {},
+            "target_mixer": self.target_mixer.state_dict() if self.target_mixer is not None else {},
+            "optimizer": self.optimizer.state_dict(),
+            "updates": self.updates,
+        }
+
+    def load_state_dict(self, d: dict) -> None:
+        self.agent.load_state_dict(d["agent"])
+        self.target_agent.load_state_dict(d["target_agent"])
+        if self.mixer is not None:
+            self.mixer.load_state_dict(d["mixer"])
+            self.target_mixer.load_state_dict(d["target_mixer"])
+        self.optimizer.load_state_dict(d["optimizer"])
+        self.updates = int(d["updates"])
+
+
+def epsilon_at(step: int, budget_steps: int, cfg: AlgorithmConfig) -> float:
+    """Linear ε from eps_start to eps_end over exploration_fraction of the budget, then flat."""
+    span = max(1.0, cfg.exploration_fraction * budget_steps)
+    frac = min(1.0, step / span)
+    return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
+
+
+def beta_at(step: int, budget_steps: int, cfg: AlgorithmConfig) -> float:
+    """Importance-weight exponent annealed linearly from per_beta_start to 1 over the budget."""
+    return cfg.per_beta_start + min(1.0, step / max(1, budget_steps)) * (1.0 - cfg.per_beta_start)

@@ -1,0 +1,265 @@
+"""The training run, top to bottom: seed once, collect with ε-greedy, n-step into PER, update, log, checkpoint.
+
+`Trainer(cfg, out_dir).train()` interleaves collection and learning: after every batched
+collection step (one step of each of the E worlds) the learner makes
+`updates_per_collect` updates once `learning_starts` environment steps are in the replay.
+
+Checkpoints are taken at episode-round boundaries (all E worlds reset together, see
+`collector`), where the whole collector state is one seed. A checkpoint holds the learner
+(online + target nets, optimiser), the replay's priorities and ring position, the RNG
+states, counters and loss history; the replay's columns are rebuilt on resume from the
+run's own shards (or saved beside the checkpoint when shards are off). Resuming gives
+exactly the run that was never interrupted (tested).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from services.mixer_trainer.collector import Collector, record_to_step
+from services.mixer_trainer.config import TrainConfig
+from services.mixer_trainer.learner import Learner, beta_at, epsilon_at
+from services.mixer_trainer.replay import NStepAccumulator, ReplayBuffer, TransitionShape
+from services.mixer_trainer.shards import ShardReport, read_shard
+from services.policy.model import AgentConfig
+
+CHECKPOINT = "checkpoint.pt"
+
+
+def round_seed(seed: int, round_index: int) -> int:
+    """The simulator seed of episode round k of a run seeded `seed` (training seeds stay below 2**31)."""
+    return int(np.random.SeedSequence([seed, round_index]).generate_state(1)[0] % (2**31 - 1))
+
+
+class Trainer:
+    """One training run in `out_dir` (config.json, metrics.csv, tb/, shards/, checkpoint.pt)."""
+
+    def __init__(self, cfg: TrainConfig, out_dir: str | Path, encoders=None, perception_settings=None, logger=None) -> None:
+        from services.sim.config import make_config, parse_overrides
+
+        self.cfg, self.out = cfg, Path(out_dir)
+        self.out.mkdir(parents=True, exist_ok=True)
+        ex, alg = cfg.experiment, cfg.algorithm
+        torch.set_num_threads(ex.torch_threads)
+        torch.manual_seed(ex.seed)
+        self.rng = np.random.default_rng(ex.seed)
+        if encoders is None:
+            from services.perception.pipeline import load_encoder_bundle
+
+            encoders = load_encoder_bundle()
+        overrides = parse_overrides([f"{k}={v}" for k, v in cfg.task.overrides.items()])
+        self.scenario = make_config(cfg.task.scenario, **overrides)
+        self.collector = Collector(
+            self.scenario,
+            cfg.task.n_envs,
+            encoders,
+            perception_settings,
+            shard_dir=self.out / "shards" if cfg.task.shards else None,
+            shard_records=cfg.task.shard_records,
+            bundle_tag=f"training:{self.out.name}",
+        )
+        spec = self.collector.feature_spec
+        crop = self.collector.perception.pipes[0].settings.crop_cells
+        self.agent_cfg = AgentConfig(feature_dims=dict(spec.dims), feature_spec=spec.id, crop_size=crop, **cfg.model.agent_overrides)
+        n, s = self.collector.n_agents, self.collector.state_dim
+        self.learner = Learner(alg, cfg.model.agent, self.agent_cfg, n, s)
+        self.shape = TransitionShape(n_agents=n, feature_dim=spec.total, state_dim=s, crop_size=crop)
+        self.replay = ReplayBuffer(self.shape, alg.buffer_capacity, alg.per_alpha, alg.per_eps, disk_dir=self.out / "replay")
+        self.nstep = NStepAccumulator(cfg.task.n_envs, alg.n_step, alg.gamma)
+        self.logger = logger
+        self.env_steps = 0
+        self.round = 0
+        self.in_round = False
+        self.history: list[float] = []
+        self.episodes: list[dict] = []
+        self.wall_s = 0.0
+        cfg.save(self.out / "config.json")
+
+    # ------------------------------------------------------------------ the loop
+    def train(self, stop_after_rounds: int | None = None, progress=None) -> None:
+        """Run until the step budget (or `stop_after_rounds` checkpointed rounds, for tests)."""
+        alg, ex = self.cfg.algorithm, self.cfg.experiment
+        t0, last_ckpt = time.perf_counter() - self.wall_s, self.env_steps
+        sps_t, sps_steps = time.perf_counter(), self.env_steps
+        while self.env_steps < ex.budget_steps:
+            if not self.in_round:
+                self.collector.begin(round_seed(ex.seed, self.round))
+                self.in_round = True
+            eps = epsilon_at(self.env_steps, ex.budget_steps, alg)
+            out = self.collector.step(self.learner.act_q, eps, self.rng)
+            n_new = int(out.live_E.sum())
+            self.replay.add(self.nstep.push(out.transitions, out.live_E))
+            self.env_steps += n_new
+            if progress is not None:
+                progress.update(n_new)
+            for ep in out.finished:
+                ep = {**ep, "env_steps": self.env_steps}
+                self.episodes.append(ep)
+                self._log_episode(ep)
+            if self.env_steps >= alg.learning_starts:
+                for _ in range(alg.updates_per_collect):
+                    self._update()
+            if self.logger is not None and self.env_steps // ex.log_every != (self.env_steps - n_new) // ex.log_every:
+                now = time.perf_counter()
+                self.logger.scalar("charts/SPS", (self.env_steps - sps_steps) / max(now - sps_t, 1e-9), self.env_steps)
+                self.logger.scalar("charts/epsilon", eps, self.env_steps)
+                if self.history:
+                    self.logger.scalar("losses/td_loss", float(np.mean(self.history[-50:])), self.env_steps)
+                sps_t, sps_steps = now, self.env_steps
+            if out.all_done:
+                self.in_round = False
+                self.round += 1
+                self.wall_s = time.perf_counter() - t0
+                if self.env_steps - last_ckpt >= ex.checkpoint_every or stop_after_rounds == self.round:
+                    self.save_checkpoint()
+                    last_ckpt = self.env_steps
+                if stop_after_rounds == self.round:
+                    return
+        self.wall_s = time.perf_counter() - t0
+        self.collector.close()
+
+    def _update(self) -> None:
+        alg = self.cfg.algorithm
+        beta = beta_at(self.env_steps, self.cfg.experiment.budget_steps, alg)
+        idx, cols, weights = self.replay.sample(alg.batch_size, beta, self.rng)
+        out = self.learner.update(cols, weights)
+        self.replay.update_priorities(idx, out["td_abs"])
+        self.history.append(out["td_loss"])
+        if self.logger is not None and self.learner.updates % 50 == 0:
+            self.logger.scalar("losses/q_values", out["q_mean"], self.env_steps)
+            self.logger.scalar("losses/grad_norm", out["grad_norm"], self.env_steps)
+
+    def _log_episode(self, ep: dict) -> None:
+        if self.logger is None:
+            return
+        s = self.env_steps
+        self.logger.scalar("charts/episodic_return", ep["return"], s)
+        self.logger.scalar("charts/coverage", ep["coverage_rate"], s)
+        self.logger.scalar("charts/collisions", ep["collisions"], s)
+        self.logger.scalar("charts/episodic_length", ep["steps"], s)
+
+    # ------------------------------------------------------------------ checkpoints
+    def save_checkpoint(self) -> Path:
+        """Write checkpoint.pt atomically; only at a round boundary (nothing half-collected)."""
+        if self.in_round:
+            raise RuntimeError("checkpoints are taken between episode rounds; this run is inside one")
+        self.collector.close()  # each checkpoint ends a shard, so the shards before it are exactly the replay
+        state = {
+            "config": self.cfg.to_dict(),
+            "learner": self.learner.state_dict(),
+            "replay": self.replay.state_dict(),
+            "rng": self.rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "env_steps": self.env_steps,
+            "round": self.round,
+            "history": list(self.history),
+            "episodes": list(self.episodes),
+            "wall_s": self.wall_s,
+            "shard_index": self.collector._shard_index,
+            "episode_id": self.collector.episode_id,
+            "shards": self.cfg.task.shards,
+        }
+        if not self.cfg.task.shards:
+            self.replay.save_columns(self.out / "replay_columns.npz")
+        tmp = self.out / (CHECKPOINT + ".tmp")
+        torch.save(state, tmp)
+        tmp.replace(self.out / CHECKPOINT)
+        return self.out / CHECKPOINT
+
+    def resume(self) -> bool:
+        """Load checkpoint.pt if there is one (True); rebuilds the replay from the run's shards."""
+        path = self.out / CHECKPOINT
+        if not path.exists():
+            return False
+        state = torch.load(path, weights_only=False)
+        diff = TrainConfig.from_dict(state["config"]).diff(self.cfg)
+        changed = [d for d in diff if not d.startswith(("experiment.budget_steps", "experiment.checkpoint_every", "experiment.log_every"))]
+        if changed:
+            raise ValueError(f"checkpoint {path} was made with another config ({'; '.join(changed)}); use a new --out")
+        self.learner.load_state_dict(state["learner"])
+        self.rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+        self.env_steps, self.round, self.wall_s = state["env_steps"], state["round"], state["wall_s"]
+        self.history, self.episodes = list(state["history"]), list(state["episodes"])
+        self.collector._shard_index, self.collector.episode_id = state["shard_index"], state["episode_id"]
+        self._rebuild_replay(state)
+        self.replay.load_state_dict(state["replay"])
+        return True
+
+    def _rebuild_replay(self, state: dict) -> None:
+        if not state["shards"]:
+            self.replay.load_columns(self.out / "replay_columns.npz")
+            return
+        shard_dir = self.out / "shards"
+        keep = [shard_dir / f"shard-{i:05d}.mcap" for i in range(state["shard_index"])]
+        for stale in shard_dir.glob("shard-*.mcap"):
+            if stale not in keep:
+                stale.unlink()  # written after the checkpoint by the run that died: not part of this history
+        report = ShardReport()
+        acc = NStepAccumulator(self.cfg.task.n_envs, self.cfg.algorithm.n_step, self.cfg.algorithm.gamma)
+        live = np.zeros(self.cfg.task.n_envs, dtype=bool)
+        for path in keep:
+            for rec in read_shard(path, report):
+                e = rec.episode % self.cfg.task.n_envs
+                live[:] = False
+                live[e] = True
+                step = {k: np.repeat(v, self.cfg.task.n_envs, axis=0) for k, v in record_to_step(rec).items()}
+                self.replay.add(acc.push(step, live))
+        if report.skipped or report.truncated_files:
+            raise ValueError(f"shards of {self.out} are damaged ({report}); cannot resume exactly, start a new run")
+
+    def summary(self) -> dict:
+        """Counters for the bundle's provenance."""
+        return {
+            "env_steps": self.env_steps,
+            "updates": self.learner.updates,
+            "episodes": len(self.episodes),
+            "wall_s": round(self.wall_s, 1),
+            "config": self.cfg.to_dict(),
+        }
+
+
+class RunLogger:
+    """CSV (`metrics.csv`: env_step, wall_s, name, value) and TensorBoard (`tb/`) side by side."""
+
+    def __init__(self, out_dir: str | Path, tensorboard: bool = True) -> None:
+        self.out = Path(out_dir)
+        self.csv = open(self.out / "metrics.csv", "a", buffering=1)  # noqa: SIM115 - closed in close()
+        if self.csv.tell() == 0:
+            self.csv.write("env_step,wall_s,name,value\n")
+        self.t0 = time.time()
+        self.tb = None
+        if tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(str(self.out / "tb"))
+
+    def scalar(self, name: str, value: float, step: int) -> None:
+        self.csv.write(f"{step},{time.time() - self.t0:.2f},{name},{float(value):.6g}\n")
+        if self.tb is not None:
+            self.tb.add_scalar(name, float(value), step)
+
+    def close(self) -> None:
+        self.csv.close()
+        if self.tb is not None:
+            self.tb.close()
+
+
+def read_metrics(path: str | Path) -> dict[str, np.ndarray]:
+    """metrics.csv → {name: array of (env_step, value) rows}."""
+    rows: dict[str, list[tuple[float, float]]] = {}
+    with open(path) as f:
+        next(f)
+        for line in f:
+            step, _, name, value = line.rstrip("\n").split(",")
+            rows.setdefault(name, []).append((float(step), float(value)))
+    return {k: np.array(v) for k, v in rows.items()}
+
+
+def save_json(path: str | Path, obj) -> None:
+    Path(path).write_text(json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n")
