@@ -1,0 +1,70 @@
+"""`python -m services.policy --usv I --bundle NAME@VERSION`: one vessel's policy process."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from services.fleet.zenoh_session import add_zenoh_arguments
+
+    p = argparse.ArgumentParser(prog="python -m services.policy", description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--usv", type=int, required=True, help="vessel index")
+    p.add_argument("--bundle", required=True, help="policy bundle NAME@VERSION, NAME@latest, a .safetensors path, or baseline:NAME")
+    p.add_argument("--models", type=Path, default=None, help="bundle registry folder (default: the repository's models/)")
+    p.add_argument("--feature-spec", default=None, help="feature-spec id this vessel's perception produces (default: the bundle's)")
+    p.add_argument("--n-usv", type=int, default=None, help="fleet size (some baselines need it)")
+    p.add_argument("--no-shield", action="store_true", help="turn the runtime safety shield off (it is on by default)")
+    p.add_argument("--no-beacons", action="store_true", help="do not publish beacon/status frames")
+    add_zenoh_arguments(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    import torch
+
+    from services.fleet.zenoh_session import client_settings
+    from services.policy.bundle import DEFAULT_ROOT, BundleError
+    from services.policy.decide import DeciderConfig, ShieldConfig
+    from services.policy.service import PolicyService, PolicyServiceConfig
+
+    torch.set_num_threads(1)
+    decider = DeciderConfig(shield=dataclasses.replace(ShieldConfig(), enabled=not args.no_shield))
+    cfg = PolicyServiceConfig(
+        usv=args.usv,
+        bundle=args.bundle,
+        run=args.run,
+        models=args.models or DEFAULT_ROOT,
+        feature_spec=args.feature_spec,
+        n_usv=args.n_usv,
+        decider=decider,
+        beacons=not args.no_beacons,
+    )
+    try:
+        service = PolicyService(cfg, client_settings(args.router))
+    except BundleError as exc:
+        print(f"policy {args.usv}: cannot start: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    service.start()
+    try:
+        while not stop.wait(0.5):
+            pass
+    finally:
+        service.stop()
+    logging.getLogger("policy").info("policy %d stopped: %s", args.usv, dict(service.counters))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,209 @@
+"""Zenoh wiring of policy-i: entity frames + shore commands in, actions (+ beacon/status) out.
+
+Reads   Keys.entities(i)        EntityFrame  -> one Action per frame
+        Keys.shore_command(i)   ShoreCommand -> hold / resume / return-to-start
+Serves  Keys.policy_control(i)  queryable, JSON: {"op": "swap", "to": REF} | {"op": "rollback"} | {"op": "status"}
+Writes  Keys.action(i)          Action (bundle name@version, latency, Q-values, flags)
+        Keys.beacon(i), Keys.status(i)  frames from `OnboardReporter` (shield vetoes, mode, bundle)
+Token   Keys.alive("policy", i)
+
+Zenoh callbacks only enqueue (they never block); decisions run on their own thread; a swap
+loads the new bundle on the control thread and stages it, so the switch happens between two
+decisions without delaying either.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+
+from protocol import ProtocolError, decode, encode
+from protocol.keys import Keys
+from protocol.messages import ActionFlag, EntityFrame, ShoreCommand
+from services.fleet.zenoh_session import ZenohSettings, open_session
+from services.policy.bundle import DEFAULT_ROOT, BundleError, Registry
+from services.policy.decide import BaselinePolicy, Decider, DeciderConfig, LearnedPolicy, Policy
+
+log = logging.getLogger("policy")
+BASELINE_PREFIX = "baseline:"
+POLL_S = 0.2
+"""How often idle worker threads look at the stop flag (bounds shutdown time, not latency)."""
+
+
+def load_policy(ref: str, registry: Registry, expect_feature_spec: str | None = None, usv: int = 0, n_usv: int | None = None) -> Policy:
+    """A learned bundle (`name@3`, `name@latest`, a .safetensors path) or `baseline:NAME`; raises BundleError."""
+    if ref.startswith(BASELINE_PREFIX):
+        name = ref.removeprefix(BASELINE_PREFIX)
+        try:
+            from services.policy import baselines
+        except ImportError as exc:
+            raise BundleError(f"baseline {name!r} asked for, but services.policy.baselines is not available ({exc})") from exc
+        make = getattr(baselines, "make_baseline", None)
+        if make is None:
+            raise BundleError("services.policy.baselines has no make_baseline(name, ...); cannot run a baseline")
+        try:
+            return BaselinePolicy(name, make(name, usv=usv, n_usv=n_usv))
+        except (ValueError, KeyError, TypeError) as exc:
+            raise BundleError(f"baseline {name!r}: {exc}") from exc
+    return LearnedPolicy(registry.load(ref, expect_feature_spec))
+
+
+@dataclass
+class PolicyServiceConfig:
+    usv: int
+    bundle: str
+    run: str = "default"
+    models: Path = DEFAULT_ROOT
+    feature_spec: str | None = None
+    """Feature-spec id this vessel's perception produces; None = take the bundle's (frames are checked either way)."""
+    n_usv: int | None = None
+    decider: DeciderConfig = DeciderConfig()
+    beacons: bool = True
+    """Publish beacon/status frames through `services.shore_station.onboard.OnboardReporter`."""
+
+
+class PolicyService:
+    """One vessel's policy process; `start()`, then `stop()` (idempotent)."""
+
+    def __init__(self, cfg: PolicyServiceConfig, zenoh_settings: ZenohSettings) -> None:
+        self.cfg = cfg
+        self.keys = Keys(cfg.run)
+        self.registry = Registry(cfg.models)
+        policy = load_policy(cfg.bundle, self.registry, cfg.feature_spec, cfg.usv, cfg.n_usv)
+        self.decider = Decider(policy, cfg.decider)
+        self.reporter = _make_reporter(cfg.usv) if cfg.beacons else None
+        self.counters = self.decider.counters
+        self._settings = zenoh_settings
+        self._threads: list[threading.Thread] = []
+        self._stopping = threading.Event()
+        self._session: zenoh.Session | None = None
+
+    def start(self) -> None:
+        s = self._session = open_session(self._settings)
+        k, i = self.keys, self.cfg.usv
+        self._pub_action = s.declare_publisher(k.action(i))
+        self._pub_beacon = s.declare_publisher(k.beacon(i))
+        self._pub_status = s.declare_publisher(k.status(i))
+        self._frames: queue.Queue = queue.Queue()
+        self._commands: queue.Queue = queue.Queue()
+        self._queries: queue.Queue = queue.Queue()
+        self._sub_cmd = s.declare_subscriber(k.shore_command(i), lambda sample: self._commands.put(sample.payload.to_bytes()))
+        self._sub_frames = s.declare_subscriber(k.entities(i), lambda sample: self._frames.put((sample.payload.to_bytes(), time.perf_counter())))
+        self._queryable = s.declare_queryable(k.policy_control(i), self._queries.put)
+        self._token = s.liveliness().declare_token(k.alive("policy", i))
+        for target, name in ((self._decision_loop, "decide"), (self._control_loop, "control")):
+            t = threading.Thread(target=target, name=f"policy{i}-{name}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        log.info("policy %d running %s on %s", i, self.decider.policy.name, k.entities(i))
+
+    def stop(self) -> None:
+        if self._stopping.is_set() or self._session is None:
+            return
+        self._stopping.set()
+        for t in self._threads:
+            t.join(timeout=5.0)
+        for ent in (self._sub_frames, self._queryable, self._sub_cmd, self._token):
+            ent.undeclare()
+        self._session.close()
+
+    # --- decisions -------------------------------------------------------------------
+    def _decision_loop(self) -> None:
+        while not self._stopping.is_set():
+            try:
+                payload, t0 = self._frames.get(timeout=POLL_S)
+            except queue.Empty:
+                continue
+            self._drain_commands()
+            try:
+                frame = decode(payload, expect=EntityFrame)
+            except ProtocolError as exc:
+                self.counters["bad_frames"] += 1
+                log.warning("policy %d: dropped entity frame: %s", self.cfg.usv, exc)
+                continue
+            if frame.usv != self.cfg.usv:
+                self.counters["foreign_frames"] += 1
+                continue
+            action = self.decider.decide(frame)
+            action.latency_ms = (time.perf_counter() - t0) * 1e3
+            self._pub_action.put(encode(action))
+            if self.reporter is not None:
+                self._report(frame, action)
+
+    def _drain_commands(self) -> None:
+        while not self._commands.empty():
+            try:
+                cmd = decode(self._commands.get_nowait(), expect=ShoreCommand)
+                if cmd.usv != self.cfg.usv:
+                    raise ProtocolError(f"shore command for usv {cmd.usv} on usv {self.cfg.usv}'s key")
+                self.decider.command(cmd.command, self.cfg.usv)
+            except (ProtocolError, ValueError) as exc:
+                self.counters["bad_commands"] += 1
+                log.warning("policy %d: dropped shore command: %s", self.cfg.usv, exc)
+
+    def _report(self, frame: EntityFrame, action) -> None:
+        from services.shore_station.onboard import mode_from_action_flags
+
+        vetoes = 1 if action.flags & ActionFlag.SHIELD_VETO else 0
+        for out in self.reporter.step(frame, mode=mode_from_action_flags(action.flags), coverage=None, bundle=action.bundle, vetoes=vetoes):
+            (self._pub_beacon if out.kind == "beacon" else self._pub_status).put(out.frame)
+
+    # --- control (swap / rollback / status) --------------------------------------------
+    def _control_loop(self) -> None:
+        while not self._stopping.is_set():
+            try:
+                query = self._queries.get(timeout=POLL_S)
+            except queue.Empty:
+                continue
+            try:
+                reply = self.handle_control(json.loads(query.payload.to_bytes() if query.payload is not None else b"{}"))
+            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+                reply = {"ok": False, "error": f"control request is not JSON: {exc}"}
+            query.reply(query.key_expr, json.dumps(reply).encode())
+            query.drop()
+
+    def handle_control(self, req: dict) -> dict:
+        """Swap / rollback / status; every answer says what is active and what will act next."""
+        op = req.get("op") if isinstance(req, dict) else None
+        try:
+            if op == "swap":
+                policy = load_policy(str(req.get("to", "")), self.registry, self.cfg.feature_spec or self._active_spec(), self.cfg.usv, self.cfg.n_usv)
+                self.decider.stage(policy)
+                self.counters["swap_requests"] += 1
+                return {**self.status(), "ok": True, "next": policy.name}
+            if op == "rollback":
+                name = self.decider.rollback()
+                return {**self.status(), "ok": True, "next": name}
+            if op == "status":
+                return {**self.status(), "ok": True}
+            return {"ok": False, "error": f"unknown op {op!r}; expected swap, rollback or status"}
+        except (BundleError, RuntimeError) as exc:
+            return {**self.status(), "ok": False, "error": str(exc)}
+
+    def _active_spec(self) -> str | None:
+        return self.decider.policy.feature_spec
+
+    def status(self) -> dict:
+        pending = self.decider.pending
+        return {
+            "usv": self.cfg.usv,
+            "active": self.decider.policy.name,
+            "pending": pending.name if pending is not None else None,
+            "counters": dict(self.counters),
+        }
+
+
+def _make_reporter(usv: int):
+    try:
+        from services.shore_station.onboard import OnboardReporter
+    except ImportError:
+        log.warning("services.shore_station.onboard not available: no beacon/status frames")
+        return None
+    return OnboardReporter(usv)
