@@ -199,3 +199,24 @@ def test_cli_swap_all_reports_each_vessel(zenoh_router, run_name, registry, caps
     finally:
         for s in services:
             s.stop()
+
+
+def test_baseline_runs_through_the_same_interface_and_swaps_with_a_bundle(zenoh_client, zenoh_router, run_name, registry):
+    from services.sim.config import make_config
+
+    cfg = PolicyServiceConfig(usv=0, bundle="baseline:boustrophedon", run=run_name, models=registry.root, scenario=make_config("simple"))
+    svc = PolicyService(cfg, client_settings(zenoh_router))
+    svc.start()
+    try:
+        keys = Keys(run_name)
+        log = ActionLog(zenoh_client, keys.action(0))
+        time.sleep(0.3)
+        _publish_frames(zenoh_client, keys.entities(0), [0], 0.0, usv=0, spec="whatever-perception-has")
+        assert log.wait_for(1)[0].bundle == "baseline:boustrophedon"
+        assert svc.handle_control({"op": "swap", "to": "ggt-qmix-complex@1"})["ok"]
+        _publish_frames(zenoh_client, keys.entities(0), [1], 0.0, usv=0)
+        acts = log.wait_for(2)
+        assert acts[1].bundle == "ggt-qmix-complex@1" and acts[1].flags & ActionFlag.SWAPPED
+        assert not svc.handle_control({"op": "swap", "to": "baseline:nonesuch"})["ok"]
+    finally:
+        svc.stop()

@@ -19,7 +19,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bundle", required=True, help="policy bundle NAME@VERSION, NAME@latest, a .safetensors path, or baseline:NAME")
     p.add_argument("--models", type=Path, default=None, help="bundle registry folder (default: the repository's models/)")
     p.add_argument("--feature-spec", default=None, help="feature-spec id this vessel's perception produces (default: the bundle's)")
-    p.add_argument("--n-usv", type=int, default=None, help="fleet size (some baselines need it)")
+    p.add_argument("--scenario", default="complex", help="scenario the baselines plan on (map, fleet size)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="K=V", help="scenario override, e.g. n_usv=4 (repeatable)")
     p.add_argument("--no-shield", action="store_true", help="turn the runtime safety shield off (it is on by default)")
     p.add_argument("--no-beacons", action="store_true", help="do not publish beacon/status frames")
     add_zenoh_arguments(p)
@@ -35,22 +36,24 @@ def main(argv: list[str] | None = None) -> int:
     from services.policy.bundle import DEFAULT_ROOT, BundleError
     from services.policy.decide import DeciderConfig, ShieldConfig
     from services.policy.service import PolicyService, PolicyServiceConfig
+    from services.sim.config import make_config, parse_overrides
 
     torch.set_num_threads(1)
-    decider = DeciderConfig(shield=dataclasses.replace(ShieldConfig(), enabled=not args.no_shield))
-    cfg = PolicyServiceConfig(
-        usv=args.usv,
-        bundle=args.bundle,
-        run=args.run,
-        models=args.models or DEFAULT_ROOT,
-        feature_spec=args.feature_spec,
-        n_usv=args.n_usv,
-        decider=decider,
-        beacons=not args.no_beacons,
-    )
     try:
+        scenario = make_config(args.scenario, **parse_overrides(args.overrides))
+        shield = dataclasses.replace(ShieldConfig(), enabled=not args.no_shield, cruise_speed_m_s=scenario.cruise_speed)
+        cfg = PolicyServiceConfig(
+            usv=args.usv,
+            bundle=args.bundle,
+            run=args.run,
+            models=args.models or DEFAULT_ROOT,
+            feature_spec=args.feature_spec,
+            scenario=scenario,
+            decider=DeciderConfig(shield=shield),
+            beacons=not args.no_beacons,
+        )
         service = PolicyService(cfg, client_settings(args.router))
-    except BundleError as exc:
+    except (BundleError, ValueError) as exc:
         print(f"policy {args.usv}: cannot start: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()

@@ -37,20 +37,19 @@ POLL_S = 0.2
 """How often idle worker threads look at the stop flag (bounds shutdown time, not latency)."""
 
 
-def load_policy(ref: str, registry: Registry, expect_feature_spec: str | None = None, usv: int = 0, n_usv: int | None = None) -> Policy:
-    """A learned bundle (`name@3`, `name@latest`, a .safetensors path) or `baseline:NAME`; raises BundleError."""
+def load_policy(ref: str, registry: Registry, expect_feature_spec: str | None = None, scenario=None) -> Policy:
+    """A learned bundle (`name@3`, `name@latest`, a .safetensors path) or `baseline:NAME`; raises BundleError.
+
+    Baselines plan on the scenario's map (`scenario`: a `ScenarioConfig`; default "complex").
+    """
     if ref.startswith(BASELINE_PREFIX):
         name = ref.removeprefix(BASELINE_PREFIX)
+        from services.policy import baselines
+        from services.sim.config import make_config
+
         try:
-            from services.policy import baselines
-        except ImportError as exc:
-            raise BundleError(f"baseline {name!r} asked for, but services.policy.baselines is not available ({exc})") from exc
-        make = getattr(baselines, "make_baseline", None)
-        if make is None:
-            raise BundleError("services.policy.baselines has no make_baseline(name, ...); cannot run a baseline")
-        try:
-            return BaselinePolicy(name, make(name, usv=usv, n_usv=n_usv))
-        except (ValueError, KeyError, TypeError) as exc:
+            return BaselinePolicy(name, baselines.make_policy(name, scenario if scenario is not None else make_config("complex")))
+        except ValueError as exc:
             raise BundleError(f"baseline {name!r}: {exc}") from exc
     return LearnedPolicy(registry.load(ref, expect_feature_spec))
 
@@ -63,7 +62,8 @@ class PolicyServiceConfig:
     models: Path = DEFAULT_ROOT
     feature_spec: str | None = None
     """Feature-spec id this vessel's perception produces; None = take the bundle's (frames are checked either way)."""
-    n_usv: int | None = None
+    scenario: object = None
+    """`ScenarioConfig` the baselines plan on (map size, fleet size); None = make_config("complex")."""
     decider: DeciderConfig = DeciderConfig()
     beacons: bool = True
     """Publish beacon/status frames through `services.shore_station.onboard.OnboardReporter`."""
@@ -76,7 +76,7 @@ class PolicyService:
         self.cfg = cfg
         self.keys = Keys(cfg.run)
         self.registry = Registry(cfg.models)
-        policy = load_policy(cfg.bundle, self.registry, cfg.feature_spec, cfg.usv, cfg.n_usv)
+        policy = load_policy(cfg.bundle, self.registry, cfg.feature_spec, cfg.scenario)
         self.decider = Decider(policy, cfg.decider)
         self.reporter = _make_reporter(cfg.usv) if cfg.beacons else None
         self.counters = self.decider.counters
@@ -174,7 +174,7 @@ class PolicyService:
         op = req.get("op") if isinstance(req, dict) else None
         try:
             if op == "swap":
-                policy = load_policy(str(req.get("to", "")), self.registry, self.cfg.feature_spec or self._active_spec(), self.cfg.usv, self.cfg.n_usv)
+                policy = load_policy(str(req.get("to", "")), self.registry, self.cfg.feature_spec or self._active_spec(), self.cfg.scenario)
                 self.decider.stage(policy)
                 self.counters["swap_requests"] += 1
                 return {**self.status(), "ok": True, "next": policy.name}
