@@ -4,7 +4,14 @@ import numpy as np
 import pytest
 
 from services.perception.config import SonarConfig
-from services.perception.sonar import body_to_world, dbscan_numpy, dbscan_open3d, fixed_count, process_sweep, world_to_body
+from services.perception.sonar import (
+    body_to_world,
+    dbscan_numpy,
+    dbscan_open3d,
+    fixed_count,
+    process_sweep,
+    world_to_body,
+)
 
 POSE = (100.0, 50.0, 0.7)
 

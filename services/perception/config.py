@@ -69,7 +69,7 @@ class TrackerConfig:
 
     gate_m: float = 5.0
     """Max distance between a track's prediction and a contact for them to associate."""
-    accel_std: float = 0.3
+    accel_std: float = 0.2
     """Process noise: white acceleration (m/s²); drifting debris and 3 m/s vessels turn gently."""
     radar_std_m: float = 1.0
     sonar_std_m: float = 1.5
@@ -77,11 +77,19 @@ class TrackerConfig:
     """Camera detections only confirm tracks (bearing, no range), they never create one."""
     confirm_hits: int = 2
     """Hits before a track is reported (a single ghost does not become an entity)."""
+    confirm_hits_sonar: int = 3
+    """Hits before a sonar-only track is reported: ghost clusters are dense but never in one place twice."""
+    coast_max_speed: float = 0.8
+    """Only tracks slower than this (m/s) are still reported while coasting out of view (drifting debris)."""
     max_misses: int = 3
     """Decisions without a hit before a track is dropped (sonar comes every second step)."""
     teammate_size_m: tuple[float, float] = (1.5, 2.5)
     """Radar radius band of a teammate: hulls are of known size (usv_radius ± 0.5 m, see `from_scenario`);
     obstacles are 3–8 m, so the band never admits one."""
+    teammate_min_speed: float = 1.2
+    """A hull-sized track faster than this (m/s) is a vessel: debris drifts at most 0.5 m/s plus current."""
+    unobserved_miss: float = 0.15
+    """Miss counted per decision while a track is out of every sensor's view: kept ~25 decisions."""
     init_vel_std: float = 1.5
     """Initial velocity uncertainty of a new track (m/s)."""
 

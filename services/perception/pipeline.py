@@ -59,7 +59,7 @@ class PerceptionPipeline:
         self.encoders = encoders if encoders is not None else load_encoder_bundle()
         s = self.settings
         self.sync = SyncBuffer(s.sync)
-        self.ownship = OwnShipFilter(s.gps_sigma, s.velocity_sigma)
+        self.ownship = self._ownship()
         self.camera = CameraPreprocessor(s.camera)
         self.tracker = Tracker(s.tracker)
         self.coverage = CoverageBelief(s.map_w, s.map_h, s.cell_m, s.swath_m, s.crop_cells)
@@ -72,11 +72,16 @@ class PerceptionPipeline:
     def feature_spec(self) -> FeatureSpec:
         return self.encoders.spec
 
+    def _ownship(self) -> OwnShipFilter:
+        s = self.settings
+        r = s.usv_radius
+        return OwnShipFilter(s.gps_sigma, s.velocity_sigma, (r, r, s.map_w - r, s.map_h - r))
+
     def reset(self) -> None:
         """New episode: forget buffers, tracks and coverage."""
         s = self.settings
         self.sync = SyncBuffer(s.sync)
-        self.ownship = OwnShipFilter(s.gps_sigma, s.velocity_sigma)
+        self.ownship = self._ownship()
         self.camera.reset()
         self.tracker.reset()
         self.coverage.reset()

@@ -147,24 +147,27 @@ BACKENDS = {
 def arc_centre(xy_K2: np.ndarray, sensor_xy: tuple[float, float]) -> tuple[float, float, float]:
     """Centre and radius of a round target from echoes on the arc that faces the sensor.
 
-    The radius is the half-width across the line of sight; the centre lies behind the
-    echoes' centroid by r·sin(v)/v, v = arccos(r/d) the visible half-angle of the arc.
+    Algebraic (Kåsa) circle fit; when the fit is implausible (too flat an arc, centre on the
+    sensor's side) the centre is put one half-width behind the echoes' centroid.
     """
     centroid = xy_K2.mean(axis=0)
     los = centroid - np.asarray(sensor_xy, float)
     d = float(np.linalg.norm(los))
-    if d < 1e-6 or len(xy_K2) < 3:
-        return float(centroid[0]), float(centroid[1]), 0.5
-    u = los / d
+    u = los / d if d > 1e-6 else np.array([1.0, 0.0])
     across = (xy_K2 - centroid) @ np.array([-u[1], u[0]])
-    r = max(0.5, float(np.percentile(across, 95) - np.percentile(across, 5)) / 2 / 0.9)
-    for _ in range(2):
-        v = float(np.arccos(np.clip(r / max(d + r * 0.5, r + 1e-6), 0.0, 1.0)))
-        r = max(0.5, float(np.percentile(across, 95) - np.percentile(across, 5)) / 2 / 0.9 / max(np.sin(v), 0.3))
-    v = float(np.arccos(np.clip(r / max(d + r * 0.5, r + 1e-6), 0.0, 1.0)))
-    back = r * (np.sin(v) / v if v > 1e-6 else 1.0)
-    centre = centroid + u * back
-    return float(centre[0]), float(centre[1]), r
+    half = max(0.5, float(np.percentile(across, 97) - np.percentile(across, 3)) / 2) if len(xy_K2) >= 3 else 0.5
+    if len(xy_K2) >= 8:
+        p = xy_K2 - centroid
+        A = np.c_[2 * p, np.ones(len(p))]
+        sol, *_ = np.linalg.lstsq(A, (p**2).sum(axis=1), rcond=None)
+        cx, cy = sol[0], sol[1]
+        r = float(np.sqrt(max(sol[2] + cx * cx + cy * cy, 0.0)))
+        centre = centroid + np.array([cx, cy])
+        behind = float((centre - centroid) @ u)
+        if 0.5 <= r <= 2.0 * half + 1.0 and behind > 0 and r <= 12.0:
+            return float(centre[0]), float(centre[1]), r
+    centre = centroid + u * half * 0.6
+    return float(centre[0]), float(centre[1]), half
 
 
 def fixed_count(points_N3: np.ndarray, n: int) -> np.ndarray:

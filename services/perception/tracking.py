@@ -22,10 +22,14 @@ SOURCE_RADAR, SOURCE_SONAR = 0, 1
 class OwnShipFilter:
     """Per-axis Kalman filter of own position: dead-reckon with nav velocity, correct with GPS."""
 
-    def __init__(self, gps_sigma_m: float = 1.0, velocity_sigma: float = 0.05) -> None:
+    def __init__(self, gps_sigma_m: float = 1.0, velocity_sigma: float = 0.05, bounds_xy: tuple[float, float, float, float] | None = None) -> None:
+        self.bounds = bounds_xy
+        """(x_min, y_min, x_max, y_max) the hull can reach: the quay walls stop a vessel (its reported velocity may not)."""
         self.r = gps_sigma_m**2
-        self.q_per_s = (velocity_sigma**2) + 0.05**2
-        """Velocity noise plus unmodelled motion between samples (m²/s)."""
+        self.q_per_s = velocity_sigma**2 + 0.2
+        """Velocity noise plus unmodelled motion (stamp jitter, turns, walls, push-outs) (m²/s)."""
+        self.jump_sigmas = 3.0
+        """An innovation beyond this many sigmas is a real jump (a collision push-out): re-anchor on GPS."""
         self.xy = np.full(2, np.nan)
         self.var = np.inf
         self.t_s = np.nan
@@ -40,9 +44,14 @@ class OwnShipFilter:
         self.var += self.q_per_s * dt * max(dt, 1.0)
         self.t_s = t_s
         if gps_valid:
+            innov2 = float(np.sum((np.asarray(gps_xy, float) - self.xy) ** 2)) / 2
+            if innov2 > self.jump_sigmas**2 * (self.var + self.r):
+                self.var = innov2
             k = self.var / (self.var + self.r)
             self.xy = self.xy + k * (np.asarray(gps_xy, float) - self.xy)
             self.var *= 1 - k
+        if self.bounds is not None:
+            self.xy = np.clip(self.xy, self.bounds[:2], self.bounds[2:])
         return self.xy
 
 
@@ -115,12 +124,16 @@ class Tracker:
         matched = np.zeros(m, bool)
         if self.n:
             cost = np.linalg.norm(self.X_T4[None, :, :2] - c.xy_M2[:, None, :], axis=2)
-            big = cost > self.cfg.gate_m
+            # A contact may sit anywhere on a large object: the gate grows with the track's size.
+            big = cost > self.cfg.gate_m + np.minimum(self.size_T, 6.0)[None, :]
             rows, cols = linear_sum_assignment(np.where(big, 1e6, cost))
             ok = ~big[rows, cols]
             rows, cols = rows[ok], cols[ok]
             if len(rows):
-                self._kf_update(cols, c.xy_M2[rows], c.std_m)
+                # Sonar arcs of a large surface object are biased; radar already places it well.
+                move = np.ones(len(rows), bool) if c.source == SOURCE_RADAR else self.radar_hits_T[cols] == 0
+                if move.any():
+                    self._kf_update(cols[move], c.xy_M2[rows[move]], c.std_m)
                 self.hits_T[cols] += 1
                 self.misses_T[cols] = 0
                 self.hit_now_T[cols] = True
@@ -172,13 +185,14 @@ class Tracker:
         if self.n == 0:
             return
         missed = ~self.hit_now_T
-        self.misses_T[missed] += np.where(observable_T[missed], 1.0, 0.34)
+        self.misses_T[missed] += np.where(observable_T[missed], 1.0, self.cfg.unobserved_miss)
         keep = self.misses_T < self.cfg.max_misses + 0.5
         # Two tracks on one object: keep the one with more hits.
         if keep.sum() > 1:
             xy = self.X_T4[:, :2]
             d = np.linalg.norm(xy[:, None] - xy[None], axis=2)
-            for i, j in zip(*np.nonzero(np.triu(d < self.cfg.gate_m * 0.4, 1))):
+            near = d < np.maximum(self.cfg.gate_m * 0.4, 0.7 * np.maximum(self.size_T[:, None], self.size_T[None, :]))
+            for i, j in zip(*np.nonzero(np.triu(near, 1))):
                 if keep[i] and keep[j]:
                     keep[j if self.hits_T[i] >= self.hits_T[j] else i] = False
         self._select(keep)
@@ -189,13 +203,23 @@ class Tracker:
 
     # ------------------------------------------------------------------ outputs
     def confirmed(self) -> np.ndarray:
-        return self.hits_T >= self.cfg.confirm_hits
+        """Tracks worth reporting: enough hits (more for sonar-only ones, where ghosts live), and
+        either seen lately or a slow, well-established track coasting out of view."""
+        c = self.cfg
+        need = np.where(self.radar_hits_T > 0, c.confirm_hits, c.confirm_hits_sonar)
+        speed = np.linalg.norm(self.X_T4[:, 2:], axis=1)
+        recent = self.misses_T <= 1.0
+        coasting = (self.hits_T >= c.confirm_hits_sonar) & (speed <= c.coast_max_speed)
+        return (self.hits_T >= need) & (recent | coasting)
 
     def types(self) -> np.ndarray:
-        """TokenType per track: teammate by radar votes, surface when radar saw it, else submerged."""
+        """TokenType per track: teammate by radar size votes or by a hull-sized track moving faster
+        than any debris drifts; surface when radar saw it; else submerged."""
         t = np.full(self.n, int(TokenType.OBSTACLE_SUBMERGED), np.uint8)
         t[self.radar_hits_T > 0] = int(TokenType.OBSTACLE_SURFACE)
-        t[(self.radar_hits_T > 0) & (self.mate_votes_T > 0)] = int(TokenType.TEAMMATE)
+        speed = np.linalg.norm(self.X_T4[:, 2:], axis=1)
+        fast = (speed > self.cfg.teammate_min_speed) & (self.size_T <= self.cfg.teammate_size_m[1] + 1.0) & (self.hits_T >= 3)
+        t[((self.radar_hits_T > 0) & (self.mate_votes_T > 0)) | fast] = int(TokenType.TEAMMATE)
         return t
 
     def confidence(self) -> np.ndarray:
