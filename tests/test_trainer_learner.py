@@ -1,0 +1,119 @@
+"""Learner: double-Q targets per agent through the target mixer, IQL per-agent targets, schedules, configs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from services.mixer_trainer.config import AlgorithmConfig, TrainConfig
+from services.mixer_trainer.learner import Learner, agent_batch, beta_at, epsilon_at
+from services.mixer_trainer.replay import TransitionShape
+from services.policy.model import AgentConfig
+
+N, S = 3, 6
+AGENT_CFG = AgentConfig(feature_dims={"vision": 4, "sonar": 2, "state": 2}, crop_size=4, mlp_hidden=16)
+
+
+def sample_cols(b: int = 5, seed: int = 0) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    shape = TransitionShape(n_agents=N, feature_dim=8, state_dim=S, crop_size=4)
+    cols = {}
+    for name, (s, dtype) in shape.columns().items():
+        cols[name] = rng.random((b, *s)) > 0.3 if dtype == np.bool_ else rng.normal(size=(b, *s)).astype(dtype)
+    cols["actions"] = rng.integers(0, 9, (b, N)).astype(np.uint8)
+    cols["discount"] = np.array([0.9, 0.0, 0.81, 0.9, 0.5], np.float32)[:b]
+    return cols
+
+
+def manual_targets(learner: Learner, cols) -> tuple[torch.Tensor, torch.Tensor]:
+    b = len(cols["reward"])
+    with torch.no_grad():
+        q = learner.agent(agent_batch(cols)).view(b, N, -1)
+        q_taken = q.gather(-1, torch.as_tensor(cols["actions"].astype(np.int64)).unsqueeze(-1)).squeeze(-1)
+        best = learner.agent(agent_batch(cols, "next_")).view(b, N, -1).argmax(-1, keepdim=True)
+        q_next = learner.target_agent(agent_batch(cols, "next_")).view(b, N, -1).gather(-1, best).squeeze(-1)
+    return q_taken, q_next
+
+
+def test_qmix_td_error_uses_online_argmax_target_value_and_target_mixer():
+    torch.manual_seed(0)
+    learner = Learner(AlgorithmConfig(mixer="qmix"), "mlp", AGENT_CFG, N, S)
+    with torch.no_grad():  # make the target nets differ from the online ones, as after training
+        for p in list(learner.target_agent.parameters()) + list(learner.target_mixer.parameters()):
+            p.add_(torch.randn_like(p) * 0.3)
+    cols = sample_cols()
+    q_taken, q_next = manual_targets(learner, cols)
+    with torch.no_grad():
+        q_tot = learner.mixer(q_taken, torch.as_tensor(cols["state"])).squeeze(-1)
+        y = torch.as_tensor(cols["reward"]) + torch.as_tensor(cols["discount"]) * learner.target_mixer(q_next, torch.as_tensor(cols["next_state"])).squeeze(-1)
+    out = learner.update(cols, np.ones(5, np.float32))
+    np.testing.assert_allclose(out["td_abs"], (q_tot - y).abs().numpy(), rtol=1e-5, atol=1e-6)
+    assert learner.updates == 1
+
+
+def test_iql_regresses_each_agent_on_its_own_bootstrap():
+    torch.manual_seed(1)
+    learner = Learner(AlgorithmConfig(mixer="iql"), "mlp", AGENT_CFG, N, S)
+    assert learner.mixer is None
+    cols = sample_cols(seed=3)
+    q_taken, q_next = manual_targets(learner, cols)
+    y = torch.as_tensor(cols["reward"])[:, None] + torch.as_tensor(cols["discount"])[:, None] * q_next
+    out = learner.update(cols, np.ones(5, np.float32))
+    np.testing.assert_allclose(out["td_abs"], (q_taken - y).abs().mean(1).numpy(), rtol=1e-5, atol=1e-6)
+
+
+def test_soft_target_update_moves_targets_by_tau():
+    torch.manual_seed(2)
+    learner = Learner(AlgorithmConfig(mixer="vdn", tau=0.25), "mlp", AGENT_CFG, N, S)
+    before = [p.clone() for p in learner.target_agent.parameters()]
+    learner.update(sample_cols(), np.ones(5, np.float32))
+    for t0, t1, p in zip(before, learner.target_agent.parameters(), learner.agent.parameters()):
+        torch.testing.assert_close(t1, 0.75 * t0 + 0.25 * p)
+
+
+def test_gradient_norm_is_clipped():
+    torch.manual_seed(3)
+    learner = Learner(AlgorithmConfig(mixer="vdn", grad_clip_norm=1e-3, lr=1.0), "mlp", AGENT_CFG, N, S)
+    cols = sample_cols()
+    cols["reward"][:] = 1e4  # a huge TD error
+    before = [p.clone() for p in learner.agent.parameters()]
+    learner.update(cols, np.ones(5, np.float32))
+    # Adam's first step moves each weight by about lr whatever the gradient scale; clipping shows in the reported norm
+    assert any(not torch.equal(a, b) for a, b in zip(before, learner.agent.parameters()))
+    grads = [p.grad for p in learner.agent.parameters() if p.grad is not None]
+    assert torch.linalg.vector_norm(torch.stack([g.norm() for g in grads])) <= 1e-3 * 1.01
+
+
+def test_epsilon_anneals_from_one_to_point_zero_five_then_stays():
+    cfg = AlgorithmConfig()
+    assert epsilon_at(0, 1000, cfg) == 1.0
+    assert epsilon_at(250, 1000, cfg) == pytest.approx(0.525)
+    assert epsilon_at(500, 1000, cfg) == pytest.approx(0.05)
+    assert epsilon_at(900, 1000, cfg) == pytest.approx(0.05)
+    assert beta_at(0, 1000, cfg) == pytest.approx(0.4) and beta_at(1000, 1000, cfg) == pytest.approx(1.0)
+
+
+def test_config_round_trips_and_diffs_field_by_field(tmp_path):
+    a = TrainConfig()
+    b = a.with_overrides(["algorithm.lr=0.001", 'model.agent="mlp"', 'task.overrides={"n_usv": 2}'])
+    b.save(tmp_path / "c.json")
+    assert TrainConfig.load(tmp_path / "c.json") == b
+    assert a.diff(b) == ["algorithm.lr: 0.0005 -> 0.001", "task.overrides: {} -> {'n_usv': 2}", "model.agent: 'ggt' -> 'mlp'"]
+    with pytest.raises(ValueError, match="known field"):
+        a.with_overrides(["algorithm.learning_rate=1"])
+
+
+def test_every_config_field_has_a_docstring_line():
+    import ast
+    import inspect
+
+    from services.mixer_trainer import config
+
+    tree = ast.parse(inspect.getsource(config))
+    for cls in [n for n in tree.body if isinstance(n, ast.ClassDef) and n.name != "TrainConfig"]:
+        body = cls.body
+        for i, node in enumerate(body):
+            if isinstance(node, ast.AnnAssign):
+                nxt = body[i + 1] if i + 1 < len(body) else None
+                assert isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant), f"{cls.name}.{node.target.id} lacks a docstring"

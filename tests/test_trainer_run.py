@@ -1,0 +1,125 @@
+"""Whole runs on the real sim + perception: determinism, checkpoint resume, and `./fleet train` end to end."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from services.mixer_trainer.config import TrainConfig
+from services.mixer_trainer.trainer import CHECKPOINT, Trainer
+from services.perception.encoders import random_bundle, save_encoder_bundle
+
+TINY = [
+    'task.overrides={"episode_steps": 6}',
+    "task.n_envs=2",
+    "task.shard_records=5",
+    "experiment.budget_steps=36",  # 3 rounds of 2 worlds × 6 steps
+    "experiment.checkpoint_every=1000000",
+    "experiment.eval_episodes=0",
+    "algorithm.learning_starts=6",
+    "algorithm.batch_size=8",
+    'model.agent="ggt"',
+    'model.agent_overrides={"n_layers": 1, "d_model": 32, "ff_dim": 64, "q_hidden": 32}',
+]
+
+
+@pytest.fixture(scope="module")
+def encoders():
+    return random_bundle(0)
+
+
+def tiny_config(*extra: str) -> TrainConfig:
+    return TrainConfig().with_overrides(TINY + list(extra))
+
+
+def weights(trainer: Trainer) -> dict[str, torch.Tensor]:
+    sd = {f"agent.{k}": v for k, v in trainer.learner.agent.state_dict().items()}
+    sd.update({f"mixer.{k}": v for k, v in trainer.learner.mixer.state_dict().items()})
+    return sd
+
+
+def assert_same_run(a: Trainer, b: Trainer) -> None:
+    assert a.env_steps == b.env_steps and a.learner.updates == b.learner.updates
+    assert a.history == b.history  # exact floats
+    wa, wb = weights(a), weights(b)
+    assert wa.keys() == wb.keys()
+    for k in wa:
+        assert torch.equal(wa[k], wb[k]), k
+
+
+@pytest.fixture(scope="module")
+def reference_run(tmp_path_factory, encoders):
+    t = Trainer(tiny_config(), tmp_path_factory.mktemp("ref"), encoders=encoders)
+    t.train()
+    return t
+
+
+def test_same_seed_replays_the_same_run_exactly(reference_run, tmp_path, encoders):
+    again = Trainer(tiny_config(), tmp_path, encoders=encoders)
+    again.train()
+    assert reference_run.learner.updates > 10
+    assert_same_run(reference_run, again)
+    other = Trainer(tiny_config("experiment.seed=1"), tmp_path / "other", encoders=encoders)
+    other.train()
+    assert other.history != reference_run.history
+
+
+def test_resume_from_checkpoint_equals_the_uninterrupted_run(reference_run, tmp_path, encoders):
+    first = Trainer(tiny_config(), tmp_path, encoders=encoders)
+    first.train(stop_after_rounds=1)
+    saved = (tmp_path / CHECKPOINT).read_bytes()
+    first.train(stop_after_rounds=2)  # the run goes on, writes more shards, then "dies" ...
+    (tmp_path / CHECKPOINT).write_bytes(saved)  # ... leaving only the round-1 checkpoint behind
+    resumed = Trainer(tiny_config(), tmp_path, encoders=encoders)
+    assert resumed.resume() and resumed.env_steps == 12
+    resumed.train()
+    assert_same_run(reference_run, resumed)
+
+
+def test_resume_refuses_a_changed_config(reference_run, tmp_path, encoders):
+    first = Trainer(tiny_config(), tmp_path, encoders=encoders)
+    first.train(stop_after_rounds=1)
+    changed = Trainer(tiny_config("algorithm.lr=0.1"), tmp_path, encoders=encoders)
+    with pytest.raises(ValueError, match="algorithm.lr"):
+        changed.resume()
+
+
+def test_shards_of_a_run_hold_every_collected_transition(reference_run):
+    from services.mixer_trainer.shards import ShardReport, read_shards
+
+    report = ShardReport()
+    recs = list(read_shards([reference_run.out / "shards"], report))
+    assert len(recs) == reference_run.env_steps and report.skipped == 0
+    assert recs[0].obs_features.shape == (4, reference_run.shape.feature_dim)
+    assert {r.feature_spec for r in recs} == {reference_run.collector.feature_spec.id}
+    assert sum(r.truncated for r in recs) == len(reference_run.episodes) == 6
+
+
+def test_fleet_train_writes_a_loadable_bundle_with_its_eval_card(tmp_path, encoders):
+    from services.fleet.cli import main
+    from services.policy.bundle import Registry
+
+    enc = save_encoder_bundle(encoders, tmp_path / "enc.safetensors")
+    args = ["train", "--scenario", "simple", "--agent", "ggt", "--mixer", "qmix", "--seed", "0", "--budget-steps", "24",
+            "--out", str(tmp_path / "run"), "--registry", str(tmp_path / "models"), "--encoders", str(enc),
+            "--eval-episodes", "1", "--quiet", "--no-tensorboard", "--set", "experiment.log_every=4"]
+    for pair in TINY:
+        if not pair.startswith(("experiment.budget_steps", "experiment.eval_episodes")):
+            args += ["--set", pair]
+    assert main(args) == 0
+    bundle = Registry(tmp_path / "models").load("ggt-qmix-simple@1", expect_feature_spec=encoders.spec.id)
+    card = bundle.header["eval_card"]
+    assert card["seeds"] == [1000] and 0.0 <= card["summary"]["coverage_rate"]["mean"] <= 1.0
+    assert bundle.header["provenance"]["env_steps"] == 24
+    assert (tmp_path / "run" / "learning_curve.png").stat().st_size > 1000
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["model"]["agent"] == "ggt"
+    names = {line.split(",")[2] for line in (tmp_path / "run" / "metrics.csv").read_text().splitlines()[1:]}
+    assert {"charts/episodic_return", "charts/coverage", "charts/collisions", "losses/td_loss", "charts/SPS"} <= names
+    q = bundle.agent(__import__("services.policy.model", fromlist=["x"]).batch_from_arrays(
+        np.zeros((2, encoders.spec.total), np.float32), np.zeros((2, 16, 7), np.float32), np.ones((2, 16), bool)))
+    assert q.shape == (2, 9)
+    shutil.rmtree(tmp_path / "run" / "shards")
