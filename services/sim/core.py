@@ -255,7 +255,7 @@ class BatchedSim:
                 continue
             head = {"usv": usv, "seq": int(s["seq"][b, usv]), "stamp_s": float(s["stamp"][b, usv])}
             if stream == "nav":
-                x, y, hd, spd, vx, vy, en, ok = (float(v) for v in s["data"][b, usv])
+                x, y, hd, spd, vx, vy, en, ok = (float(v) for v in s["data"][b, usv].astype(np.float32))  # f32 on the wire
                 out[stream] = Nav(**head, x=x, y=y, heading=hd, speed=spd, vx=vx, vy=vy, energy=en, gps_valid=bool(ok))
             elif stream == "camera":
                 out[stream] = Camera(**head, image=s["data"][b, usv])

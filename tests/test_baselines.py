@@ -1,0 +1,85 @@
+"""Classical baselines: coverage in the simple scenario, and one core behind both entry points."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from protocol.messages import N_KIN, N_TOKENS, EntityFrame, TokenType
+from services.policy.baselines import Boustrophedon, Frontier, avoid, block_regions, make_policy
+from services.sim.config import make_config
+from services.sim.core import BatchedSim
+
+
+def _coverage(policy: str, steps: int, seed: int = 0) -> tuple[float, float]:
+    cfg = make_config("simple")
+    sim = BatchedSim(cfg, batch=2, seed=seed, sensors=("nav", "radar", "sonar"))
+    pol = make_policy(policy, cfg, batch=2)
+    for _ in range(steps):
+        sim.step(pol.act_sim(sim))
+    m = [sim.episode_metrics(b) for b in range(2)]
+    return float(np.mean([x["coverage_rate"] for x in m])), float(np.mean([x["collisions"] for x in m]))
+
+
+@pytest.mark.parametrize("policy", ["boustrophedon", "frontier"])
+def test_planners_cover_the_simple_harbour(policy):
+    cov, _ = _coverage(policy, 150)
+    rnd, _ = _coverage("random", 150)
+    assert cov > 0.45 and cov > 2 * rnd
+
+
+def test_avoidance_turns_off_a_blocked_heading():
+    cfg = make_config("simple")
+    nav = np.array([[100.0, 100.0, 0.0, 2.5, 2.5, 0.0, 1.0]])
+    kin = np.zeros((1, 15, N_KIN))
+    mask = np.zeros((1, 15), dtype=bool)
+    assert avoid(np.array([0.0]), nav, kin, mask, cfg)[0] == 1  # clear: go east
+    kin[0, 0, :] = [10.0, 0.0, 0, 0, 4.0, TokenType.OBSTACLE_SURFACE, 1.0]
+    mask[0, 0] = True
+    a = avoid(np.array([0.0]), nav, kin, mask, cfg)[0]
+    assert a in (3, 7)  # NE and SE pass 1 m from it (under the 4 m clearance): N or S are the nearest clear
+
+
+def test_block_regions_partition_the_grid_equally():
+    for n in (1, 4, 8, 6):
+        cfg = make_config("complex", n_usv=n)
+        reg = block_regions(cfg)
+        assert reg.shape == (n, *cfg.grid_shape)
+        assert np.all(reg.sum(axis=0) == 1)
+        sizes = reg.sum(axis=(1, 2))
+        assert sizes.max() - sizes.min() <= max(sizes) * 0.1
+
+
+def _frame(usv: int, nav: np.ndarray, kin: np.ndarray, mask: np.ndarray) -> EntityFrame:
+    k = np.zeros((N_TOKENS, N_KIN), np.float32)
+    m = np.zeros(N_TOKENS, bool)
+    t = np.full(N_TOKENS, TokenType.PAD, np.uint8)
+    k[0], m[0], t[0] = 0, True, TokenType.SELF
+    n = int(mask.sum())
+    k[1 : 1 + n] = kin[mask]
+    m[1 : 1 + n] = True
+    t[1 : 1 + n] = kin[mask][:, 5]
+    return EntityFrame(
+        usv=usv, seq=0, stamp_s=0.0, feature_spec="test", flags=0, features=np.zeros(4, np.float32),
+        kinematics=k, mask=m, types=t, nav=nav.astype(np.float32), coverage_crop=np.zeros((16, 16), np.float32),
+        stream_stamps_s=np.zeros(4),
+    )
+
+
+@pytest.mark.parametrize("cls", [Boustrophedon, Frontier])
+def test_decide_on_entity_frames_matches_the_in_sim_path(cls):
+    cfg = make_config("simple")
+    sim = BatchedSim(cfg, batch=1, seed=2, sensors=("nav", "radar", "sonar"))
+    in_sim, on_frames = cls(cfg, batch=1), cls(cfg, batch=1)
+    for _ in range(40):
+        nav, kin, mask = sim.vessel_view()
+        a_sim = in_sim.act_sim(sim)[0]
+        a_frames = on_frames.decide([_frame(i, nav[i], kin[i], mask[i]) for i in range(cfg.n_usv)])
+        assert np.array_equal(a_sim, a_frames)
+        sim.step(a_sim[None])
+
+
+def test_decide_refuses_frames_from_an_unknown_vessel():
+    cfg = make_config("simple")
+    with pytest.raises(ValueError, match="usv 9"):
+        Frontier(cfg).decide([_frame(9, np.zeros(7), np.zeros((15, N_KIN)), np.zeros(15, bool))])
