@@ -1,0 +1,60 @@
+"""`python -m services.perception --usv I`: one vessel's perception process (see service.py)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from services.fleet.zenoh_session import add_zenoh_arguments
+
+    p = argparse.ArgumentParser(prog="python -m services.perception", description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--usv", type=int, required=True, help="vessel index")
+    p.add_argument("--scenario", default="complex", help="scenario: map size and sensor specification")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="K=V", help="scenario override, e.g. n_usv=4 (repeatable)")
+    p.add_argument("--encoders", type=Path, default=None, help="encoder bundle (default: the shipped models/encoders/encoders.safetensors)")
+    p.add_argument("--grace-ms", type=float, default=50.0, help="wait for a step's remaining samples after its first one")
+    add_zenoh_arguments(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    import torch
+
+    from services.fleet.zenoh_session import client_settings
+    from services.perception.encoders import EncoderBundleError, load_encoder_bundle
+    from services.perception.pipeline import PerceptionPipeline
+    from services.perception.service import PerceptionService, PerceptionServiceConfig
+    from services.sim.config import make_config, parse_overrides
+
+    torch.set_num_threads(1)
+    try:
+        scenario = make_config(args.scenario, **parse_overrides(args.overrides))
+        pipe = PerceptionPipeline(args.usv, scenario.n_usv, scenario, load_encoder_bundle(args.encoders))
+    except (EncoderBundleError, ValueError) as exc:
+        print(f"perception {args.usv}: cannot start: {exc}", file=sys.stderr)
+        return 2
+    cfg = PerceptionServiceConfig(usv=args.usv, run=args.run, grace_s=args.grace_ms / 1e3, sonar_period=scenario.sonar_period)
+    service = PerceptionService(cfg, pipe, client_settings(args.router))
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    service.start()
+    try:
+        while not stop.wait(0.5):
+            pass
+    finally:
+        service.stop()
+    logging.getLogger("perception").info("perception %d stopped: %s", args.usv, dict(service.counters))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
