@@ -86,7 +86,7 @@ def test_gradient_norm_is_clipped():
 
 
 def test_epsilon_anneals_from_one_to_point_zero_five_then_stays():
-    cfg = AlgorithmConfig()
+    cfg = AlgorithmConfig(exploration_fraction=0.5)
     assert epsilon_at(0, 1000, cfg) == 1.0
     assert epsilon_at(250, 1000, cfg) == pytest.approx(0.525)
     assert epsilon_at(500, 1000, cfg) == pytest.approx(0.05)

@@ -35,8 +35,8 @@ class AlgorithmConfig:
     """Soft target update rate per learner update (target ← τ·online + (1-τ)·target)."""
     batch_size: int = 32
     """Transitions per update (each holds every agent's frame)."""
-    buffer_capacity: int = 60_000
-    """Replay capacity in transitions; larger than a full complex run collects, so nothing is evicted."""
+    buffer_capacity: int = 50_000
+    """Replay capacity in transitions: at least a full recipe run, so nothing is evicted (complex: ~33 kB each, 1.6 GB)."""
     per_alpha: float = 0.6
     """Priority exponent α (Schaul et al.)."""
     per_beta_start: float = 0.4
@@ -51,8 +51,8 @@ class AlgorithmConfig:
     """ε-greedy at the start."""
     eps_end: float = 0.05
     """ε-greedy after annealing."""
-    exploration_fraction: float = 0.5
-    """Share of the step budget over which ε anneals linearly (CleanRL's convention)."""
+    exploration_fraction: float = 0.3
+    """Share of the step budget over which ε anneals linearly (CleanRL's convention); short budgets need time to exploit."""
     mixing_embed_dim: int = 32
     """QMIX hidden width (pymarl default)."""
     hypernet_embed: int = 64
@@ -83,8 +83,9 @@ class ModelConfig:
 
     agent: str = "ggt"
     """Agent variant for `services.policy.model.build_agent`."""
-    agent_overrides: dict[str, Any] = field(default_factory=dict)
-    """Fields of `AgentConfig` to change (e.g. {"n_layers": 2}); feature dims come from perception."""
+    agent_overrides: dict[str, Any] = field(default_factory=lambda: {"d_model": 64, "ff_dim": 128, "q_hidden": 64})
+    """Fields of `AgentConfig` to change; feature dims come from perception. Default: the paper's 4 layers × 4
+    heads at half width (d_model 64), ~2× the updates/s of d_model 128 on this CPU (docs/training.md)."""
 
 
 @dataclass
@@ -93,7 +94,7 @@ class ExperimentConfig:
 
     seed: int = 0
     """Seeds torch, numpy and the simulator, once, up front."""
-    budget_steps: int = 40_000
+    budget_steps: int = 30_000
     """Environment steps (decision steps of one world) to collect in total."""
     out: str = ""
     """Run folder; empty means runs/<scenario>-<agent>-<mixer>-s<seed>."""

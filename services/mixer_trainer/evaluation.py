@@ -31,32 +31,12 @@ def greedy_actions(agent: torch.nn.Module) -> ActFn:
     return act
 
 
-def baseline_actions(name: str, scenario_cfg) -> ActFn:
-    """A classical baseline from `services.policy.baselines` (owned by the sim engineer)."""
-    from services.policy import baselines
+def baseline_actions(name: str, scenario_cfg, seed: int = 0) -> tuple[ActFn, Callable[[], None]]:
+    """(act, reset) of a classical baseline from `services.policy.baselines`, on entity frames."""
+    from services.policy.baselines import make_policy
 
-    make = getattr(baselines, "make_baseline", None) or getattr(baselines, "get_baseline", None)
-    if make is not None:
-        b = make(name, scenario_cfg) if _takes_two(make) else make(name)
-    else:
-        table = getattr(baselines, "BASELINES", {})
-        if name not in table:
-            raise ValueError(f"unknown baseline {name!r}; known: {sorted(table)}")
-        b = table[name](scenario_cfg) if callable(table[name]) else table[name]
-    return lambda frames: np.asarray(b.decide(list(frames)), dtype=np.int64).reshape(len(frames))
-
-
-def _take_count(fn) -> int:
-    import inspect
-
-    try:
-        return len(inspect.signature(fn).parameters)
-    except (TypeError, ValueError):
-        return 1
-
-
-def _takes_two(fn) -> bool:
-    return _take_count(fn) >= 2
+    planner = make_policy(name, scenario_cfg, batch=1, seed=seed)
+    return (lambda frames: np.asarray(planner.decide(list(frames)), dtype=np.int64)), planner.reset
 
 
 def run_episodes(

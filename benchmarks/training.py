@@ -1,0 +1,220 @@
+"""Training throughput and time-to-coverage (issue 5): collection, learner, shard reading, a short run.
+
+    .venv/bin/python benchmarks/training.py [--quick] [--wall-budget-s 600] [--encoders PATH]
+
+Measured, each against a baseline from the same run:
+1. collection agent-steps/s of the batched collector (sim + perception + GGT, ε-greedy)
+   per scenario and number of worlds, against the bare simulator stepping random actions;
+2. learner updates/s per agent variant (batch 32, 4 and 8 agents), against the mlp agent;
+3. transitions/s read from the shards just written, against `protocol.codec.decode` of the
+   same frames from memory (the reader's floor);
+4. a simple-scenario GGT-QMIX run under a fixed wall budget: wall time at which the
+   moving mean (5 episodes) of training-episode coverage first reaches 80 % and 90 %, or
+   the best coverage reached within the budget; against the boustrophedon baseline's
+   coverage on the same scenario.
+Prints a table and writes benchmarks/results/training.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from protocol.codec import decode, encode  # noqa: E402
+from protocol.messages import TransitionRecord  # noqa: E402
+from services.mixer_trainer.collector import Collector  # noqa: E402
+from services.mixer_trainer.config import AlgorithmConfig, TrainConfig  # noqa: E402
+from services.mixer_trainer.learner import Learner  # noqa: E402
+from services.mixer_trainer.replay import ReplayBuffer, TransitionShape  # noqa: E402
+from services.mixer_trainer.shards import ShardReport, read_shards  # noqa: E402
+from services.policy.model import AgentConfig, build_agent  # noqa: E402
+from services.sim.config import make_config  # noqa: E402
+from services.sim.core import BatchedSim  # noqa: E402
+
+
+def load_encoders(path: str | None):
+    from services.perception.encoders import EncoderBundleError, load_encoder_bundle, random_bundle
+
+    try:
+        return load_encoder_bundle(path), "shipped"
+    except EncoderBundleError:
+        return random_bundle(0), "random (no shipped encoder bundle found; same architecture and cost)"
+
+
+def bench_collection(scenario: str, n_envs: int, steps: int, encoders, agent_overrides: dict, shard_dir: Path) -> dict:
+    cfg = make_config(scenario)
+    col = Collector(cfg, n_envs, encoders, shard_dir=shard_dir, shard_records=10_000)
+    agent = build_agent("ggt", AgentConfig(feature_dims=dict(col.feature_spec.dims), **agent_overrides)).eval()
+    rng = np.random.default_rng(0)
+    col.begin(0)
+    col.step(agent, 1.0, rng)  # warm-up (lazy encoder runtime, allocations)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        col.step(agent, 0.5, rng)
+    dt = time.perf_counter() - t0
+    col.close()
+    sim = BatchedSim(cfg, batch=n_envs, seed=0, sensors=False)
+    t1 = time.perf_counter()
+    for _ in range(steps):
+        sim.step(rng.integers(0, 9, (n_envs, cfg.n_usv)))
+    dt_sim = time.perf_counter() - t1
+    agent_steps = steps * n_envs * cfg.n_usv
+    return {
+        "scenario": scenario,
+        "n_envs": n_envs,
+        "n_usv": cfg.n_usv,
+        "agent_steps_per_s": agent_steps / dt,
+        "env_steps_per_s": steps * n_envs / dt,
+        "baseline_bare_sim_agent_steps_per_s": agent_steps / dt_sim,
+    }
+
+
+def bench_learner(agent: str, n_agents: int, updates: int, agent_overrides: dict, feature_dims: dict, state_dim: int) -> dict:
+    shape = TransitionShape(n_agents=n_agents, feature_dim=sum(feature_dims.values()), state_dim=state_dim)
+    buf = ReplayBuffer(shape, 512)
+    rng = np.random.default_rng(0)
+    batch = {}
+    for name, (s, dtype) in shape.columns().items():
+        batch[name] = rng.random((512, *s)) > 0.3 if dtype == np.bool_ else rng.normal(size=(512, *s)).astype(dtype)
+    for k in ("kinematics", "next_kinematics"):
+        batch[k][..., 5] = rng.integers(0, 4, batch[k].shape[:-1])
+    batch["actions"] = rng.integers(0, 9, (512, n_agents)).astype(np.uint8)
+    batch["discount"][:] = 0.97
+    buf.add(batch)
+    alg = AlgorithmConfig()
+    learner = Learner(alg, agent, AgentConfig(feature_dims=feature_dims, **(agent_overrides if agent != "mlp" else {})), n_agents, state_dim)
+    idx, cols, w = buf.sample(alg.batch_size, 0.4, rng)
+    learner.update(cols, w)
+    t0 = time.perf_counter()
+    for _ in range(updates):
+        idx, cols, w = buf.sample(alg.batch_size, 0.4, rng)
+        out = learner.update(cols, w)
+        buf.update_priorities(idx, out["td_abs"])
+    dt = time.perf_counter() - t0
+    return {"agent": agent, "n_agents": n_agents, "batch_size": alg.batch_size, "updates_per_s": updates / dt, "params": sum(p.numel() for p in learner.agent.parameters())}
+
+
+def bench_shards(shard_dir: Path) -> dict:
+    report = ShardReport()
+    t0 = time.perf_counter()
+    recs = list(read_shards([shard_dir], report))
+    dt = time.perf_counter() - t0
+    frames = [encode(r) for r in recs]
+    t1 = time.perf_counter()
+    for f in frames:
+        decode(f, TransitionRecord)
+    dt_dec = time.perf_counter() - t1
+    size = sum(p.stat().st_size for p in shard_dir.rglob("*.mcap"))
+    return {
+        "records": len(recs),
+        "transitions_per_s": len(recs) / dt,
+        "baseline_decode_only_per_s": len(recs) / dt_dec,
+        "mb_per_s": size / dt / 1e6,
+        "bytes_per_record_on_disk": size / max(1, len(recs)),
+    }
+
+
+def bench_time_to_coverage(wall_budget_s: float, encoders, recipe: list[str], out_dir: Path) -> dict:
+    from services.mixer_trainer.evaluation import baseline_actions, run_episodes
+    from services.mixer_trainer.trainer import Trainer
+
+    cfg = TrainConfig().with_overrides(recipe + ['task.scenario="simple"', "experiment.budget_steps=10000000", "experiment.eval_episodes=0", "task.shards=false"])
+    trainer = Trainer(cfg, out_dir, encoders=encoders)
+    t0 = time.perf_counter()
+    curve = []  # (wall_s, env_steps, coverage)
+    reached: dict[str, float | None] = {"0.8": None, "0.9": None}
+    while time.perf_counter() - t0 < wall_budget_s:
+        trainer.train(stop_after_rounds=trainer.round + 1)
+        now = time.perf_counter() - t0
+        for ep in trainer.episodes[len(curve) :]:
+            curve.append((now, ep["env_steps"], ep["coverage_rate"]))
+        cov = np.array([c[2] for c in curve])
+        mean5 = float(cov[-5:].mean()) if len(cov) else 0.0
+        for k in reached:
+            if reached[k] is None and len(cov) >= 5 and mean5 >= float(k):
+                reached[k] = now
+    cov = np.array([c[2] for c in curve])
+    sim_cfg = make_config("simple")
+    act, reset = baseline_actions("boustrophedon", sim_cfg)
+    base = run_episodes(act, sim_cfg, [0, 1], encoders, reset_hook=reset)
+    return {
+        "wall_budget_s": wall_budget_s,
+        "env_steps": trainer.env_steps,
+        "updates": trainer.learner.updates,
+        "episodes": len(curve),
+        "wall_s_to_80pct": reached["0.8"],
+        "wall_s_to_90pct": reached["0.9"],
+        "best_mean5_coverage": float(max(np.convolve(cov, np.ones(5) / 5, "valid"), default=float(cov.mean()) if len(cov) else 0.0)),
+        "last_mean5_coverage": float(cov[-5:].mean()) if len(cov) else 0.0,
+        "baseline_boustrophedon_coverage": float(np.mean([r["coverage_rate"] for r in base])),
+        "curve": curve,
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="few steps per measurement (smoke)")
+    ap.add_argument("--wall-budget-s", type=float, default=600.0, help="wall budget of the simple-scenario training run (0 = skip)")
+    ap.add_argument("--encoders", default=None)
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    from services.mixer_trainer.config import ModelConfig
+
+    recipe_overrides = ModelConfig().agent_overrides
+    encoders, enc_note = load_encoders(args.encoders)
+    tmp = Path(tempfile.mkdtemp(prefix="bench-training-"))
+    steps = 3 if args.quick else 15
+    results: dict = {"machine": {"cpus": __import__("os").cpu_count(), "torch_threads": args.threads, "python": platform.python_version()}, "encoders": enc_note}
+    results["collection"] = [
+        bench_collection(s, e, steps, encoders, recipe_overrides, tmp / f"shards-{s}-{e}")
+        for s, e in (("simple", 4), ("complex", 1), ("complex", 2), ("complex", 4))
+    ]
+    results["shards"] = bench_shards(tmp)
+    feature_dims = dict(encoders.spec.dims)
+    n_up = 3 if args.quick else 10
+    state_dims = {n: BatchedSim(make_config(s), 1, 0, False).state_dim for s, n in (("simple", 4), ("complex", 8))}
+    results["learner"] = [
+        bench_learner(a, n, n_up, recipe_overrides, feature_dims, state_dims[n]) for a in ("mlp", "ggt", "transformer") for n in (4, 8)
+    ]
+    if args.wall_budget_s > 0:
+        results["time_to_coverage_simple"] = bench_time_to_coverage(args.wall_budget_s, encoders, [], tmp / "run")
+    shutil.rmtree(tmp, ignore_errors=True)
+
+    print(f"\nencoders: {enc_note}")
+    print(f"{'collection':<22}{'agent-steps/s':>15}{'env-steps/s':>13}{'bare sim (baseline)':>22}")
+    for r in results["collection"]:
+        print(f"{r['scenario'] + ' E=' + str(r['n_envs']):<22}{r['agent_steps_per_s']:>15.1f}{r['env_steps_per_s']:>13.2f}{r['baseline_bare_sim_agent_steps_per_s']:>22.0f}")
+    print(f"\n{'learner (batch 32)':<22}{'N':>4}{'updates/s':>12}{'params':>10}")
+    for r in results["learner"]:
+        print(f"{r['agent']:<22}{r['n_agents']:>4}{r['updates_per_s']:>12.2f}{r['params']:>10}")
+    s = results["shards"]
+    print(f"\nshards: {s['transitions_per_s']:.0f} transitions/s read ({s['mb_per_s']:.1f} MB/s, {s['bytes_per_record_on_disk']:.0f} B/record); decode-only baseline {s['baseline_decode_only_per_s']:.0f}/s")
+    if "time_to_coverage_simple" in results:
+        t = results["time_to_coverage_simple"]
+        print(
+            f"\nsimple GGT-QMIX, {t['wall_budget_s']:.0f} s wall: {t['env_steps']} env steps, {t['updates']} updates, {t['episodes']} episodes; "
+            f"80 %: {t['wall_s_to_80pct']}, 90 %: {t['wall_s_to_90pct']} (s; None = not reached); best 5-episode mean coverage "
+            f"{t['best_mean5_coverage']:.3f}; boustrophedon baseline {t['baseline_boustrophedon_coverage']:.3f}"
+        )
+    out = ROOT / "benchmarks" / "results" / "training.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=2) + "\n")
+    print(f"\nwrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,76 @@
+"""`./fleet eval`: held-out greedy episodes of a policy bundle or a classical baseline; mean ± std table.
+
+    ./fleet eval --bundle ggt-qmix-complex@1 --scenario complex --episodes 20 --seeds 1000-1019
+    ./fleet eval --bundle baseline:boustrophedon --scenario complex --episodes 20 --seeds 1000-1019
+
+Prints the table as Markdown and JSON (and writes both with --out). Learned policies act
+greedily (argmax Q, no safety shield, as in training); baselines see the same entity frames.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--bundle", required=True, help="NAME@VERSION in the registry, a bundle file, or baseline:NAME")
+    p.add_argument("--scenario", default="complex")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="scenario override (services.sim.config)")
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--seeds", default="1000-1019", help="held-out seeds: a range 1000-1019 or a list 1,2,3 (training seeds differ)")
+    p.add_argument("--registry", default="models", help="policy registry folder")
+    p.add_argument("--encoders", default=None, help="encoder bundle file (default: the shipped one)")
+    p.add_argument("--out", default=None, help="write <out>.json and <out>.md")
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from services.mixer_trainer.evaluation import (
+        baseline_actions,
+        greedy_actions,
+        markdown_table,
+        parse_seeds,
+        run_episodes,
+        summarize,
+    )
+    from services.perception.pipeline import load_encoder_bundle
+    from services.sim.config import make_config, parse_overrides
+
+    torch.set_num_threads(1)
+    seeds = parse_seeds(args.seeds)
+    if args.episodes > len(seeds):
+        print(f"eval: --episodes {args.episodes} but only {len(seeds)} seeds in {args.seeds!r}; give more seeds", file=sys.stderr)
+        return 2
+    seeds = seeds[: args.episodes]
+    cfg = make_config(args.scenario, **parse_overrides(args.set))
+    encoders = load_encoder_bundle(args.encoders)
+    reset = None
+    if args.bundle.startswith("baseline:"):
+        act, reset = baseline_actions(args.bundle.removeprefix("baseline:"), cfg)
+        name = args.bundle
+    else:
+        from services.policy.bundle import Registry
+
+        bundle = Registry(args.registry).load(args.bundle, expect_feature_spec=encoders.spec.id)
+        act, name = greedy_actions(bundle.agent), bundle.ref
+    t0 = time.perf_counter()
+
+    def show(row: dict) -> None:
+        print(f"eval: seed {row['seed']}: coverage {row['coverage_rate']:.3f}, collisions {row['collisions']}", file=sys.stderr)
+
+    rows = run_episodes(act, cfg, seeds, encoders, on_episode=show, reset_hook=reset)
+    summary = summarize(rows)
+    report = {"policy": name, "scenario": args.scenario, "overrides": args.set, "seeds": seeds, "summary": summary, "episodes": rows, "wall_s": round(time.perf_counter() - t0, 1)}
+    md = markdown_table(f"{name} on {args.scenario}", summary, len(rows))
+    print(md)
+    print(json.dumps({"policy": name, "scenario": args.scenario, "summary": summary}, indent=2))
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out + ".json").write_text(json.dumps(report, indent=2) + "\n")
+        Path(args.out + ".md").write_text(md + "\n")
+    return 0
