@@ -13,6 +13,7 @@ Rules 3 and 4 then pass the runtime safety shield (SHIELD_VETO when it changes t
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 import time
@@ -97,12 +98,13 @@ class BaselinePolicy:
         return scores, None
 
 
-def action_velocities(speed_m_s: float) -> np.ndarray:
+@functools.lru_cache(maxsize=8)
+def action_velocities(speed_m_s: float) -> torch.Tensor:
     """(9, 2) commanded ground velocity per action: hold = 0, action k ≥ 1 heads (k-1)·45°."""
     ang = np.arange(N_ACTIONS - 1) * (math.pi / 4)
     v = np.zeros((N_ACTIONS, 2), np.float32)
     v[1:, 0], v[1:, 1] = np.cos(ang) * speed_m_s, np.sin(ang) * speed_m_s
-    return v
+    return torch.from_numpy(v)
 
 
 def shield_margins(kin_BTK: torch.Tensor, valid_BT: torch.Tensor, cfg: ShieldConfig) -> np.ndarray:
@@ -111,7 +113,7 @@ def shield_margins(kin_BTK: torch.Tensor, valid_BT: torch.Tensor, cfg: ShieldCon
     Each contact keeps its ground velocity; Self takes the action's velocity. A contact whose
     range does not shrink within the horizon is never a threat (opening or matched speed).
     """
-    v_a = torch.as_tensor(action_velocities(cfg.cruise_speed_m_s))  # (A, 2)
+    v_a = action_velocities(cfg.cruise_speed_m_s)  # (A, 2)
     pos = kin_BTK[:, None, 1:, 0:2]  # (B, 1, T-1, 2)
     rel_v = ground_velocity(kin_BTK)[:, None, 1:] - v_a[None, :, None]  # (B, A, T-1, 2)
     tcpa, _, closing = cpa(pos.expand_as(rel_v), rel_v, 1e-3)
@@ -255,7 +257,8 @@ class Decider:
             batch = frames_to_batch([frames[i] for i in idx])
             pos = {int(j): k for k, j in enumerate(idx)}
             if learned:
-                sub = {k: v[[pos[i] for i in learned]] for k, v in batch.items()}
+                rows = [pos[i] for i in learned]
+                sub = batch if len(rows) == len(idx) else {k: v[rows] for k, v in batch.items()}
                 s, q = policy.evaluate([frames[i] for i in learned], sub)
                 scores[learned] = s
                 if q is not None:

@@ -146,8 +146,7 @@ def cooperative_intent(kin_BTK: torch.Tensor, valid_BT: torch.Tensor, crop_BCC: 
     heads = (cos >= math.cos(math.radians(cfg.intent_cone_deg))) & (dist <= reach)
     heads = heads & unexplored_BR.unsqueeze(1) & (agent & (speed >= cfg.min_agent_speed_m_s)).unsqueeze(2)
     shared = torch.einsum("bir,bjr->bij", heads.float(), heads.float()) > 0
-    eye = torch.eye(shared.shape[-1], dtype=torch.bool, device=shared.device)
-    return shared & ~eye
+    return shared & ~_eye(shared.shape[-1], shared.device)
 
 
 def build_trg(
@@ -166,7 +165,7 @@ def build_trg(
         coop = cooperative_intent(kin_BTK, valid, crop_BCC, cfg)
     else:
         coop = none
-    eye = torch.eye(t, dtype=torch.bool, device=valid.device) & valid.unsqueeze(-1)
+    eye = _eye(t, valid.device) & valid.unsqueeze(-1)
     return TRGEdges(collision=col, proximity=prox, cooperative=coop, adjacency=col | prox | coop | eye)
 
 
@@ -177,7 +176,7 @@ def attention_mask(adjacency_BTT: torch.Tensor, valid_BT: torch.Tensor) -> torch
     keeps softmax free of all -inf rows, which would turn into NaN.
     """
     t = adjacency_BTT.shape[-1]
-    eye = torch.eye(t, dtype=torch.bool, device=adjacency_BTT.device)
+    eye = _eye(t, adjacency_BTT.device)
     allowed = adjacency_BTT | (eye & ~valid_BT.bool().unsqueeze(-1))
     mask = torch.zeros(allowed.shape, dtype=torch.float32, device=allowed.device)
     return mask.masked_fill(~allowed, float("-inf"))
@@ -187,6 +186,11 @@ def padding_adjacency(valid_BT: torch.Tensor) -> torch.Tensor:
     """Every valid token sees every valid token ("Standard TransQMIX": padding mask only)."""
     v = valid_BT.bool()
     return v.unsqueeze(1) & v.unsqueeze(2)
+
+
+def _eye(t: int, device: torch.device) -> torch.Tensor:
+    # built as float, then compared: ONNX Runtime has no boolean EyeLike kernel
+    return torch.eye(t, device=device) > 0
 
 
 def _both_valid(valid_BT: torch.Tensor) -> torch.Tensor:
