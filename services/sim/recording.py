@@ -1,0 +1,170 @@
+"""MCAP recording of a fleet run: every bus sample as JSON with its schema, plus Foxglove views.
+
+Fleet messages (binary frames of `protocol.codec`) are written as `json` with their
+`jsonschema` (`protocol.codec.json_schema` / `to_json`), one channel per key; JSON payloads
+(fault events) go schemaless; anything else (bit-packed beacons) raw. The world also goes out
+as `foxglove.SceneUpdate` on `/foxglove/scene` (vessels, obstacles, in frame `map`), and the
+mixer's global state on `sim/state`, so a recording opens meaningfully in Foxglove and
+carries what a trainer needs.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap.writer import Writer
+
+from protocol.codec import REGISTRY, decode, json_schema, peek, to_json
+from protocol.errors import ProtocolError
+from protocol.messages import Truth
+
+SCENE_TOPIC = "/foxglove/scene"
+STATE_TOPIC = "sim/state"
+MAP_FRAME = "map"
+
+_VEC3 = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
+_QUAT = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
+_COLOR = {"type": "object", "properties": {k: {"type": "number"} for k in "rgba"}}
+_POSE = {"type": "object", "properties": {"position": _VEC3, "orientation": _QUAT}}
+_TIME = {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
+_PRIM = {"type": "object", "properties": {"pose": _POSE, "size": _VEC3, "color": _COLOR}}
+SCENE_UPDATE_SCHEMA: dict[str, Any] = {
+    "title": "foxglove.SceneUpdate",
+    "description": "An update to the entities displayed in a 3D scene (subset of Foxglove's schema that we fill).",
+    "type": "object",
+    "properties": {
+        "deletions": {"type": "array", "items": {"type": "object"}},
+        "entities": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "properties": {
+                    "timestamp": _TIME,
+                    "frame_id": {"type": "string"},
+                    "id": {"type": "string"},
+                    "lifetime": _TIME,
+                    "frame_locked": {"type": "boolean"},
+                    "metadata": {"type": "array", "items": {"type": "object"}},
+                    "arrows": {"type": "array", "items": {"type": "object"}},
+                    "cubes": {"type": "array", "items": _PRIM},
+                    "spheres": {"type": "array", "items": _PRIM},
+                    "cylinders": {"type": "array", "items": _PRIM},
+                    "lines": {"type": "array", "items": {"type": "object"}},
+                    "triangles": {"type": "array", "items": {"type": "object"}},
+                    "texts": {"type": "array", "items": {"type": "object"}},
+                    "models": {"type": "array", "items": {"type": "object"}},
+                },
+            },
+        },
+    },
+}
+STATE_SCHEMA: dict[str, Any] = {
+    "title": "usv_fleet.global_state",
+    "description": "The mixer's global state of the sim at a step (BatchedSim.global_state layout).",
+    "type": "object",
+    "properties": {"step": {"type": "integer"}, "episode": {"type": "integer"}, "state": {"type": "array", "items": {"type": "number"}}},
+}
+
+
+def _time(t_s: float) -> dict[str, int]:
+    sec = int(math.floor(t_s))
+    return {"sec": sec, "nsec": int(round((t_s - sec) * 1e9)) % 1_000_000_000}
+
+
+def _quat_z(yaw: float) -> dict[str, float]:
+    return {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2), "w": math.cos(yaw / 2)}
+
+
+def _entity(t_s: float, ident: str, **prims: list) -> dict[str, Any]:
+    base = {k: [] for k in ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models")}
+    base.update(prims)
+    return {
+        "timestamp": _time(t_s), "frame_id": MAP_FRAME, "id": ident, "lifetime": {"sec": 0, "nsec": 0},
+        "frame_locked": False, "metadata": [], **base,
+    }
+
+
+def scene_update(truth: Truth, t_s: float, usv_radius: float = 2.0) -> dict[str, Any]:
+    """Foxglove SceneUpdate of the world: a cube + label per vessel, a cylinder per obstacle."""
+    entities = []
+    for i, (x, y, hdg, *_rest) in enumerate(np.asarray(truth.usv, dtype=float)):
+        pose = {"position": {"x": x, "y": y, "z": 0.5}, "orientation": _quat_z(hdg)}
+        cube = {"pose": pose, "size": {"x": 2 * usv_radius, "y": usv_radius, "z": 1.0}, "color": {"r": 0.95, "g": 0.95, "b": 1.0, "a": 1.0}}
+        text = {
+            "pose": {"position": {"x": x, "y": y, "z": 3.0}, "orientation": _quat_z(0.0)}, "billboard": True,
+            "font_size": 14.0, "scale_invariant": True, "color": {"r": 1, "g": 1, "b": 1, "a": 1}, "text": f"usv {i}",
+        }
+        entities.append(_entity(t_s, f"usv/{i}", cubes=[cube], texts=[text]))
+    cyl = []
+    for x, y, r, _vx, _vy, sub in np.asarray(truth.obstacles, dtype=float):
+        colour = {"r": 0.4, "g": 0.3, "b": 0.8, "a": 0.5} if sub else {"r": 0.6, "g": 0.35, "b": 0.15, "a": 0.9}
+        z = -1.5 if sub else 0.5
+        cyl.append({
+            "pose": {"position": {"x": x, "y": y, "z": z}, "orientation": _quat_z(0.0)},
+            "size": {"x": 2 * r, "y": 2 * r, "z": 1.0}, "bottom_scale": 1.0, "top_scale": 1.0, "color": colour,
+        })
+    entities.append(_entity(t_s, "obstacles", cylinders=cyl))
+    return {"deletions": [], "entities": entities}
+
+
+class McapRecorder:
+    """Writes bus samples and Foxglove views to one MCAP file; `close()` writes the index."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = self.path.open("wb")
+        self._writer = Writer(self._file)
+        self._writer.start(profile="", library="usv-fleet-twin sim")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[tuple[str, str], int] = {}
+        self._seq = 0
+        self.count = 0
+
+    def _schema(self, name: str, schema: dict | None) -> int:
+        if schema is None:
+            return 0
+        if name not in self._schemas:
+            self._schemas[name] = self._writer.register_schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())
+        return self._schemas[name]
+
+    def _channel(self, topic: str, encoding: str, schema_name: str, schema: dict | None) -> int:
+        key = (topic, schema_name)
+        if key not in self._channels:
+            self._channels[key] = self._writer.register_channel(topic=topic, message_encoding=encoding, schema_id=self._schema(schema_name, schema))
+        return self._channels[key]
+
+    def _write(self, channel: int, t_s: float, data: bytes) -> None:
+        ns = max(int(round(t_s * 1e9)), 0)
+        self._seq += 1
+        self._writer.add_message(channel, log_time=ns, data=data, publish_time=ns, sequence=self._seq)
+        self.count += 1
+
+    def write_json(self, topic: str, schema_name: str, schema: dict | None, obj: Any, t_s: float) -> None:
+        self._write(self._channel(topic, "json", schema_name, schema), t_s, json.dumps(obj).encode())
+
+    def write_sample(self, topic: str, payload: bytes, t_s: float) -> None:
+        """One bus sample: a fleet frame as JSON with its schema, JSON text schemaless, else raw bytes."""
+        try:
+            type_id, _ = peek(payload)
+            cls = REGISTRY[type_id]
+            msg = decode(payload, expect=cls)
+        except (ProtocolError, KeyError):
+            try:
+                obj = json.loads(payload)
+            except (ValueError, UnicodeDecodeError):
+                self._write(self._channel(topic, "application/octet-stream", "", None), t_s, bytes(payload))
+                return
+            self.write_json(topic, "", None, obj, t_s)
+            return
+        self.write_json(topic, f"usv_fleet.{cls.SPEC.name}", json_schema(cls), to_json(msg), t_s)
+
+    def close(self) -> None:
+        if self._file.closed:
+            return
+        self._writer.finish()
+        self._file.close()

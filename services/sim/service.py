@@ -1,0 +1,219 @@
+"""Zenoh wiring of the sim: one world of `BatchedSim`, ticked in lockstep or on the wall clock.
+
+Writes  Keys.sensor(i, s)   Nav / Camera / Sonar / Radar of vessel i when due (after sensor faults)
+        Keys.truth()        Truth, every step
+        Keys.sim_clock()    Clock, every step, after that step's sensor samples
+Reads   Keys.all_actions()  Action of every vessel; `seq` = the step it is for
+        Keys.sim_control()  JSON sensor-stream faults from the fault injector
+        Keys.alive_all()    liveliness of the fleet's processes (logged)
+Token   Keys.alive("sim")
+Records (--record FILE.mcap) every sample under fleet/<run>/, plus /foxglove/scene and sim/state.
+
+Zenoh callbacks only enqueue; the main loop does all the work.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import zenoh
+
+from protocol import ProtocolError, decode, encode
+from protocol.keys import SENSOR_STREAMS, Keys
+from protocol.messages import Action, Clock
+from services.fleet.zenoh_session import ZenohSettings, open_session
+from services.sim.config import ScenarioConfig
+from services.sim.core import BatchedSim
+from services.sim.lockstep import ActionBook, SensorFaults
+from services.sim.recording import (
+    SCENE_TOPIC,
+    SCENE_UPDATE_SCHEMA,
+    STATE_SCHEMA,
+    STATE_TOPIC,
+    McapRecorder,
+    scene_update,
+)
+
+log = logging.getLogger("sim")
+POLL_S = 0.002
+
+
+@dataclass
+class SimServiceConfig:
+    """How the sim service runs (the world itself is the ScenarioConfig)."""
+
+    run: str = "default"
+    mode: str = "lockstep"
+    """lockstep: advance when every vessel has acted or `deadline_s` passed; realtime: `rate` steps per second."""
+    rate: float = 5.0
+    """Realtime decision steps per wall second (DESIGN §2: 5, i.e. 10x real time at 2 s steps)."""
+    deadline_s: float = 1.0
+    """Lockstep: wall seconds to wait for a tick's actions before the failsafe takes the missing ones."""
+    episodes: int = 1
+    """Episodes to run; 0 = until stopped."""
+    seed: int = 0
+    record: str | None = None
+    """MCAP file to record to."""
+
+
+class SimService:
+    """`start()`, `run(stop_event)` -> per-episode metrics, `close()`."""
+
+    def __init__(self, scenario: ScenarioConfig, cfg: SimServiceConfig, zenoh_settings: ZenohSettings) -> None:
+        if cfg.mode not in ("lockstep", "realtime"):
+            raise ValueError(f"mode {cfg.mode!r} must be lockstep or realtime")
+        self.scenario, self.cfg = scenario, cfg
+        self.keys = Keys(cfg.run)
+        self.sim = BatchedSim(scenario, batch=1, seed=cfg.seed, sensors=True)
+        self.book = ActionBook(scenario.n_usv)
+        self.faults = SensorFaults()
+        self._settings = zenoh_settings
+        self._inbox: queue.Queue = queue.Queue()
+        self._rec_q: queue.Queue = queue.Queue()
+        self.recorder = McapRecorder(cfg.record) if cfg.record else None
+        self.episode = 0
+        self.failsafe_holds = 0
+        self._session = None
+        self._entities: list = []
+
+    # ------------------------------------------------------------------ wiring
+    def start(self) -> None:
+        s = self._session = open_session(self._settings)
+        k, n = self.keys, self.scenario.n_usv
+        self._pub = {(i, st): s.declare_publisher(k.sensor(i, st)) for i in range(n) for st in SENSOR_STREAMS}
+        self._pub_truth = s.declare_publisher(k.truth())
+        self._pub_clock = s.declare_publisher(k.sim_clock())
+        self._entities = [
+            *self._pub.values(), self._pub_truth, self._pub_clock,
+            s.declare_subscriber(k.all_actions(), lambda smp: self._inbox.put(("action", smp.payload.to_bytes()))),
+            s.declare_subscriber(k.sim_control(), lambda smp: self._inbox.put(("control", smp.payload.to_bytes()))),
+            s.liveliness().declare_subscriber(k.alive_all(), lambda smp: self._inbox.put(("alive", (str(smp.key_expr), smp.kind)))),
+            s.liveliness().declare_token(k.alive("sim")),
+        ]
+        if self.recorder is not None:
+            self._entities.append(s.declare_subscriber(f"{k.root}/**", lambda smp: self._rec_q.put((str(smp.key_expr), smp.payload.to_bytes()))))
+        log.info("sim: %s, %d vessels, %s mode, run %s", self.scenario.name, n, self.cfg.mode, self.cfg.run)
+
+    def close(self) -> None:
+        if self._session is not None:
+            self._drain_recording()
+            for ent in self._entities:
+                ent.undeclare()
+            self._session.close()
+            self._session = None
+        if self.recorder is not None:
+            self.recorder.close()
+
+    # ------------------------------------------------------------------ loop
+    def run(self, stop: threading.Event) -> list[dict]:
+        """Run the configured episodes (or until `stop`); returns each finished episode's metrics."""
+        results = []
+        while not stop.is_set() and (self.cfg.episodes == 0 or self.episode < self.cfg.episodes):
+            if self.episode > 0:
+                self.sim.reset()
+            self.book = ActionBook(self.scenario.n_usv)
+            self.failsafe_holds = 0
+            metrics = self._episode(stop)
+            if metrics is None:  # stopped mid-episode: report what it did so far
+                m = self.sim.episode_metrics(0)
+                print(f"[sim] episode {self.episode} stopped at step {m['steps']}: " + _fmt(m), flush=True)
+                break
+            metrics.update(episode=self.episode, failsafe_holds=self.failsafe_holds, **{f"actions_{k}": v for k, v in self.book.counts.items()})
+            results.append(metrics)
+            print(f"[sim] episode {self.episode}: " + _fmt(metrics), flush=True)
+            self.episode += 1
+        return results
+
+    def _episode(self, stop: threading.Event) -> dict | None:
+        period = 1.0 / self.cfg.rate
+        t0 = time.monotonic()
+        done = False
+        self._publish(done)
+        while not done:
+            tick = self.sim.step_index
+            deadline = (t0 + (tick + 1) * period) if self.cfg.mode == "realtime" else time.monotonic() + self.cfg.deadline_s
+            while time.monotonic() < deadline:
+                if stop.is_set():
+                    return None
+                self._handle_inbox(tick)
+                if self.cfg.mode == "lockstep" and self.book.complete():
+                    break
+            actions, failsafe = self.book.resolve()
+            self.failsafe_holds += int(failsafe.sum())
+            res = self.sim.step(actions[None])
+            done = bool(res.done_B[0] or res.truncated_B[0])
+            self._publish(done)
+        return self.sim.episode_metrics(0)
+
+    def _handle_inbox(self, tick: int) -> None:
+        try:
+            kind, payload = self._inbox.get(timeout=POLL_S)
+        except queue.Empty:
+            return
+        if kind == "action":
+            try:
+                a = decode(payload, expect=Action)
+            except ProtocolError as exc:
+                self.book.counts["invalid"] += 1
+                log.warning("sim: refused an action frame: %s", exc)
+                return
+            self.book.offer(int(a.usv), int(a.seq), int(a.action), tick)
+        elif kind == "control":
+            self.faults.command(payload)
+            while self.faults.errors:
+                log.warning("sim: %s", self.faults.errors.pop(0))
+        elif kind == "alive":
+            key, sample_kind = payload
+            service, index = key.split("/")[-2:] if key.count("/") >= 1 else (key, "")
+            if service != "sim":
+                log.info("sim: %s %s %s", service, index, "up" if sample_kind == zenoh.SampleKind.PUT else "lost")
+
+    def _publish(self, done: bool) -> None:
+        sim, t = self.sim, self.sim.time_s
+        for i, msgs in enumerate(sim.sensor_messages_batch(0)):
+            for stream, msg in msgs.items():
+                if msg is not None and (msg := self.faults.filter(t, i, stream, msg)) is not None:
+                    self._pub[(i, stream)].put(encode(msg))
+        for i, stream, msg in self.faults.due(t):
+            self._pub[(i, stream)].put(encode(msg))
+        truth = sim.truth(0)
+        self._pub_truth.put(encode(truth))
+        self._pub_clock.put(encode(Clock(step=sim.step_index, stamp_s=t, episode=self.episode, done=done)))
+        if self.recorder is not None:
+            t_rec = self._record_time(t)
+            self.recorder.write_json(SCENE_TOPIC, "foxglove.SceneUpdate", SCENE_UPDATE_SCHEMA, scene_update(truth, t_rec, self.scenario.usv_radius), t_rec)
+            state = {"step": sim.step_index, "episode": self.episode, "state": sim.global_state()[0].astype(float).tolist()}
+            self.recorder.write_json(STATE_TOPIC, STATE_SCHEMA["title"], STATE_SCHEMA, state, t_rec)
+            self._drain_recording()
+
+    def _record_time(self, t_s: float) -> float:
+        """Recording time: sim time, episodes laid end to end so the log never runs backwards."""
+        return self.episode * (self.scenario.episode_steps + 1) * self.scenario.dt + t_s
+
+    def _drain_recording(self) -> None:
+        if self.recorder is None:
+            return
+        t_rec = self._record_time(self.sim.time_s)
+        while True:
+            try:
+                key, payload = self._rec_q.get_nowait()
+            except queue.Empty:
+                return
+            self.recorder.write_sample(key, payload, t_rec)
+
+
+def _fmt(metrics: dict) -> str:
+    return ", ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}" for k, v in metrics.items())
+
+
+def metrics_summary(results: list[dict]) -> str:
+    """One line of mean metrics over episodes, for the final print."""
+    if not results:
+        return "no episode finished"
+    keys = ("coverage_rate", "collisions", "synergy", "path_efficiency", "energy")
+    return ", ".join(f"{k}={np.mean([r[k] for r in results]):.3f}" for k in keys)
