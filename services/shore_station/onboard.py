@@ -8,6 +8,7 @@ back. Pure: no I/O, no clock of its own; everything is driven by the frame's sim
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +32,25 @@ from protocol.beacon import (
 from protocol.messages import NAV_COLUMNS, ActionFlag, EntityFrame, StreamFlag
 
 _NAV = {name: i for i, name in enumerate(NAV_COLUMNS)}
+_STAMP = struct.Struct("<d")
+
+
+def stamp_attachment(stamp_s: float) -> bytes:
+    """Zenoh attachment carrying the sim time a frame goes on air (f64 LE).
+
+    Emulation metadata, not radio payload: the link emulator sits at the shore, so it needs to
+    know when the vessel would have keyed the radio. Publish with
+    `session.put(keys.beacon(i), out.frame, attachment=stamp_attachment(out.stamp_s))`.
+    """
+    return _STAMP.pack(float(stamp_s))
+
+
+def parse_stamp_attachment(raw: bytes | None) -> float | None:
+    """Inverse of `stamp_attachment`; None when absent or malformed (the shore then uses its clock)."""
+    if raw is None or len(raw) != _STAMP.size:
+        return None
+    (v,) = _STAMP.unpack(raw)
+    return v if math.isfinite(v) else None
 
 
 @dataclass(frozen=True)

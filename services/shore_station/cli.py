@@ -1,0 +1,67 @@
+"""`./fleet shore` and `python -m services.shore_station`: the station alone against a running fleet."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from services.fleet.zenoh_session import add_zenoh_arguments
+
+    add_zenoh_arguments(p)
+    p.add_argument("--n-usv", type=int, default=4, help="vessels in the fleet (beacon v1 carries up to 128)")
+    p.add_argument("--scenario", default=None, help="take the harbour size from this sim scenario (simple, complex)")
+    p.add_argument("--harbour", type=float, nargs=2, default=(300.0, 300.0), metavar=("W", "H"),
+                   help="harbour size in metres (local ENU) when no --scenario is given")  # fmt: skip
+    p.add_argument("--map-host", default="127.0.0.1", help="address the viser map binds (0.0.0.0 to share it)")
+    p.add_argument("--map-port", type=int, default=8080, help="map port (0 = any free port; -1 = no map)")
+    p.add_argument("--api-host", default="127.0.0.1", help="address the API binds")
+    p.add_argument("--api-port", type=int, default=8000, help="API port (0 = any free port; -1 = no API)")
+    p.add_argument("--faults", type=Path, default=None, help="YAML fault scenario (see services/shore_station/link.py)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the link emulators")
+    p.add_argument("--bandwidth-bps", type=float, default=5000.0, help="per-vessel link cap, bit/s")
+    p.add_argument("--latency-s", type=float, default=0.15, help="one-way link latency, sim seconds")
+    p.add_argument("--loss", type=float, default=0.0, help="independent frame loss probability")
+
+
+def run(args: argparse.Namespace) -> int:
+    from services.fleet.zenoh_session import client_settings
+    from services.shore_station.link import LinkParams, parse_faults
+    from services.shore_station.picture import PictureConfig
+    from services.shore_station.service import ServiceOptions, serve
+    from services.shore_station.station import StationConfig
+
+    if not 1 <= args.n_usv <= 128:
+        raise SystemExit(f"--n-usv {args.n_usv}: the beacon v1 layout carries vessels 0..127")
+    w, h = args.harbour
+    picture = PictureConfig(harbour_w_m=w, harbour_h_m=h)
+    if args.scenario:
+        from services.sim.config import make_config
+
+        cfg = make_config(args.scenario)
+        picture = PictureConfig(harbour_w_m=cfg.map_w, harbour_h_m=cfg.map_h, cell_m=cfg.cell_m,
+                                swath_radius_m=cfg.swath_radius)  # fmt: skip
+    try:
+        link = LinkParams(bandwidth_bps=args.bandwidth_bps, latency_s=args.latency_s, loss=args.loss).validate()
+        faults = tuple(parse_faults(args.faults)) if args.faults else ()
+    except (ValueError, OSError) as exc:
+        raise SystemExit(f"shore: {exc}") from exc
+    opts = ServiceOptions(
+        zenoh=client_settings(args.router),
+        run=args.run,
+        station=StationConfig(n_usv=args.n_usv, seed=args.seed, link=link, picture=picture),
+        faults=faults,
+        map_host=args.map_host,
+        map_port=None if args.map_port < 0 else args.map_port,
+        api_host=args.api_host,
+        api_port=None if args.api_port < 0 else args.api_port,
+    )
+    return serve(opts)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m services.shore_station", description=__doc__,
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)  # fmt: skip
+    add_arguments(p)
+    return run(p.parse_args(argv))

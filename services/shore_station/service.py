@@ -1,0 +1,172 @@
+"""Zenoh wiring of the shore station: frames in, link emulation, picture, map, API, commands out.
+
+Reads:  `Keys.all_beacons()`, `Keys.all_status()` (raw `protocol.beacon` frames, sim stamp in
+        the attachment), `Keys.sim_clock()` (`Clock`), `Keys.truth()` (`Truth`, overlay only).
+Writes: `Keys.shore_command(i)` (`ShoreCommand`, after the downlink emulator),
+        liveliness token `Keys.alive("shore")`.
+Subscribers use FIFO/ring channels drained by one loop thread; nothing blocks in a callback.
+"""
+
+from __future__ import annotations
+
+import signal
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+
+import zenoh
+
+from protocol.codec import decode
+from protocol.errors import ProtocolError
+from protocol.keys import Keys, parse_usv
+from protocol.messages import Clock, Truth
+from services.fleet.zenoh_session import ZenohSettings, open_session
+from services.shore_station.link import FaultEvent
+from services.shore_station.onboard import parse_stamp_attachment
+from services.shore_station.station import Station, StationConfig
+
+
+@dataclass(frozen=True)
+class ServiceOptions:
+    """Where the station listens and what it talks to."""
+
+    zenoh: ZenohSettings
+    run: str = "default"
+    station: StationConfig = field(default_factory=StationConfig)
+    faults: tuple[FaultEvent, ...] = ()
+    map_host: str = "127.0.0.1"
+    map_port: int | None = 8080
+    """None: no map (benchmarks of the bare picture)."""
+    api_host: str = "127.0.0.1"
+    api_port: int | None = 8000
+    """None: no API."""
+    loop_period_s: float = 0.02
+    """Loop tick: 50 Hz keeps the emulated latency honest to ~20 ms of wall time."""
+
+
+class ShoreService:
+    """`with ShoreService(opts) as svc: svc.run(stop_event)` — or call `svc.step()` yourself."""
+
+    def __init__(self, opts: ServiceOptions, wall=time.monotonic) -> None:
+        self.opts = opts
+        self.wall = wall
+        self.keys = Keys(opts.run)
+        self.station = Station(opts.station)
+        for ev in opts.faults:
+            self.station.links.apply(ev)
+        self.session: zenoh.Session | None = None
+        self.map = None
+        self.api_server = None
+        self.api_url: str | None = None
+        self.errors: dict[str, int] = {}
+
+    # ---------------------------------------------------------------- lifecycle
+    def __enter__(self) -> ShoreService:
+        self.session = open_session(self.opts.zenoh)
+        try:
+            s, k = self.session, self.keys
+            self._beacons = s.declare_subscriber(k.all_beacons(), zenoh.handlers.FifoChannel(8192))
+            self._status = s.declare_subscriber(k.all_status(), zenoh.handlers.FifoChannel(1024))
+            self._clock = s.declare_subscriber(k.sim_clock(), zenoh.handlers.RingChannel(64))
+            self._truth = s.declare_subscriber(k.truth(), zenoh.handlers.RingChannel(2))
+            self._token = s.liveliness().declare_token(k.alive("shore"))
+            self._pubs = {i: s.declare_publisher(k.shore_command(i)) for i in range(self.station.n_usv)}
+            if self.opts.map_port is not None:
+                from services.shore_station.map import ShoreMap
+
+                self.map = ShoreMap(self.station, self.opts.map_host, self.opts.map_port, wall=self.wall)
+            if self.opts.api_port is not None:
+                self._start_api()
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.api_server is not None:
+            self.api_server.should_exit = True
+            self._api_thread.join(timeout=5)
+            self.api_server = None
+        if self.map is not None:
+            self.map.close()
+            self.map = None
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+    def _start_api(self) -> None:
+        import uvicorn
+
+        from services.shore_station.api import create_app
+
+        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind((self.opts.api_host, self.opts.api_port))
+        host, port = sock.getsockname()[:2]
+        self.api_url = f"http://{host}:{port}"
+        app = create_app(self.station, wall=self.wall, zenoh_ok=lambda: self.session is not None,
+                         map_url=self.map.url if self.map else None)  # fmt: skip
+        self.api_server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="off"))
+        self._api_thread = threading.Thread(target=self.api_server.run, kwargs={"sockets": [sock]}, daemon=True)
+        self._api_thread.start()
+        deadline = time.monotonic() + 10
+        while not self.api_server.started and time.monotonic() < deadline:
+            time.sleep(0.01)
+
+    # ---------------------------------------------------------------- loop
+    def step(self) -> int:
+        """Drain the subscribers, advance the links, publish commands, refresh the map. Returns frames taken."""
+        st, wall = self.station, self.wall()
+        n = 0
+        while (sample := self._clock.try_recv()) is not None:
+            try:
+                st.on_clock(decode(sample.payload.to_bytes(), Clock).stamp_s, wall)
+            except ProtocolError as exc:
+                self._count(exc)
+        while (sample := self._truth.try_recv()) is not None:
+            try:
+                st.on_truth(decode(sample.payload.to_bytes(), Truth), wall)
+            except ProtocolError as exc:
+                self._count(exc)
+        for sub in (self._beacons, self._status):
+            while (sample := sub.try_recv()) is not None:
+                n += 1
+                try:
+                    usv = parse_usv(str(sample.key_expr))
+                except ValueError as exc:
+                    self._count(exc)
+                    continue
+                att = sample.attachment
+                stamp = parse_stamp_attachment(att.to_bytes() if att is not None else None)
+                st.on_uplink(usv, sample.payload.to_bytes(), stamp, wall)
+        for usv, frame in st.tick(wall):
+            if usv in self._pubs:
+                self._pubs[usv].put(frame)
+        if self.map is not None:
+            self.map.update(wall)
+        return n
+
+    def _count(self, exc: Exception) -> None:
+        kind = type(exc).__name__
+        self.errors[kind] = self.errors.get(kind, 0) + 1
+
+    def run(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            t0 = time.monotonic()
+            self.step()
+            stop.wait(max(0.0, self.opts.loop_period_s - (time.monotonic() - t0)))
+
+
+def serve(opts: ServiceOptions) -> int:
+    """Run until SIGINT/SIGTERM, printing the map and API URLs."""
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    with ShoreService(opts) as svc:
+        print(f"shore: map  {svc.map.url if svc.map else '(off)'}", flush=True)
+        print(f"shore: API  {svc.api_url or '(off)'}  (OpenAPI at {svc.api_url}/docs)", flush=True)
+        print(f"shore: {svc.station.n_usv} vessels, run {opts.run!r}, router {', '.join(opts.zenoh.connect)}", flush=True)
+        svc.run(stop)
+    print("shore: stopped", flush=True)
+    return 0

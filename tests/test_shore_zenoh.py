@@ -1,0 +1,68 @@
+"""The station over a real Zenoh router: a fake vessel's beacons reach the picture and the API; commands go out."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+import urllib.request
+
+import zenoh
+
+from protocol.beacon import Mode
+from protocol.codec import decode, encode
+from protocol.keys import Keys
+from protocol.messages import Clock, Command, ShoreCommand
+from services.fleet.zenoh_session import client_settings
+from services.shore_station.link import LinkParams
+from services.shore_station.onboard import OnboardReporter, stamp_attachment
+from services.shore_station.service import ServiceOptions, ShoreService
+from services.shore_station.station import StationConfig
+from tests.test_shore_picture import make_frame
+
+
+def test_fake_vessel_beacons_over_a_router_reach_the_picture_and_commands_come_back(zenoh_router, zenoh_client, run_name):
+    keys = Keys(run_name)
+    opts = ServiceOptions(
+        zenoh=client_settings(zenoh_router), run=run_name, map_port=None, api_port=0,
+        station=StationConfig(n_usv=2, link=LinkParams(latency_s=0.1, jitter_s=0.0)),
+    )  # fmt: skip
+    commands = zenoh_client.declare_subscriber(keys.shore_command(1), zenoh.handlers.FifoChannel(16))
+    alive = zenoh_client.liveliness().declare_subscriber(keys.alive("shore"), history=True)
+    stop = threading.Event()
+    with ShoreService(opts) as svc:
+        loop = threading.Thread(target=svc.run, args=(stop,), daemon=True)
+        loop.start()
+        try:
+            rep = OnboardReporter(1)
+            for k in range(15):  # 30 s of sim time at 10x: a tick every 0.2 s of wall time
+                t = 2.0 * k
+                zenoh_client.put(keys.sim_clock(), encode(Clock(step=k, stamp_s=t, episode=0, done=False)))
+                for o in rep.step(make_frame(1, t, 50 + t, 60), mode=Mode.COVERAGE, coverage=0.1, bundle="ggt-v7"):
+                    key = keys.beacon(1) if o.kind == "beacon" else keys.status(1)
+                    zenoh_client.put(key, o.frame, attachment=stamp_attachment(o.stamp_s))
+                time.sleep(0.2)
+            deadline = time.monotonic() + 5
+            while time.monotonic() < deadline:
+                with svc.station.lock:
+                    v = svc.station.picture.vessel(1, svc.station.clock.now(time.monotonic()))
+                if v.counters.received >= 28:
+                    break
+                time.sleep(0.05)
+            assert v.state == "live" and v.counters.received >= 28 and v.counters.lost <= 1
+            assert abs(v.fix_x - (50 + v.fix_s)) <= 0.5 and v.status.bundle == "ggt-v7"
+            fleet = json.loads(urllib.request.urlopen(f"{svc.api_url}/fleet", timeout=5).read())
+            assert fleet["vessels"][1]["state"] == "live" and fleet["vessels"][0]["state"] == "unknown"
+
+            req = urllib.request.Request(f"{svc.api_url}/vessels/1/command", data=b'{"command": "return"}',
+                                         headers={"Content-Type": "application/json"}, method="POST")  # fmt: skip
+            assert urllib.request.urlopen(req, timeout=5).status == 202
+            zenoh_client.put(keys.sim_clock(), encode(Clock(step=16, stamp_s=32.0, episode=0, done=False)))
+            sample = commands.recv()
+            msg = decode(sample.payload.to_bytes(), ShoreCommand)
+            assert (msg.usv, msg.command) == (1, Command.RETURN_TO_START)
+            token = alive.recv()
+            assert str(token.key_expr) == keys.alive("shore")
+        finally:
+            stop.set()
+            loop.join(timeout=5)
