@@ -10,6 +10,12 @@ Measures, with `torch.set_num_threads(1)`:
    agreement and max |ΔQ| against eager fp32.
 
     .venv/bin/python benchmarks/policy_inference.py [--reps 300] [--quick]
+    .venv/bin/python benchmarks/policy_inference.py --shield-only --shield-steps 200   # 4. below
+
+4. (opt-in, `--shield-steps N`) the safety shield's effect on collisions in the real sim with
+   real perception: the same seeded worlds driven by a baseline through the Decider with the
+   shield off and on (paired), collisions and coverage per episode; written to
+   benchmarks/results/policy_inference_shield.json.
 
 Prints a table and writes benchmarks/results/policy_inference.json. Weights: the latest
 trained `ggt` bundle in models/ if one fits the encoders' feature spec, else untrained
@@ -43,6 +49,48 @@ TARGET_MS = 4.5
 AGREEMENT_MIN = 0.99
 """A faster runtime only counts if its greedy action matches eager fp32 this often."""
 OUT = ROOT / "benchmarks" / "results" / "policy_inference.json"
+OUT_SHIELD = ROOT / "benchmarks" / "results" / "policy_inference_shield.json"
+
+
+def shield_effect(policies: list[str], scenario: str, worlds: int, steps: int, seed: int) -> dict:
+    """Collisions and coverage per episode with the shield off vs on, same seeded worlds (paired)."""
+    from services.perception.encoders import random_bundle
+    from services.perception.pipeline import BatchedPerception
+    from services.policy.baselines import make_policy
+    from services.policy.decide import BaselinePolicy, DeciderConfig, ShieldConfig
+    from services.sim.config import make_config
+    from services.sim.core import BatchedSim
+
+    cfg = make_config(scenario)
+    enc = random_bundle()  # features are not read by the baselines; tracks (kinematics) are
+    out: dict = {"scenario": scenario, "worlds": worlds, "steps": steps, "seed": seed, "policies": {}}
+    print(f"\nsafety shield in the sim ({scenario}, {worlds} worlds x {steps} steps, seed {seed}, real perception tracks)")
+    print(f"{'policy':<14} {'shield':<6} {'collisions/ep':>14} {'coverage':>9} {'vetoes/ep':>10} {'failsafe/ep':>12}")
+    for name in policies:
+        rows = {}
+        for on in (False, True):
+            sim = BatchedSim(cfg, batch=worlds, seed=seed, sensors=True)
+            per = BatchedPerception(n_usv=sim.n_usv, batch=worlds, cfg=cfg, encoders=enc)
+            shield = ShieldConfig(enabled=on, cruise_speed_m_s=cfg.cruise_speed)
+            deciders = [Decider(BaselinePolicy(name, make_policy(name, cfg, 1, seed + b)), DeciderConfig(shield=shield)) for b in range(worlds)]
+            n = sim.n_usv
+            for _ in range(steps):
+                msgs = [m for b in range(worlds) for m in sim.sensor_messages_batch(b)]
+                frames = per.step(sim.time_s, msgs)
+                acts = np.array([[a.action for a in deciders[b].decide_batch(frames[b * n : (b + 1) * n])] for b in range(worlds)], np.int64)
+                sim.step(acts)
+            m = [sim.episode_metrics(b) for b in range(worlds)]
+            rows["on" if on else "off"] = {
+                "collisions_per_episode": [x["collisions"] for x in m],
+                "coverage_rate": [x["coverage_rate"] for x in m],
+                "vetoes_per_episode": [d.counters["shield_vetoes"] for d in deciders],
+                "failsafe_per_episode": [d.counters["failsafe"] for d in deciders],
+            }
+            r = rows["on" if on else "off"]
+            print(f"{name:<14} {'on' if on else 'off':<6} {np.mean(r['collisions_per_episode']):>14.2f} {np.mean(r['coverage_rate']):>9.3f} "
+                  f"{np.mean(r['vetoes_per_episode']):>10.1f} {np.mean(r['failsafe_per_episode']):>12.1f}   per world: {r['collisions_per_episode']}")
+        out["policies"][name] = rows
+    return out
 
 
 def synthetic_frames(n: int, dims: dict[str, int], spec: str, seed: int = 0) -> list[EntityFrame]:
@@ -176,7 +224,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reps", type=int, default=300, help="timed calls per measurement (batch 8 uses a third)")
     ap.add_argument("--quick", action="store_true", help="few reps, for a smoke run")
     ap.add_argument("--agree-frames", type=int, default=2000, help="frames for the argmax-agreement check")
+    ap.add_argument("--shield-steps", type=int, default=0, help="also measure the shield in the sim for this many steps per episode (0 = skip)")
+    ap.add_argument("--shield-worlds", type=int, default=2, help="seeded worlds (episodes) per shield condition")
+    ap.add_argument("--shield-policies", default="random,boustrophedon", help="baselines driven through the Decider for the shield measurement")
+    ap.add_argument("--shield-only", action="store_true", help="only the shield measurement")
     args = ap.parse_args(argv)
+    if args.shield_steps or args.shield_only:
+        torch.set_num_threads(1)
+        res = shield_effect(args.shield_policies.split(","), "complex", args.shield_worlds, args.shield_steps or 200, seed=11)
+        OUT_SHIELD.parent.mkdir(parents=True, exist_ok=True)
+        OUT_SHIELD.write_text(json.dumps(res, indent=2) + "\n")
+        print(f"wrote {OUT_SHIELD.relative_to(ROOT)}")
+        if args.shield_only:
+            return 0
     reps = 30 if args.quick else args.reps
     torch.set_num_threads(1)
     torch.manual_seed(0)

@@ -208,3 +208,13 @@ def test_learned_bundle_drives_the_decider(tmp_path):
     a = d.decide(make_frame())
     assert a.bundle == "ggt-qmix-complex@1" and a.action == int(np.argmax(a.q_values))
     assert d.decide(make_frame(width=5)).flags == ActionFlag.FAILSAFE
+
+
+def test_a_vetoed_baseline_swerves_to_the_nearest_safe_heading():
+    class East:
+        def decide(self, frames):
+            return np.full(len(frames), EAST)
+
+    d = Decider(BaselinePolicy("east", East()))
+    a = d.decide(make_frame(contacts=[(20.0, 0.0, 0.0, 0.0, 3.0, OBST)]))
+    assert a.action in (ACTION_NAMES.index("NE"), ACTION_NAMES.index("SE")) and a.flags == ActionFlag.SHIELD_VETO

@@ -83,7 +83,11 @@ class LearnedPolicy:
 
 
 class BaselinePolicy:
-    """A classical baseline from `services.policy.baselines`; its chosen action scores 1, the rest 0."""
+    """A classical baseline from `services.policy.baselines`, scored for the shield's fallback.
+
+    Its chosen action scores highest; other headings by how close they point to it (cosine),
+    hold between a right-angle turn and turning back: a vetoed baseline swerves, not stops.
+    """
 
     def __init__(self, name: str, baseline) -> None:
         self.name = f"baseline:{name}"
@@ -92,10 +96,20 @@ class BaselinePolicy:
         self.baseline = baseline
 
     def evaluate(self, frames: Sequence[EntityFrame], batch: dict[str, torch.Tensor]) -> tuple[np.ndarray, np.ndarray | None]:
-        actions = np.asarray(self.baseline.decide(list(frames)), dtype=np.int64).reshape(len(frames))
-        scores = np.zeros((len(frames), N_ACTIONS), np.float32)
-        scores[np.arange(len(frames)), np.clip(actions, 0, N_ACTIONS - 1)] = 1.0
-        return scores, None
+        actions = np.clip(np.asarray(self.baseline.decide(list(frames)), dtype=np.int64).reshape(len(frames)), 0, N_ACTIONS - 1)
+        return baseline_scores(actions), None
+
+
+def baseline_scores(actions_B: np.ndarray) -> np.ndarray:
+    """(B, 9) scores ranking every action by closeness to the chosen one (chosen = 2)."""
+    ang = np.arange(N_ACTIONS - 1) * (math.pi / 4)
+    chosen_ang = (np.maximum(actions_B, 1) - 1) * (math.pi / 4)
+    scores = np.zeros((len(actions_B), N_ACTIONS), np.float32)
+    scores[:, 1:] = np.cos(ang[None, :] - chosen_ang[:, None])
+    scores[:, 0] = -0.5
+    scores[actions_B == 0, 1:] = 0.0
+    scores[np.arange(len(actions_B)), actions_B] = 2.0
+    return scores
 
 
 @functools.lru_cache(maxsize=8)
