@@ -123,7 +123,7 @@ def current_at(cfg: ScenarioConfig, w: World, p_BX2: np.ndarray) -> np.ndarray:
     out = np.broadcast_to(w.drift_B2[:, None, :], p_BX2.shape).copy()
     if cfg.vortex_speed > 0:
         rel = p_BX2 - w.vortex_c_B2[:, None, :]
-        dist = np.linalg.norm(rel, axis=-1)
+        dist = np.hypot(rel[..., 0], rel[..., 1])
         R = cfg.vortex_radius
         prof = np.where(dist < R, dist / R, R / np.maximum(dist, 1e-9)) * cfg.vortex_speed
         tang = np.stack([-rel[..., 1], rel[..., 0]], axis=-1) / np.maximum(dist, 1e-9)[..., None]
@@ -142,13 +142,13 @@ def set_actions(cfg: ScenarioConfig, w: World, actions_BN: np.ndarray) -> None:
 def integrate(cfg: ScenarioConfig, w: World, h: float, near: NearPairs) -> None:
     """One sub-step of h seconds: waypoint controller, rate limits, current drift, map walls."""
     to = w.wp_BN2 - w.pos_BN2
-    d = np.linalg.norm(to, axis=-1)
+    d = np.hypot(to[..., 0], to[..., 1])
     unit = to / np.maximum(d, 1e-9)[..., None]
     hold = w.action_BN == HOLD
     want_g = np.where(hold, np.minimum(cfg.cruise_speed, cfg.controller_gain * d), cfg.cruise_speed)
     cur = current_at(cfg, w, w.pos_BN2)
     want_w = unit * want_g[..., None] - cur  # water-relative velocity that gives the wanted ground track
-    want_spd = np.minimum(np.linalg.norm(want_w, axis=-1), cfg.max_speed)
+    want_spd = np.minimum(np.hypot(want_w[..., 0], want_w[..., 1]), cfg.max_speed)
     want_hdg = np.where(want_spd > 0.05, np.arctan2(want_w[..., 1], want_w[..., 0]), w.heading_BN)
     err = wrap_angle(want_hdg - w.heading_BN)
     max_turn = cfg.max_turn_rate * h
@@ -165,7 +165,8 @@ def integrate(cfg: ScenarioConfig, w: World, h: float, near: NearPairs) -> None:
     r = cfg.usv_radius
     new = np.minimum(np.maximum(new, r), np.array([cfg.map_w - r, cfg.map_h - r]))
     new = _push_out_of_obstacles(cfg, w, new, near)
-    w.path_len_BN += np.linalg.norm(new - old, axis=-1)
+    step = new - old
+    w.path_len_BN += np.hypot(step[..., 0], step[..., 1])
     w.energy_used_BN += w.speed_BN**2 * h
     w.pos_BN2 = new
 
@@ -227,19 +228,25 @@ def contact_events(cfg: ScenarioConfig, w: World, near: NearPairs) -> np.ndarray
     """
     B, N = w.pos_BN2.shape[:2]
     margin = cfg.safety_margin
+    events = np.zeros(B, dtype=np.int64)
     _, d_o = near.distances(w)
     touching = d_o < w.obs_r_BM[near.b, near.m] + cfg.usv_radius + margin
-    c_o = np.zeros_like(w.contact_obs_BNM)
-    c_o[near.b, near.i, near.m] = touching
-    new_o = c_o & ~w.contact_obs_BNM
-    w.contact_obs_BNM = c_o
+    was = w.contact_obs_BNM[near.b, near.i, near.m]
+    w.contact_obs_BNM[:] = False  # pairs outside the broad phase are surely apart
+    w.contact_obs_BNM[near.b, near.i, near.m] = touching
+    new_o = touching & ~was
+    if new_o.any():
+        np.add.at(w.collisions_BN, (near.b[new_o], near.i[new_o]), 1)
+        events += np.bincount(near.b[new_o], minlength=B)
     rel = w.pos_BN2[:, :, None, :] - w.pos_BN2[:, None, :, :]
-    c_u = (rel**2).sum(-1) < (2 * cfg.usv_radius + margin) ** 2
+    c_u = (rel[..., 0] ** 2 + rel[..., 1] ** 2) < (2 * cfg.usv_radius + margin) ** 2
     c_u &= ~np.eye(N, dtype=bool)[None]
     new_u = c_u & ~w.contact_usv_BNN
     w.contact_usv_BNN = c_u
-    w.collisions_BN += new_o.sum(axis=2) + new_u.sum(axis=2)
-    return new_o.sum(axis=(1, 2)) + np.triu(new_u, 1).sum(axis=(1, 2))
+    if new_u.any():
+        w.collisions_BN += new_u.sum(axis=2)
+        events += np.triu(new_u, 1).sum(axis=(1, 2))
+    return events
 
 
 class CoverageStencil:
