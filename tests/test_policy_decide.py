@@ -7,7 +7,15 @@ import pytest
 import torch
 
 from protocol.messages import ACTION_NAMES, ActionFlag, Command, StreamFlag, TokenType
-from services.policy.decide import BaselinePolicy, Decider, DeciderConfig, ShieldConfig, shield_choose, shield_margins
+from services.policy.decide import (
+    COUNTERS,
+    BaselinePolicy,
+    Decider,
+    DeciderConfig,
+    ShieldConfig,
+    shield_choose,
+    shield_margins,
+)
 from services.policy.model import frames_to_batch
 from tests.policy_frames import SPEC, make_frame
 
@@ -96,6 +104,7 @@ def test_failsafe_holds_and_counts(flags, spec, reason):
     a = d.decide(make_frame(flags=int(flags), spec=spec))
     assert a.action == 0 and a.flags == ActionFlag.FAILSAFE and policy.calls == 0
     assert d.counters["failsafe"] == 1 and d.counters[f"failsafe_{reason}"] == 1
+    assert set(d.counters) == set(COUNTERS)  # no counter appears later (status copies them from another thread)
 
 
 def test_partial_sensor_loss_and_stale_streams_still_decide():

@@ -31,6 +31,16 @@ from services.policy.model import frames_to_batch
 from services.policy.trg import COL, cpa, ground_velocity
 
 EXTEROCEPTION_MISSING = StreamFlag.CAMERA_MISSING | StreamFlag.SONAR_MISSING | StreamFlag.RADAR_MISSING
+FAILSAFE_REASONS: tuple[str, ...] = ("feature_spec_mismatch", "nav_missing", "sensors_missing", "feature_width_mismatch", "non_finite_input")
+COUNTERS: tuple[str, ...] = (
+    "decisions",
+    "failsafe",
+    *(f"failsafe_{r}" for r in FAILSAFE_REASONS),
+    "shield_vetoes",
+    "swaps",
+    *(f"command_{c.name.lower()}" for c in Command),
+)
+"""Every counter a Decider keeps, present from the start (other threads may copy them at any time)."""
 
 
 @dataclass(frozen=True)
@@ -183,7 +193,7 @@ class Decider:
         self._lock = threading.Lock()
         self._swapped = False
         self._vessels: dict[int, _VesselState] = {}
-        self.counters: Counter[str] = Counter()
+        self.counters: Counter[str] = Counter(dict.fromkeys(COUNTERS, 0))
 
     # --- policy slots ----------------------------------------------------------------
     @property

@@ -80,6 +80,7 @@ class PolicyService:
         self.decider = Decider(policy, cfg.decider)
         self.reporter = _make_reporter(cfg.usv) if cfg.beacons else None
         self.counters = self.decider.counters
+        self.counters.update(dict.fromkeys(("bad_frames", "foreign_frames", "bad_commands", "swap_requests"), 0))
         self._settings = zenoh_settings
         self._threads: list[threading.Thread] = []
         self._stopping = threading.Event()
