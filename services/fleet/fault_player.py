@@ -100,11 +100,11 @@ class FaultPlayer:
         if self.shore_api is None:
             raise RuntimeError("link faults need the shore station")
         if f.kind == "link_cut":
-            body = {"outage_s": f.duration_s}
+            body: dict = {"cut_s": f.duration_s}  # the emulator ends the outage itself
         elif phase == "start":
-            body = dict(f.link)
+            body = {"set": dict(f.link)}
         else:
-            body = {"reset": True}
+            body = {"restore": True}
         req = urllib.request.Request(
             f"{self.shore_api}/link/{f.usv}/faults", data=json.dumps(body).encode(), headers={"Content-Type": "application/json"}, method="POST",
         )

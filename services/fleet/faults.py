@@ -3,7 +3,7 @@
 ```yaml
 faults:
   - {at_s: 60,  kind: link_cut,    usv: 2, duration_s: 30}      # shore radio link down
-  - {at_s: 80,  kind: link_degrade, usv: 1, duration_s: 60, loss: 0.3, bandwidth_bps: 1200}
+  - {at_s: 80,  kind: link_degrade, usv: 1, duration_s: 60, loss: 0.3, bandwidth_bps: 1200}  # LINK_PARAMS
   - {at_s: 90,  kind: kill,        process: policy-3}           # supervisor restarts it
   - {at_s: 100, kind: sensor_drop, usv: 4, stream: sonar, duration_s: 40}
   - {at_s: 110, kind: sensor_delay, usv: 4, stream: camera, delay_s: 1.5, duration_s: 40}
@@ -34,8 +34,11 @@ KINDS: dict[str, tuple[str, ...]] = {
     "sensor_delay": ("usv", "stream", "delay_s", "duration_s"),
     "vessel_cut": ("usv", "duration_s"),
 }
-LINK_PARAMS = ("loss", "burst_p_gb", "burst_p_bg", "latency_s", "jitter_s", "bandwidth_bps", "duplicate", "reorder")
-"""Link-degrade parameters the shore station's link emulator understands."""
+LINK_PARAMS = (
+    "bandwidth_bps", "latency_s", "jitter_s", "loss", "ge_p_good_bad", "ge_p_bad_good", "ge_loss_bad",
+    "corrupt", "duplicate", "reorder", "reorder_delay_s",
+)
+"""Link-degrade parameters of the shore station's link emulator (`LinkParamsIn` of its API)."""
 
 
 class FaultFileError(ValueError):
