@@ -130,21 +130,17 @@ def bench_time_to_coverage(wall_budget_s: float, encoders, recipe: list[str], ou
     from services.mixer_trainer.evaluation import baseline_actions, run_episodes
     from services.mixer_trainer.trainer import Trainer
 
-    cfg = TrainConfig().with_overrides(recipe + ['task.scenario="simple"', "experiment.budget_steps=10000000", "experiment.eval_episodes=0", "task.shards=false"])
+    cfg = TrainConfig().with_overrides(recipe + ['task.scenario="simple"', "experiment.budget_steps=10000000", "experiment.eval_episodes=0", "task.shards=false", "experiment.checkpoint_every=100000000"])
     trainer = Trainer(cfg, out_dir, encoders=encoders)
     t0 = time.perf_counter()
-    curve = []  # (wall_s, env_steps, coverage)
+    trainer.train(stop_when=lambda: time.perf_counter() - t0 >= wall_budget_s)
+    curve = [(ep["wall_s"], ep["env_steps"], ep["coverage_rate"]) for ep in trainer.episodes]
     reached: dict[str, float | None] = {"0.8": None, "0.9": None}
-    while time.perf_counter() - t0 < wall_budget_s:
-        trainer.train(stop_after_rounds=trainer.round + 1)
-        now = time.perf_counter() - t0
-        for ep in trainer.episodes[len(curve) :]:
-            curve.append((now, ep["env_steps"], ep["coverage_rate"]))
-        cov = np.array([c[2] for c in curve])
-        mean5 = float(cov[-5:].mean()) if len(cov) else 0.0
-        for k in reached:
-            if reached[k] is None and len(cov) >= 5 and mean5 >= float(k):
-                reached[k] = now
+    for k in reached:
+        for i in range(4, len(curve)):
+            if np.mean([c[2] for c in curve[i - 4 : i + 1]]) >= float(k):
+                reached[k] = curve[i][0]
+                break
     cov = np.array([c[2] for c in curve])
     sim_cfg = make_config("simple")
     act, reset = baseline_actions("boustrophedon", sim_cfg)
@@ -163,12 +159,33 @@ def bench_time_to_coverage(wall_budget_s: float, encoders, recipe: list[str], ou
     }
 
 
+def time_to_coverage_from_run(run_dir: Path) -> dict:
+    """The same 80 % / 90 % wall times, read from a finished run's metrics.csv (wall_s column)."""
+    rows = []
+    with open(run_dir / "metrics.csv") as f:
+        next(f)
+        for line in f:
+            step, wall, name, value = line.rstrip("\n").split(",")
+            if name == "charts/coverage":
+                rows.append((float(wall), int(step), float(value)))
+    cov = np.array([r[2] for r in rows])
+    out = {"run": str(run_dir), "episodes": len(rows), "wall_s_to_80pct": None, "wall_s_to_90pct": None}
+    for k, key in ((0.8, "wall_s_to_80pct"), (0.9, "wall_s_to_90pct")):
+        for i in range(4, len(cov)):
+            if cov[i - 4 : i + 1].mean() >= k:
+                out[key], out[key.replace("wall_s", "env_steps")] = rows[i][0], rows[i][1]
+                break
+    out["best_mean5_coverage"] = float(np.convolve(cov, np.ones(5) / 5, "valid").max()) if len(cov) >= 5 else None
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="few steps per measurement (smoke)")
     ap.add_argument("--wall-budget-s", type=float, default=600.0, help="wall budget of the simple-scenario training run (0 = skip)")
     ap.add_argument("--encoders", default=None)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--from-run", default=None, help="also read time-to-coverage from a finished run folder (e.g. runs/simple-ggt-qmix-s0)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     from services.mixer_trainer.config import ModelConfig
@@ -191,6 +208,8 @@ def main() -> int:
     ]
     if args.wall_budget_s > 0:
         results["time_to_coverage_simple"] = bench_time_to_coverage(args.wall_budget_s, encoders, [], tmp / "run")
+    if args.from_run:
+        results["time_to_coverage_from_run"] = time_to_coverage_from_run(Path(args.from_run))
     shutil.rmtree(tmp, ignore_errors=True)
 
     print(f"\nencoders: {enc_note}")
@@ -209,6 +228,9 @@ def main() -> int:
             f"80 %: {t['wall_s_to_80pct']}, 90 %: {t['wall_s_to_90pct']} (s; None = not reached); best 5-episode mean coverage "
             f"{t['best_mean5_coverage']:.3f}; boustrophedon baseline {t['baseline_boustrophedon_coverage']:.3f}"
         )
+    if "time_to_coverage_from_run" in results:
+        r = results["time_to_coverage_from_run"]
+        print(f"\nfrom {r['run']}: {r['episodes']} episodes; 80 %: {r['wall_s_to_80pct']} s, 90 %: {r['wall_s_to_90pct']} s (None = not reached); best 5-episode mean {r['best_mean5_coverage']}")
     out = ROOT / "benchmarks" / "results" / "training.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2) + "\n")

@@ -123,3 +123,12 @@ def test_fleet_train_writes_a_loadable_bundle_with_its_eval_card(tmp_path, encod
         np.zeros((2, encoders.spec.total), np.float32), np.zeros((2, 16, 7), np.float32), np.ones((2, 16), bool)))
     assert q.shape == (2, 9)
     shutil.rmtree(tmp_path / "run" / "shards")
+
+
+def test_preloading_a_runs_shards_rebuilds_its_replay(reference_run, tmp_path, encoders):
+    fresh = Trainer(tiny_config(), tmp_path, encoders=encoders)
+    report = fresh.preload([reference_run.out / "shards"])
+    assert report.records == reference_run.env_steps and report.skipped == 0
+    assert len(fresh.replay) == len(reference_run.replay)
+    for name, col in reference_run.replay.cols.items():
+        assert np.array_equal(fresh.replay.cols[name][: len(fresh.replay)], col[: len(fresh.replay)]), name

@@ -33,6 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-episodes", type=int, default=None, help="held-out greedy episodes for the evaluation card")
     p.add_argument("--no-publish", action="store_true", help="do not publish a bundle at the end")
     p.add_argument("--no-tensorboard", action="store_true")
+    p.add_argument("--shards", action="append", default=[], metavar="PATH", help="preload the replay from these shards (files or folders, e.g. a live --record run)")
     p.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint in --out (start over)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -79,6 +80,9 @@ def run(args: argparse.Namespace) -> int:
 
         encoders = load_encoder_bundle(args.encoders)
     trainer = Trainer(cfg, out, encoders=encoders)
+    if args.shards:
+        rep = trainer.preload(args.shards)
+        print(f"train: preloaded {rep.records} transitions from {rep.files} shard(s), skipped {rep.skipped}", file=sys.stderr)
     resumed = trainer.resume()
     logger = RunLogger(out, tensorboard=not args.no_tensorboard)
     trainer.logger = logger

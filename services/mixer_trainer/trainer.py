@@ -25,7 +25,7 @@ from services.mixer_trainer.collector import Collector, record_to_step
 from services.mixer_trainer.config import TrainConfig
 from services.mixer_trainer.learner import Learner, beta_at, epsilon_at
 from services.mixer_trainer.replay import NStepAccumulator, ReplayBuffer, TransitionShape
-from services.mixer_trainer.shards import ShardReport, read_shard
+from services.mixer_trainer.shards import ShardReport, read_shard, read_shards
 from services.policy.model import AgentConfig
 
 CHECKPOINT = "checkpoint.pt"
@@ -81,8 +81,8 @@ class Trainer:
         cfg.save(self.out / "config.json")
 
     # ------------------------------------------------------------------ the loop
-    def train(self, stop_after_rounds: int | None = None, progress=None) -> None:
-        """Run until the step budget (or `stop_after_rounds` checkpointed rounds, for tests)."""
+    def train(self, stop_after_rounds: int | None = None, progress=None, stop_when=None) -> None:
+        """Run until the step budget, `stop_after_rounds` rounds (checkpointed; tests) or `stop_when()` at a round end."""
         alg, ex = self.cfg.algorithm, self.cfg.experiment
         t0, last_ckpt = time.perf_counter() - self.wall_s, self.env_steps
         sps_t, sps_steps = time.perf_counter(), self.env_steps
@@ -98,7 +98,7 @@ class Trainer:
             if progress is not None:
                 progress.update(n_new)
             for ep in out.finished:
-                ep = {**ep, "env_steps": self.env_steps}
+                ep = {**ep, "env_steps": self.env_steps, "wall_s": round(time.perf_counter() - t0, 2)}
                 self.episodes.append(ep)
                 self._log_episode(ep)
             if self.env_steps >= alg.learning_starts:
@@ -118,7 +118,7 @@ class Trainer:
                 if self.env_steps - last_ckpt >= ex.checkpoint_every or stop_after_rounds == self.round:
                     self.save_checkpoint()
                     last_ckpt = self.env_steps
-                if stop_after_rounds == self.round:
+                if stop_after_rounds == self.round or (stop_when is not None and stop_when()):
                     return
         self.wall_s = time.perf_counter() - t0
         self.collector.close()
@@ -212,6 +212,28 @@ class Trainer:
                 self.replay.add(acc.push(step, live))
         if report.skipped or report.truncated_files:
             raise ValueError(f"shards of {self.out} are damaged ({report}); cannot resume exactly, start a new run")
+
+    def preload(self, paths: list[str | Path]) -> ShardReport:
+        """Fill the replay from existing shards (e.g. a `./fleet up --record` run) before collecting.
+
+        Records are grouped by episode id for the n-step returns; records whose shapes do not
+        fit this run (other fleet size or feature spec) are skipped and counted as foreign.
+        """
+        report = ShardReport()
+        alg = self.cfg.algorithm
+        pending: dict[int, NStepAccumulator] = {}
+        spec = self.collector.feature_spec.id
+        for rec in read_shards(paths, report):
+            if rec.feature_spec != spec or rec.obs_features.shape != (self.shape.n_agents, self.shape.feature_dim) or rec.state.shape != (self.shape.state_dim,):
+                report.records -= 1
+                report.foreign += 1
+                report.warn("shape", f"skipping shard records of feature spec {rec.feature_spec!r} / shape {rec.obs_features.shape}; this run needs {spec!r} / {(self.shape.n_agents, self.shape.feature_dim)}")
+                continue
+            acc = pending.setdefault(rec.episode, NStepAccumulator(1, alg.n_step, alg.gamma))
+            self.replay.add(acc.push(record_to_step(rec)))
+            if rec.done or rec.truncated:
+                del pending[rec.episode]
+        return report
 
     def summary(self) -> dict:
         """Counters for the bundle's provenance."""
