@@ -684,10 +684,14 @@ services:
     - '8'
     - --scenario
     - complex
-    - --host
+    - --seed
+    - '0'
+    - --map-host
     - 0.0.0.0
     - --map-port
     - '8080'
+    - --api-host
+    - 0.0.0.0
     - --api-port
     - '8000'
     depends_on:
