@@ -71,7 +71,7 @@ def shield_effect(policies: list[str], scenario: str, worlds: int, steps: int, s
         for on in (False, True):
             sim = BatchedSim(cfg, batch=worlds, seed=seed, sensors=True)
             per = BatchedPerception(n_usv=sim.n_usv, batch=worlds, cfg=cfg, encoders=enc)
-            shield = ShieldConfig(enabled=on, cruise_speed_m_s=cfg.cruise_speed)
+            shield = ShieldConfig(enabled=on, cruise_speed_m_s=cfg.cruise_speed, max_accel_m_s2=cfg.max_accel)
             deciders = [Decider(BaselinePolicy(name, make_policy(name, cfg, 1, seed + b)), DeciderConfig(shield=shield)) for b in range(worlds)]
             n = sim.n_usv
             for _ in range(steps):

@@ -63,14 +63,33 @@ def test_shield_vetoes_a_constructed_collision_course_and_takes_the_best_safe_ac
     assert off.action == EAST and not off.flags & ActionFlag.SHIELD_VETO
 
 
+def test_an_escape_from_inside_the_safety_distance_is_allowed():
+    # contact 3 m east (1 m surface gap), static: turning west opens the range, going east closes it
+    frame = make_frame(own_v=(0.0, 0.0), contacts=[(6.0, 0.0, 0.0, 0.0, 1.0, OBST)])
+    b = frames_to_batch([frame])
+    m = shield_margins(b["kinematics"], b["mask"], ShieldConfig())[0]
+    assert m[WEST] == float("inf") and m[EAST] < 0
+
+
+def test_shield_accounts_for_the_time_the_hull_needs_to_turn():
+    # sailing east at cruise; obstacle 25 m north-east-ish: NE looks clear at once but not with a 7 s turn
+    b = frames_to_batch([make_frame(own_v=(2.5, 0.0), contacts=[(18.0, 6.0, 0.0, 0.0, 3.0, OBST)])])
+    slow = shield_margins(b["kinematics"], b["mask"], ShieldConfig(max_accel_m_s2=0.5))[0]
+    instant = shield_margins(b["kinematics"], b["mask"], ShieldConfig(max_accel_m_s2=1e6))[0]
+    north = ACTION_NAMES.index("N")
+    assert instant[north] > slow[north]
+
+
 def test_shield_margins_match_hand_geometry():
     # contact 30 m north closing south at 1 m/s ground; own radius 2, contact radius 1
     frame = make_frame(contacts=[(0.0, 30.0, 0.0, -1.0, 1.0, OBST)])
     b = frames_to_batch([frame])
-    m = shield_margins(b["kinematics"], b["mask"], ShieldConfig(horizon_s=10.0, cruise_speed_m_s=2.5))[0]
+    m = shield_margins(b["kinematics"], b["mask"], ShieldConfig(horizon_s=10.0, cruise_speed_m_s=2.5, max_accel_m_s2=0.5))[0]
     assert m[0] == pytest.approx(30 - 10 * 1.0 - 3)  # hold: 20 m centre at the horizon
-    assert m[NORTH] == pytest.approx(-3.0, abs=1e-4)  # closing at 3.5 m/s: CPA 0 at 8.6 s, inside the horizon
-    assert m[SOUTH] == float("inf")  # moving away faster than it closes: opening
+    # north from standstill at 0.5 m/s²: 0.25 t² for 5 s, then 2.5 m/s; gap 36.25 - 3.5 t → 1.25 m at 10 s
+    assert m[NORTH] == pytest.approx(1.25 - 3, abs=1e-3)
+    # south: the range shrinks only until the hull outruns the contact (t = 2 s): 30 - 2 + 1 centre
+    assert m[SOUTH] == pytest.approx(29 - 3, abs=1e-3)
 
 
 def test_opening_and_matched_speed_contacts_are_never_vetoed():

@@ -127,3 +127,14 @@ def test_wrong_feature_width_is_a_clear_error():
     agent = _ggt()
     with pytest.raises(ValueError, match="wide"):
         agent(frames_to_batch([make_frame(width=10)]))
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_gradients_are_finite_through_masked_attention(variant):
+    torch.manual_seed(0)
+    agent = build_agent(variant, AgentConfig(feature_dims=DIMS)).train()
+    frames = [make_frame()] + [random_frame(np.random.default_rng(s)) for s in range(5)]
+    q = agent(frames_to_batch(frames))
+    q.gather(1, torch.zeros(len(frames), 1, dtype=torch.long)).sum().backward()
+    grads = [p.grad for p in agent.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)

@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     try:
         scenario = make_config(args.scenario, **parse_overrides(args.overrides))
-        shield = dataclasses.replace(ShieldConfig(), enabled=not args.no_shield, cruise_speed_m_s=scenario.cruise_speed)
+        shield = dataclasses.replace(ShieldConfig(), enabled=not args.no_shield, cruise_speed_m_s=scenario.cruise_speed, max_accel_m_s2=scenario.max_accel)
         cfg = PolicyServiceConfig(
             usv=args.usv,
             bundle=args.bundle,

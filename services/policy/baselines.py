@@ -28,37 +28,47 @@ from dataclasses import replace
 
 import numpy as np
 
-from protocol.messages import N_ACTIONS, EntityFrame, TokenType
+from protocol.messages import MAX_OBSTACLES, MAX_TEAMMATES, N_ACTIONS, N_KIN, EntityFrame, TokenType
 from services.sim.config import ScenarioConfig
 from services.sim.world import CoverageStencil
 
 HEADINGS = np.arange(8) * (np.pi / 4)
 """Heading of action k+1, radians counter-clockwise from east."""
-LOOKAHEAD_M = 15.0
+LOOKAHEAD_M = 20.0
 """How far ahead a heading is checked for contacts: ~5 s at cruise, more than a stop needs."""
-CLEARANCE_M = 4.0
+CLEARANCE_M = 6.0
 """Wanted gap between hulls / obstacle edges along the look-ahead, metres."""
-EDGE_M = 4.0
-"""Keep this far inside the quays."""
+EDGE_M = 2.0
+"""Keep this far inside the quays..."""
+EDGE_LOOK_M = 5.0
+"""...checked this far ahead of the bow (the quays do not move; a short look suffices)."""
 REACHED_M = 6.0
 """A waypoint counts as reached within this distance (noisy GPS, 2.5 m sigma)."""
 STUCK_STEPS = 40
 """A frontier target not reached in this many steps is abandoned (likely blocked)."""
+MEMORY_STEPS = 4
+"""Contacts are remembered this many steps (8 s): past abeam, and across a missed sonar ping."""
 
 
 def avoid(desired_A: np.ndarray, nav_A7: np.ndarray, kin_AK7: np.ndarray, mask_AK: np.ndarray, cfg: ScenarioConfig) -> np.ndarray:
     """Reactive avoidance: the action (1..8) nearest the desired heading whose look-ahead is clear.
 
-    A heading is blocked when its 15 m segment passes a contact closer than the clearance,
-    or leaves the harbour; if every heading is blocked, take the one with the most room.
+    For each heading at cruise speed, the closest approach to each contact over the look-ahead
+    (contacts move with their own velocity: `rel_v` + own velocity; a static contact has
+    rel_v = -own velocity) must leave the clearance between hull and contact edge, and the
+    vessel must stay inside the harbour; if every heading is blocked, take the one with most room.
     """
     u = np.stack([np.cos(HEADINGS), np.sin(HEADINGS)], axis=1)  # (8, 2)
+    horizon = LOOKAHEAD_M / cfg.cruise_speed
     rel = kin_AK7[:, None, :, 0:2].astype(np.float64)  # (A, 1, K, 2)
-    along = np.clip((rel * u[None, :, None, :]).sum(-1), 0.0, LOOKAHEAD_M)  # (A, 8, K)
-    gap = np.linalg.norm(rel - along[..., None] * u[None, :, None, :], axis=-1)
-    gap = gap - kin_AK7[:, None, :, 4] - cfg.usv_radius
+    v_contact = kin_AK7[:, None, :, 2:4] + nav_A7[:, None, None, 4:6]  # absolute contact velocity
+    v_rel = v_contact - cfg.cruise_speed * u[None, :, None, :]  # (A, 8, K, 2)
+    vv = (v_rel**2).sum(-1)
+    t = np.clip(-(rel * v_rel).sum(-1) / np.maximum(vv, 1e-9), 0.0, horizon)
+    closest = rel + v_rel * t[..., None]
+    gap = np.hypot(closest[..., 0], closest[..., 1]) - kin_AK7[:, None, :, 4] - cfg.usv_radius
     gap = np.where(mask_AK[:, None, :], gap, np.inf).min(axis=2, initial=np.inf)  # (A, 8)
-    ahead = nav_A7[:, None, 0:2] + u[None] * LOOKAHEAD_M * 0.6
+    ahead = nav_A7[:, None, 0:2] + u[None] * EDGE_LOOK_M
     inside = (
         (ahead[..., 0] > EDGE_M) & (ahead[..., 0] < cfg.map_w - EDGE_M) & (ahead[..., 1] > EDGE_M) & (ahead[..., 1] < cfg.map_h - EDGE_M)
     )
@@ -66,6 +76,44 @@ def avoid(desired_A: np.ndarray, nav_A7: np.ndarray, kin_AK7: np.ndarray, mask_A
     blocked = (gap < CLEARANCE_M) | ~inside
     cost = turn + np.where(blocked, 10.0 + np.clip(CLEARANCE_M - gap, 0, 20), 0.0)
     return cost.argmin(axis=1) + 1
+
+
+class ContactMemory:
+    """The last few steps' contacts per vessel slot, kept in the vessel's own odometry frame.
+
+    A forward sonar loses an obstacle once it is abeam, and a missed ping blinds it for a
+    step; remembering contacts for `MEMORY_STEPS` steps (moved by their own velocity, and
+    placed by dead reckoning rather than GPS, whose noise is larger) covers both.
+    """
+
+    def __init__(self, slots: int, k: int, dt: float):
+        self.dt = dt
+        self.odo = np.zeros((slots, 2))
+        self.pos = np.zeros((slots, MEMORY_STEPS, k, 2))  # contact position in odometry frame
+        self.vel = np.zeros((slots, MEMORY_STEPS, k, 2))  # contact absolute velocity
+        self.rows = np.zeros((slots, MEMORY_STEPS, k, N_KIN))
+        self.valid = np.zeros((slots, MEMORY_STEPS, k), dtype=bool)
+
+    def reset(self) -> None:
+        self.odo[:] = 0.0
+        self.valid[:] = False
+
+    def update(self, slot: np.ndarray, nav: np.ndarray, kin: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Store this step's contacts; return (current + remembered contacts, mask) relative to now."""
+        self.odo[slot] += nav[:, 4:6] * self.dt
+        self.pos[slot] = np.roll(self.pos[slot], 1, axis=1) + self.vel[slot] * self.dt
+        self.vel[slot] = np.roll(self.vel[slot], 1, axis=1)
+        self.rows[slot] = np.roll(self.rows[slot], 1, axis=1)
+        self.valid[slot] = np.roll(self.valid[slot], 1, axis=1)
+        self.pos[slot, 0] = self.odo[slot][:, None] + kin[:, :, 0:2]
+        self.vel[slot, 0] = kin[:, :, 2:4] + nav[:, None, 4:6]
+        self.rows[slot, 0] = kin
+        self.valid[slot, 0] = mask & (kin[:, :, 5] != TokenType.TEAMMATE)  # teammates move: radar sees them anew
+        A = len(slot)
+        old = self.rows[slot, 1:].reshape(A, -1, N_KIN).copy()
+        old[:, :, 0:2] = (self.pos[slot, 1:] - self.odo[slot][:, None, None]).reshape(A, -1, 2)
+        old[:, :, 2:4] = (self.vel[slot, 1:] - nav[:, None, None, 4:6]).reshape(A, -1, 2)
+        return np.concatenate([kin, old], axis=1), np.concatenate([mask, self.valid[slot, 1:].reshape(A, -1)], axis=1)
 
 
 class _Planner:
@@ -79,6 +127,7 @@ class _Planner:
         self.slots = batch * cfg.n_usv
         self.stencil = CoverageStencil(cfg)
         self.obstacle_stencil = CoverageStencil(replace(cfg, swath_radius=cfg.obstacle_radius_max))
+        self.memory = ContactMemory(self.slots, MAX_OBSTACLES + MAX_TEAMMATES, cfg.dt)
         H, W = cfg.grid_shape
         self.belief = np.zeros((self.slots, H, W), dtype=bool)
         self.blocked = np.zeros((self.slots, H, W), dtype=bool)
@@ -89,6 +138,7 @@ class _Planner:
     def reset(self) -> None:
         self.belief[:] = False
         self.blocked[:] = False
+        self.memory.reset()
 
     def _observe(self, slot: np.ndarray, nav: np.ndarray, kin: np.ndarray, mask: np.ndarray) -> None:
         """Mark the own swath and seen teammates' swaths covered; cells under obstacles blocked."""
@@ -116,7 +166,8 @@ class _Planner:
         mask = np.asarray(mask, dtype=bool)
         self._observe(slot, nav, kin, mask)
         desired = self._desired_heading(slot, nav)
-        return avoid(desired, nav, kin, mask, self.cfg)
+        all_kin, all_mask = self.memory.update(slot, nav, kin, mask)
+        return avoid(desired, nav, all_kin, all_mask, self.cfg)
 
     def _desired_heading(self, slot: np.ndarray, nav: np.ndarray) -> np.ndarray:
         raise NotImplementedError

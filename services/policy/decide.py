@@ -28,7 +28,7 @@ import torch
 from protocol.messages import N_ACTIONS, Action, ActionFlag, Command, EntityFrame, StreamFlag
 from services.policy.bundle import LoadedBundle
 from services.policy.model import frames_to_batch
-from services.policy.trg import COL, cpa, ground_velocity
+from services.policy.trg import COL, ground_velocity
 
 EXTEROCEPTION_MISSING = StreamFlag.CAMERA_MISSING | StreamFlag.SONAR_MISSING | StreamFlag.RADAR_MISSING
 FAILSAFE_REASONS: tuple[str, ...] = ("feature_spec_mismatch", "nav_missing", "sensors_missing", "feature_width_mismatch", "non_finite_input")
@@ -45,7 +45,7 @@ COUNTERS: tuple[str, ...] = (
 
 @dataclass(frozen=True)
 class ShieldConfig:
-    """Runtime assurance: constant-velocity CPA of every tracked contact under each candidate action."""
+    """Runtime assurance: predicted closest approach of every tracked contact under each candidate action."""
 
     enabled: bool = True
     """On when deployed; collectors in training pass enabled=False."""
@@ -55,6 +55,10 @@ class ShieldConfig:
     """Look-ahead: five 2 s decision steps, time to turn away at cruise speed."""
     cruise_speed_m_s: float = 2.5
     """Speed of the heading primitives (the sim's cruise speed); hold is taken as zero ground speed."""
+    max_accel_m_s2: float = 0.5
+    """How fast the hull reaches the commanded velocity (the sim's max_accel): turning takes seconds."""
+    sample_s: float = 0.5
+    """Time step of the predicted tracks within the horizon."""
 
 
 @dataclass(frozen=True)
@@ -132,20 +136,29 @@ def action_velocities(speed_m_s: float) -> torch.Tensor:
 
 
 def shield_margins(kin_BTK: torch.Tensor, valid_BT: torch.Tensor, cfg: ShieldConfig) -> np.ndarray:
-    """(B, 9) worst predicted surface CPA over tracked contacts for each action (+inf when none closes).
+    """(B, 9) worst predicted surface distance to any tracked contact under each action (+inf: no threat).
 
-    Each contact keeps its ground velocity; Self takes the action's velocity. A contact whose
-    range does not shrink within the horizon is never a threat (opening or matched speed).
+    Contacts keep their ground velocity; Self ramps from its current velocity to the action's
+    at `max_accel_m_s2` (the hull cannot turn on the spot). Distances are sampled every
+    `sample_s` up to the horizon. A contact only counts when it would come closer than it
+    is now, so an opening contact already inside the safety distance never blocks escape.
     """
     v_a = action_velocities(cfg.cruise_speed_m_s)  # (A, 2)
-    pos = kin_BTK[:, None, 1:, 0:2]  # (B, 1, T-1, 2)
-    rel_v = ground_velocity(kin_BTK)[:, None, 1:] - v_a[None, :, None]  # (B, A, T-1, 2)
-    tcpa, _, closing = cpa(pos.expand_as(rel_v), rel_v, 1e-3)
-    t = tcpa.clamp(max=cfg.horizon_s)
-    dmin = torch.linalg.vector_norm(pos + rel_v * t.unsqueeze(-1), dim=-1)
-    radii = (kin_BTK[:, 1:, COL["radius"]] + kin_BTK[:, :1, COL["radius"]]).unsqueeze(1)
-    margin = torch.where(closing & valid_BT[:, None, 1:], dmin - radii, torch.full_like(dmin, math.inf))
-    return margin.amin(-1).numpy()
+    v0 = kin_BTK[:, 0, 2:4]  # (B, 2) own ground velocity
+    t = torch.arange(1, int(round(cfg.horizon_s / cfg.sample_s)) + 1, dtype=torch.float32) * cfg.sample_s  # (S,)
+    dv = v_a[None] - v0[:, None]  # (B, A, 2)
+    ramp = (torch.linalg.vector_norm(dv, dim=-1) / cfg.max_accel_m_s2).clamp_min(1e-6)  # (B, A) seconds to reach v_a
+    tt, rr = t.view(1, 1, -1), ramp.unsqueeze(-1)
+    g = torch.where(tt <= rr, tt * tt / (2 * rr), tt - rr / 2)  # (B, A, S): ∫ ramp fraction
+    own = v0[:, None, None] * tt.unsqueeze(-1) + dv.unsqueeze(2) * g.unsqueeze(-1)  # (B, A, S, 2)
+    pos = kin_BTK[:, 1:, 0:2]  # (B, K, 2)
+    vel = ground_velocity(kin_BTK)[:, 1:]
+    contact = pos[:, None, :, None] + vel[:, None, :, None] * tt.view(1, 1, 1, -1, 1)  # (B, 1, K, S, 2)
+    radii = (kin_BTK[:, 1:, COL["radius"]] + kin_BTK[:, :1, COL["radius"]])[:, None, :]  # (B, 1, K)
+    dist = torch.linalg.vector_norm(contact - own[:, :, None], dim=-1).amin(-1) - radii  # (B, A, K)
+    now = torch.linalg.vector_norm(pos, dim=-1)[:, None] - radii  # (B, 1, K)
+    threat = valid_BT[:, None, 1:] & (dist < now - 1e-3)
+    return torch.where(threat, dist, torch.full_like(dist, math.inf)).amin(-1).numpy()
 
 
 def shield_choose(scores_BA: np.ndarray, margins_BA: np.ndarray, cfg: ShieldConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -194,6 +207,8 @@ class Decider:
         self._swapped = False
         self._vessels: dict[int, _VesselState] = {}
         self.counters: Counter[str] = Counter(dict.fromkeys(COUNTERS, 0))
+        self.last_failsafe: str | None = None
+        """Reason of the latest failsafe hold (a `FAILSAFE_REASONS` name), for logs."""
 
     # --- policy slots ----------------------------------------------------------------
     @property
@@ -267,6 +282,7 @@ class Decider:
                 flags[i] |= ActionFlag.FAILSAFE
                 self.counters["failsafe"] += 1
                 self.counters[f"failsafe_{reason}"] += 1
+                self.last_failsafe = reason
             elif st.mode == Command.HOLD:
                 flags[i] |= ActionFlag.HOLD_COMMANDED
             elif st.mode == Command.RETURN_TO_START:

@@ -134,6 +134,12 @@ class PolicyService:
                 continue
             action = self.decider.decide(frame)
             action.latency_ms = (time.perf_counter() - t0) * 1e3
+            if action.flags & ActionFlag.FAILSAFE and _decade(self.counters["failsafe"]):
+                log.warning(
+                    "policy %d: failsafe hold #%d (%s; frame spec %r, policy %s needs %r)",
+                    self.cfg.usv, self.counters["failsafe"], self.decider.last_failsafe, frame.feature_spec,
+                    self.decider.policy.name, self.decider.policy.feature_spec,
+                )
             self._pub_action.put(encode(action))
             if self.reporter is not None:
                 self._report(frame, action)
@@ -199,6 +205,11 @@ class PolicyService:
             "pending": pending.name if pending is not None else None,
             "counters": dict(self.counters),
         }
+
+
+def _decade(n: int) -> bool:
+    """1, 10, 100, ...: log a recurring condition without flooding."""
+    return n > 0 and str(n).rstrip("0") == "1"
 
 
 def _make_reporter(usv: int):
