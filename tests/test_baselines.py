@@ -34,10 +34,12 @@ def test_avoidance_turns_off_a_blocked_heading():
     kin = np.zeros((1, 15, N_KIN))
     mask = np.zeros((1, 15), dtype=bool)
     assert avoid(np.array([0.0]), nav, kin, mask, cfg)[0] == 1  # clear: go east
-    kin[0, 0, :] = [10.0, 0.0, 0, 0, 4.0, TokenType.OBSTACLE_SURFACE, 1.0]
+    kin[0, 0, :] = [14.0, 0.0, -2.5, 0.0, 4.0, TokenType.OBSTACLE_SURFACE, 1.0]  # static: rel_v = -own v
     mask[0, 0] = True
     a = avoid(np.array([0.0]), nav, kin, mask, cfg)[0]
-    assert a in (3, 7)  # NE and SE pass 1 m from it (under the 4 m clearance): N or S are the nearest clear
+    assert a in (3, 7)  # NE and SE pass 3.9 m from its edge (under the clearance): N or S are the nearest clear
+    kin[0, 0, 2:4] = [-2.5, -3.0]  # the same contact drifting south fast: north is now the way out
+    assert avoid(np.array([0.0]), nav, kin, mask, cfg)[0] in (2, 3)
 
 
 def test_block_regions_partition_the_grid_equally():

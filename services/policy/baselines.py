@@ -28,14 +28,14 @@ from dataclasses import replace
 
 import numpy as np
 
-from protocol.messages import MAX_OBSTACLES, MAX_TEAMMATES, N_ACTIONS, N_KIN, EntityFrame, TokenType
+from protocol.messages import N_ACTIONS, N_KIN, N_TOKENS, EntityFrame, TokenType
 from services.sim.config import ScenarioConfig
 from services.sim.world import CoverageStencil
 
 HEADINGS = np.arange(8) * (np.pi / 4)
 """Heading of action k+1, radians counter-clockwise from east."""
 LOOKAHEAD_M = 20.0
-"""How far ahead a heading is checked for contacts: ~5 s at cruise, more than a stop needs."""
+"""How far ahead a heading is checked for contacts: 8 s at cruise, time to turn past a drifting one."""
 CLEARANCE_M = 6.0
 """Wanted gap between hulls / obstacle edges along the look-ahead, metres."""
 EDGE_M = 2.0
@@ -127,7 +127,7 @@ class _Planner:
         self.slots = batch * cfg.n_usv
         self.stencil = CoverageStencil(cfg)
         self.obstacle_stencil = CoverageStencil(replace(cfg, swath_radius=cfg.obstacle_radius_max))
-        self.memory = ContactMemory(self.slots, MAX_OBSTACLES + MAX_TEAMMATES, cfg.dt)
+        self.memory = ContactMemory(self.slots, N_TOKENS, cfg.dt)
         H, W = cfg.grid_shape
         self.belief = np.zeros((self.slots, H, W), dtype=bool)
         self.blocked = np.zeros((self.slots, H, W), dtype=bool)
@@ -164,6 +164,10 @@ class _Planner:
         nav = np.asarray(nav, dtype=np.float64)
         kin = np.asarray(kin, dtype=np.float64)
         mask = np.asarray(mask, dtype=bool)
+        if kin.shape[1] < N_TOKENS:  # the sim's view has no Self row: pad to the entity-frame width
+            pad = N_TOKENS - kin.shape[1]
+            kin = np.concatenate([kin, np.zeros((len(kin), pad, N_KIN))], axis=1)
+            mask = np.concatenate([mask, np.zeros((len(mask), pad), dtype=bool)], axis=1)
         self._observe(slot, nav, kin, mask)
         desired = self._desired_heading(slot, nav)
         all_kin, all_mask = self.memory.update(slot, nav, kin, mask)

@@ -106,7 +106,7 @@ class BatchedSim:
         self._energy = np.zeros(self.batch)
         self._collisions = np.zeros(self.batch, dtype=np.int64)
         self._sst = sensors.new_sensor_state(self.cfg, self.w, self._srng)
-        self._contact_world: dict[str, tuple[np.ndarray, np.ndarray] | None] = {"radar": None, "sonar": None}
+        self._contact_world: dict[str, tuple[np.ndarray, np.ndarray, float] | None] = {"radar": None, "sonar": None}
         self._render()
 
     @property
@@ -189,12 +189,11 @@ class BatchedSim:
         self._update_contacts()
 
     def _update_contacts(self) -> None:
-        """Radar and sonar contacts in world coordinates, placed with each vessel's own nav estimate."""
+        """Radar and sonar contacts relative to the vessel (north-up, metres), placed with its own heading."""
         nav = self._samples.get("nav")
         if nav is None:
             return
-        est = nav["data"]  # (B, N, 8)
-        flat = est.reshape(-1, est.shape[-1])
+        flat = nav["data"].reshape(-1, nav["data"].shape[-1])
         for stream in ("radar", "sonar"):
             s = self._samples.get(stream)
             if s is None:
@@ -204,19 +203,20 @@ class BatchedSim:
             rows = rag.rows.astype(np.float64)
             ang = flat[agent, 2] + rows[:, 1]
             centre_range = rows[:, 0] + (rows[:, 2] if stream == "sonar" else 0.0)  # sonar ranges the near surface
-            xy = flat[agent, 0:2] + centre_range[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+            rel = centre_range[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
             # Neither sensor gives identity; a contact the size of a hull is taken for a teammate.
             other = TokenType.OBSTACLE_SURFACE if stream == "radar" else TokenType.OBSTACLE_SUBMERGED
             small = rows[:, 2] <= self.cfg.usv_radius + 0.5
             kind = np.where(small, float(TokenType.TEAMMATE), float(other))[:, None]
-            self._contact_world[stream] = (agent, np.concatenate([xy, rows[:, 2:3], kind], 1))
+            self._contact_world[stream] = (agent, np.concatenate([rel, rows[:, 2:3], kind], 1), self.time_s)
 
     def vessel_view(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """What each vessel knows, as entity-frame arrays over all B·N vessels.
 
         Returns nav (B·N, 7) per `NAV_COLUMNS` (its own noisy estimate), contact kinematics
         (B·N, 15, 7) per `KINEMATICS_COLUMNS` from its latest radar and sonar samples, nearest
-        first (radar contacts of hull size typed as teammates), and their validity mask (B·N, 15).
+        first (radar contacts of hull size typed as teammates; untracked, so relative velocity is
+        minus the own velocity, as for a static object), and their validity mask (B·N, 15).
         """
         A = self.batch * self.n_usv
         if "nav" not in self.streams:
@@ -229,7 +229,9 @@ class BatchedSim:
         if parts:
             agent = np.concatenate([p[0] for p in parts])
             rows = np.concatenate([p[1] for p in parts])
-            rel = rows[:, 0:2] - nav[agent, 0:2]
+            # A contact from an older sample moves back by the vessel's own (dead-reckoned) travel since.
+            age = np.concatenate([np.full(len(p[0]), self.time_s - p[2]) for p in parts])
+            rel = rows[:, 0:2] - nav[agent, 4:6] * age[:, None]
             dist = np.hypot(rel[:, 0], rel[:, 1])
             order = np.lexsort((dist, agent))
             agent, rel, rows = agent[order], rel[order], rows[order]
@@ -238,6 +240,7 @@ class BatchedSim:
             keep = rank < MAX_CONTACTS
             a, k = agent[keep], rank[keep]
             kin[a, k, 0:2] = rel[keep]
+            kin[a, k, 2:4] = -nav[a, 4:6]  # no tracking here: contacts taken as static
             kin[a, k, 4] = rows[keep, 2]
             kin[a, k, 5] = rows[keep, 3]
             kin[a, k, 6] = 1.0
