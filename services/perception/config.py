@@ -77,8 +77,12 @@ class TrackerConfig:
     """Camera detections only confirm tracks (bearing, no range), they never create one."""
     confirm_hits: int = 2
     """Hits before a track is reported (a single ghost does not become an entity)."""
-    confirm_hits_sonar: int = 3
-    """Hits before a sonar-only track is reported: ghost clusters are dense but never in one place twice."""
+    confirm_hits_sonar: int = 2
+    """Hits before a sonar-only track is reported: ghost clusters are dense but rarely in one place twice."""
+    coast_min_hits: int = 3
+    """Hits before a track is still reported while coasting out of view."""
+    obstacle_max_speed: float = 1.2
+    """Speed cap of non-vessel tracks (m/s): debris drifts ≤ 0.5 m/s plus current ≤ 0.8 m/s."""
     coast_max_speed: float = 0.8
     """Only tracks slower than this (m/s) are still reported while coasting out of view (drifting debris)."""
     max_misses: int = 3
@@ -104,6 +108,8 @@ class PerceptionConfig:
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     crop_cells: int = 16
     """Egocentric coverage crop size (docs/contracts.md)."""
+    use_tracker: bool = True
+    """False (ablation): entities straight from this decision's contacts, no tracks kept."""
     # The rest describes the vessel and its sensors; `from_scenario` copies it from the sim's config.
     cell_m: float = 5.0
     swath_m: float = 7.5

@@ -8,7 +8,7 @@ runs everything but the encoders per vessel and the encoders once for the whole 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -50,6 +50,13 @@ def teammate_flags(size_M: np.ndarray, cfg: PerceptionConfig) -> np.ndarray:
     return (size_M >= lo) & (size_M <= hi)
 
 
+def sonar_contact_std(clusters_K3: np.ndarray, sizes_K: np.ndarray, own_xy: np.ndarray, cfg: PerceptionConfig) -> np.ndarray:
+    """Position noise per sonar cluster: arcs cut short by the range or seen with few echoes fit worse."""
+    rng = np.linalg.norm(clusters_K3[:, :2] - own_xy, axis=1) if len(clusters_K3) else np.zeros(0)
+    clipped = rng + clusters_K3[:, 2] > cfg.sonar_range_m - 2.0
+    return cfg.tracker.sonar_std_m * np.sqrt(96.0 / np.maximum(sizes_K, 10)) * np.where(clipped, 3.0, 1.0)
+
+
 class PerceptionPipeline:
     """Per-vessel perception state and step. `cfg` is the sim's ScenarioConfig (or None)."""
 
@@ -61,7 +68,7 @@ class PerceptionPipeline:
         self.sync = SyncBuffer(s.sync)
         self.ownship = self._ownship()
         self.camera = CameraPreprocessor(s.camera)
-        self.tracker = Tracker(s.tracker)
+        self.tracker = Tracker(s.tracker if s.use_tracker else replace(s.tracker, confirm_hits=1, confirm_hits_sonar=1))
         self.coverage = CoverageBelief(s.map_w, s.map_h, s.cell_m, s.swath_m, s.crop_cells)
         self.last_sonar: SonarResult | None = None
         self.last_nav: np.ndarray | None = None
@@ -133,6 +140,8 @@ class PerceptionPipeline:
             image, detections = np.zeros((64, 64, 3), np.uint8), np.zeros((0, 3))
 
         # Tracker: predict, then radar contacts and sonar clusters (fresh samples only).
+        if not s.use_tracker:
+            self.tracker.reset()
         self.tracker.predict(t_s)
         if have_pose and radar_msg is not None and sel.fresh["radar"]:
             c = np.asarray(radar_msg.contacts, float).reshape(-1, 3)
@@ -144,7 +153,7 @@ class PerceptionPipeline:
         if have_pose and sonar_msg is not None and sel.fresh["sonar"]:
             self.last_sonar = process_sweep(sonar_msg.points, pose_at(float(sonar_msg.stamp_s)), s.sonar)
             cl = self.last_sonar.clusters_world_K3
-            self.tracker.associate(Contacts(cl[:, :2], cl[:, 2], SOURCE_SONAR, s.tracker.sonar_std_m))
+            self.tracker.associate(Contacts(cl[:, :2], cl[:, 2], SOURCE_SONAR, sonar_contact_std(cl, self.last_sonar.cluster_sizes_K, own_xy, s)))
         elif sonar_msg is None:
             self.last_sonar = None
         if have_pose:

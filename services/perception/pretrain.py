@@ -37,8 +37,10 @@ class PretrainConfig:
     scenarios: tuple[str, ...] = ("simple", "complex")
     seed: int = 0
     heldout_seed: int = 10_000
-    batch_size: int = 64
-    lr: float = 1e-3
+    batch_size: int = 32
+    train_points: int = 256
+    """Sonar points per training cloud (a random subset of the 1024): 4× cheaper, max-pooling barely cares."""
+    lr: float = 2e-3
     threads: int = 2
     resnet_width: int = 32
 
@@ -226,6 +228,7 @@ def pretrain(cfg: PretrainConfig, out_path: Path, plot_path: Path | None = None,
             for g in opt.param_groups:
                 g["lr"] = cfg.lr * 0.5 * (1 + np.cos(np.pi * frac))  # cosine decay over the time budget
             batch = _to_torch(train, rng.integers(0, len(train["img"]), cfg.batch_size))
+            batch["pts"] = batch["pts"][:, rng.choice(batch["pts"].shape[1], cfg.train_points, replace=False)]
             losses, _ = _losses(enc, heads, batch)
             total = sum(losses.values())
             opt.zero_grad()

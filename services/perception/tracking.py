@@ -63,7 +63,12 @@ class Contacts:
     size_M: np.ndarray
     """Radius estimate (m)."""
     source: int
-    std_m: float
+    std_m: float | np.ndarray
+    """Position noise (m): one for all contacts, or one per contact."""
+
+    @property
+    def std_M(self) -> np.ndarray:
+        return np.broadcast_to(np.asarray(self.std_m, float), (len(self.xy_M2),))
 
 
 class Tracker:
@@ -106,10 +111,15 @@ class Tracker:
         Q[np.ix_([1, 3], [1, 3])] = g
         self.X_T4 = self.X_T4 @ F.T
         self.P_T44 = F @ self.P_T44 @ F.T + Q
+        # Debris drifts slowly: a non-vessel track's speed beyond that is estimation noise.
+        obstacle = self.types() != int(TokenType.TEAMMATE)
+        speed = np.linalg.norm(self.X_T4[:, 2:], axis=1)
+        cap = obstacle & (speed > self.cfg.obstacle_max_speed)
+        self.X_T4[cap, 2:] *= (self.cfg.obstacle_max_speed / speed[cap])[:, None]
 
-    def _kf_update(self, idx: np.ndarray, z_K2: np.ndarray, std_m: float) -> None:
+    def _kf_update(self, idx: np.ndarray, z_K2: np.ndarray, std_K: np.ndarray) -> None:
         P = self.P_T44[idx]
-        S = P[:, :2, :2] + np.eye(2) * std_m**2
+        S = P[:, :2, :2] + np.eye(2) * (np.asarray(std_K, float) ** 2)[:, None, None]
         K = P[:, :, :2] @ np.linalg.inv(S)  # (K, 4, 2)
         y = z_K2 - self.X_T4[idx, :2]
         self.X_T4[idx] += np.einsum("kij,kj->ki", K, y)
@@ -133,7 +143,7 @@ class Tracker:
                 # Sonar arcs of a large surface object are biased; radar already places it well.
                 move = np.ones(len(rows), bool) if c.source == SOURCE_RADAR else self.radar_hits_T[cols] == 0
                 if move.any():
-                    self._kf_update(cols[move], c.xy_M2[rows[move]], c.std_m)
+                    self._kf_update(cols[move], c.xy_M2[rows[move]], c.std_M[rows[move]])
                 self.hits_T[cols] += 1
                 self.misses_T[cols] = 0
                 self.hit_now_T[cols] = True
@@ -152,7 +162,7 @@ class Tracker:
             X = np.zeros((k, 4))
             X[:, :2] = c.xy_M2[new]
             P = np.zeros((k, 4, 4))
-            P[:, 0, 0] = P[:, 1, 1] = c.std_m**2
+            P[:, 0, 0] = P[:, 1, 1] = c.std_M[new] ** 2
             P[:, 2, 2] = P[:, 3, 3] = self.cfg.init_vel_std**2
             radar = c.source == SOURCE_RADAR
             votes = np.zeros(k)
@@ -209,7 +219,7 @@ class Tracker:
         need = np.where(self.radar_hits_T > 0, c.confirm_hits, c.confirm_hits_sonar)
         speed = np.linalg.norm(self.X_T4[:, 2:], axis=1)
         recent = self.misses_T <= 1.0
-        coasting = (self.hits_T >= c.confirm_hits_sonar) & (speed <= c.coast_max_speed)
+        coasting = (self.hits_T >= c.coast_min_hits) & (speed <= c.coast_max_speed)
         return (self.hits_T >= need) & (recent | coasting)
 
     def types(self) -> np.ndarray:

@@ -1,0 +1,280 @@
+"""Perception benchmark: detection against truth, filter-stage ablations, latency, encoders.
+
+Held-out seeds (never used by pretraining), both scenarios, vessels driven by the sim's
+boustrophedon baseline (`services.policy.baselines`). Per scenario:
+1. obstacle detection within 30 m against truth (recall, precision, position and velocity
+   RMSE, type accuracy, surface/submerged recall, teammate recall/precision) for the full
+   pipeline and the ablations no SOR, no DBSCAN, no tracker;
+2. ghost (false-positive) sonar clusters per sweep after each filter stage;
+3. latency per vessel per decision on one thread (sync + preprocessing + tracking +
+   encoders), p50 / p99, against a naive reference measured in the same run: the other
+   sonar backend and the classic-width ResNet-18 without BatchNorm folding;
+4. the shipped encoder bundle's held-out scores and parameter counts.
+
+    .venv/bin/python benchmarks/perception.py [--episodes 2] [--steps 60] [--quick]
+
+Prints a table and writes benchmarks/results/perception.json.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # Open3D and torch on one thread, as on a vessel
+
+import argparse  # noqa: E402
+import copy  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from dataclasses import replace  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from services.perception.config import PerceptionConfig  # noqa: E402
+from services.perception.encoders import (  # noqa: E402
+    EncoderBundleError,
+    EncoderConfig,
+    load_encoder_bundle,
+    parameter_counts,
+    random_bundle,
+)
+from services.perception.evaluate import DetectionScore, ghost_clusters, score_frame  # noqa: E402
+from services.perception.pipeline import PerceptionPipeline  # noqa: E402
+from services.perception.sonar import process_sweep  # noqa: E402
+from services.policy.baselines import make_policy  # noqa: E402
+from services.sim.config import make_config  # noqa: E402
+from services.sim.core import BatchedSim  # noqa: E402
+
+HELDOUT_SEED = 50_000
+WARMUP_STEPS = 3
+TARGETS = {"recall": 0.90, "precision": 0.95, "pos_rmse_m": 2.0, "p99_ms": 20.0}
+
+
+def variants(base: PerceptionConfig) -> dict[str, PerceptionConfig]:
+    return {
+        "full": base,
+        "no SOR": replace(base, sonar=replace(base.sonar, use_sor=False)),
+        "no DBSCAN": replace(base, sonar=replace(base.sonar, use_dbscan=False)),
+        "no tracker": replace(base, use_tracker=False),
+    }
+
+
+def run_detection(scenario: str, settings: PerceptionConfig, enc, episodes: int, steps: int, timing: bool) -> dict:
+    """Score every vessel's frames against truth; optionally time each vessel's step."""
+    cfg = make_config(scenario)
+    score = DetectionScore()
+    sub_tp = sub_n = surf_tp = surf_n = 0
+    lat_ms: list[float] = []
+    prep_ms: list[float] = []
+    for ep in range(episodes):
+        sim = BatchedSim(cfg, batch=1, seed=HELDOUT_SEED + ep)
+        driver = make_policy("boustrophedon", cfg)
+        pipes = [PerceptionPipeline(i, cfg.n_usv, cfg, enc, settings) for i in range(cfg.n_usv)]
+        for k in range(steps):
+            truth = sim.truth(0)
+            msgs = sim.sensor_messages_batch(0)
+            for i, p in enumerate(pipes):
+                t0 = time.perf_counter()
+                q = p.prepare(sim.time_s, msgs[i])
+                t1 = time.perf_counter()
+                feats = enc.encode(q.image_HW3[None], q.cloud_N3[None], q.state_S[None])[0]
+                frame = p.finish(q, feats)
+                t2 = time.perf_counter()
+                if timing:
+                    lat_ms.append((t2 - t0) * 1e3)
+                    prep_ms.append((t1 - t0) * 1e3)
+                if k < WARMUP_STEPS:
+                    continue
+                s = score_frame(frame, truth)
+                score.add(s)
+                st, su, nt, nu = _split(frame, truth)
+                surf_tp, sub_tp, surf_n, sub_n = surf_tp + st, sub_tp + su, surf_n + nt, sub_n + nu
+            sim.step(driver.act_sim(sim))
+    out = score.summary()
+    out["recall_surface"] = surf_tp / surf_n if surf_n else float("nan")
+    out["recall_submerged"] = sub_tp / sub_n if sub_n else float("nan")
+    if timing:
+        out["latency_ms"] = {"p50": float(np.percentile(lat_ms, 50)), "p99": float(np.percentile(lat_ms, 99)), "n": len(lat_ms)}
+        out["prepare_ms"] = {"p50": float(np.percentile(prep_ms, 50)), "p99": float(np.percentile(prep_ms, 99))}
+    return out
+
+
+def _split(frame, truth) -> tuple[int, int, int, int]:
+    """(surface hits, submerged hits, surface truth, submerged truth) by the same matching rule."""
+    res = []
+    for want in (0, 1):
+        t = copy.copy(truth)
+        t.obstacles = truth.obstacles[truth.obstacles[:, 5] == want]
+        s = score_frame(frame, t)
+        res.append((s.tp, s.tp + s.fn))
+    return res[0][0], res[1][0], res[0][1], res[1][1]
+
+
+def run_ghosts(scenario: str, settings: PerceptionConfig, episodes: int, steps: int) -> dict:
+    """Sonar clusters lying on no object, per sweep, after each stage of the chain."""
+    cfg = make_config(scenario)
+    stages = {
+        "grid clusters, no filter": replace(settings.sonar, use_sor=False, use_dbscan=False),
+        "SOR only": replace(settings.sonar, use_sor=True, use_dbscan=False),
+        "DBSCAN only": replace(settings.sonar, use_sor=False, use_dbscan=True),
+        "SOR + DBSCAN": settings.sonar,
+    }
+    ghosts = dict.fromkeys(stages, 0)
+    clusters = dict.fromkeys(stages, 0)
+    sweeps = 0
+    for ep in range(episodes):
+        sim = BatchedSim(cfg, batch=1, seed=HELDOUT_SEED + ep)
+        driver = make_policy("boustrophedon", cfg)
+        for _ in range(steps):
+            truth = sim.truth(0)
+            for i in range(cfg.n_usv):
+                sonar = sim.sensor_messages(0, i)["sonar"]
+                if sonar is None:
+                    continue
+                sweeps += 1
+                me = truth.usv[i]
+                for name, sc in stages.items():
+                    res = process_sweep(sonar.points, (float(me[0]), float(me[1]), float(me[2])), sc)
+                    ghosts[name] += ghost_clusters(res.clusters_world_K3, truth)
+                    clusters[name] += len(res.clusters_world_K3)
+            sim.step(driver.act_sim(sim))
+    return {name: {"ghosts_per_sweep": ghosts[name] / max(sweeps, 1), "clusters_per_sweep": clusters[name] / max(sweeps, 1)} for name in stages} | {"sweeps": sweeps}
+
+
+def run_sonar_backends(scenario: str, settings: PerceptionConfig, n: int = 60) -> dict:
+    """Latency of the sonar chain per backend on the same real sweeps."""
+    cfg = make_config(scenario)
+    sim = BatchedSim(cfg, batch=1, seed=HELDOUT_SEED)
+    driver = make_policy("boustrophedon", cfg)
+    sweeps = []
+    while len(sweeps) < n:
+        truth = sim.truth(0)
+        for i in range(cfg.n_usv):
+            s = sim.sensor_messages(0, i)["sonar"]
+            if s is not None:
+                sweeps.append((s.points, tuple(float(v) for v in truth.usv[i, :3])))
+        sim.step(driver.act_sim(sim))
+    out = {}
+    for backend in ("open3d", "numpy"):
+        sc = replace(settings.sonar, backend=backend)
+        ts = []
+        for pts, pose in sweeps[:n]:
+            t0 = time.perf_counter()
+            process_sweep(pts, pose, sc)
+            ts.append((time.perf_counter() - t0) * 1e3)
+        out[backend] = {"p50_ms": float(np.percentile(ts, 50)), "p99_ms": float(np.percentile(ts, 99)), "points_p50": float(np.median([len(p) for p, _ in sweeps[:n]]))}
+    return out
+
+
+def run_encoder_latency(enc, reps: int) -> dict:
+    """Encoders at batch 1 (one vessel) and batch 8 (a collector's world), one thread; naive references."""
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (8, 64, 64, 3), dtype=np.uint8)
+    pts = rng.normal(0, 20, (8, 1024, 3)).astype(np.float32)
+    st = rng.normal(0, 1, (8, 12)).astype(np.float32)
+
+    def timeit(fn) -> dict:
+        for _ in range(5):
+            fn()
+        ts = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            fn()
+            ts.append((time.perf_counter() - t0) * 1e3)
+        return {"p50_ms": float(np.percentile(ts, 50)), "p99_ms": float(np.percentile(ts, 99))}
+
+    out = {
+        "shipped, batch 1": timeit(lambda: enc.encode(img[:1], pts[:1], st[:1])),
+        "shipped, batch 8 (per vessel = /8)": timeit(lambda: enc.encode(img, pts, st)),
+    }
+    plain = enc.model  # BatchNorm not folded, NCHW: the straightforward way
+
+    def plain_call(model, b):
+        with torch.inference_mode():
+            model(torch.from_numpy(img[:b]), torch.from_numpy(pts[:b]), torch.from_numpy(st[:b]))
+
+    out["naive: same weights, BN not folded"] = timeit(lambda: plain_call(plain, 1))
+    wide = random_bundle(0, EncoderConfig(resnet_width=64))
+    out["naive: classic ResNet-18 width 64, BN not folded"] = timeit(lambda: plain_call(wide.model, 1))
+    out["classic ResNet-18 width 64, BN folded"] = timeit(lambda: wide.encode(img[:1], pts[:1], st[:1]))
+    out["params_classic_width64"] = parameter_counts(wide.model)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--episodes", type=int, default=2, help="held-out episodes per scenario")
+    ap.add_argument("--steps", type=int, default=60, help="decision steps per episode")
+    ap.add_argument("--reps", type=int, default=200, help="encoder latency repetitions")
+    ap.add_argument("--quick", action="store_true", help="1 episode of 20 steps, few repetitions (smoke run)")
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "perception.json")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.episodes, args.steps, args.reps = 1, 20, 30
+    torch.set_num_threads(1)
+    try:
+        enc = load_encoder_bundle()
+        bundle_note = "shipped bundle"
+    except EncoderBundleError as exc:
+        enc, bundle_note = random_bundle(), f"untrained encoders ({exc})"
+    result: dict = {
+        "machine": {"python": platform.python_version(), "torch": torch.__version__, "cpu": platform.processor() or platform.machine(), "threads": 1},
+        "encoders": {"feature_spec": enc.spec.id, "dims": enc.spec.dims, "note": bundle_note, "parameters": parameter_counts(enc.model), "heldout": enc.card.get("heldout"), "recipe": enc.card.get("recipe")},
+        "setup": {"episodes": args.episodes, "steps": args.steps, "heldout_seed": HELDOUT_SEED, "driver": "boustrophedon baseline", "warmup_steps": WARMUP_STEPS},
+        "targets_complex": TARGETS,
+        "scenarios": {},
+    }
+    t_start = time.time()
+    for scenario in ("simple", "complex"):
+        cfg = make_config(scenario)
+        base = PerceptionConfig.from_scenario(cfg)
+        rows = {}
+        for name, settings in variants(base).items():
+            rows[name] = run_detection(scenario, settings, enc, args.episodes, args.steps, timing=(name == "full"))
+        naive = replace(base, sonar=replace(base.sonar, backend="numpy" if base.sonar.backend == "open3d" else "open3d"))
+        rows["full, other sonar backend (" + naive.sonar.backend + ")"] = run_detection(scenario, naive, enc, 1, min(args.steps, 30), timing=True)
+        result["scenarios"][scenario] = {
+            "detection": rows,
+            "ghosts": run_ghosts(scenario, base, args.episodes, args.steps),
+            "sonar_backends": run_sonar_backends(scenario, base),
+        }
+    result["encoder_latency"] = run_encoder_latency(enc, args.reps)
+    result["wall_s"] = round(time.time() - t_start, 1)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    print_table(result)
+    print(f"\nwrote {args.out}")
+    return 0
+
+
+def print_table(r: dict) -> None:
+    print(f"encoders {r['encoders']['feature_spec']} ({r['encoders']['note']}), params {r['encoders']['parameters']}")
+    for scen, s in r["scenarios"].items():
+        print(f"\n== {scen}: obstacles within 30 m vs truth ({r['setup']['episodes']} held-out episodes x {r['setup']['steps']} steps)")
+        print(f"{'variant':34s} {'recall':>7s} {'prec':>6s} {'posRMSE':>8s} {'velRMSE':>8s} {'surf':>6s} {'subm':>6s} {'type':>6s} {'mateR':>6s} {'mateP':>6s} {'p50ms':>6s} {'p99ms':>6s}")
+        for name, d in s["detection"].items():
+            lat = d.get("latency_ms", {})
+            print(f"{name:34s} {d['recall']:7.3f} {d['precision']:6.3f} {d['pos_rmse_m']:8.2f} {d['vel_rmse_ms']:8.2f} {d['recall_surface']:6.3f} {d['recall_submerged']:6.3f} {d['type_accuracy']:6.3f} {d['teammate_recall']:6.3f} {d['teammate_precision']:6.3f} {lat.get('p50', float('nan')):6.2f} {lat.get('p99', float('nan')):6.2f}")
+        print(f"ghost sonar clusters per sweep ({s['ghosts']['sweeps']} sweeps):")
+        for name, g in s["ghosts"].items():
+            if name != "sweeps":
+                print(f"  {name:28s} ghosts {g['ghosts_per_sweep']:.3f}   clusters {g['clusters_per_sweep']:.2f}")
+        print("sonar chain latency: " + ", ".join(f"{b} p50 {v['p50_ms']:.2f} / p99 {v['p99_ms']:.2f} ms" for b, v in s["sonar_backends"].items()))
+    print("\n== encoders, one thread")
+    for name, v in r["encoder_latency"].items():
+        if isinstance(v, dict) and "p50_ms" in v:
+            print(f"  {name:50s} p50 {v['p50_ms']:6.2f}  p99 {v['p99_ms']:6.2f} ms")
+    h = r["encoders"].get("heldout")
+    if h:
+        print("held-out pretraining scores: " + ", ".join(f"{k}={v:.3f}" for k, v in h.items()))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
