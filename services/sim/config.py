@@ -8,7 +8,7 @@ overrides; `parse_overrides(["current_speed=0.8"])` turns CLI `--set k=v` string
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, fields, replace
 from typing import Any
 
 
@@ -185,9 +185,6 @@ class ScenarioConfig:
     state_grid: int = 10
     """The mixer's state holds the coverage as a state_grid x state_grid block average."""
 
-    extra: dict[str, Any] = field(default_factory=dict, compare=False)
-    """Free-form notes carried with the config (never read by the sim)."""
-
     def __post_init__(self) -> None:
         problems = []
         if self.n_usv < 1:
@@ -245,7 +242,7 @@ SCENARIOS: dict[str, ScenarioConfig] = {
 
 
 def field_names() -> tuple[str, ...]:
-    return tuple(f.name for f in fields(ScenarioConfig) if f.name != "extra")
+    return tuple(f.name for f in fields(ScenarioConfig))
 
 
 def make_config(name: str = "complex", **overrides: Any) -> ScenarioConfig:
@@ -282,7 +279,7 @@ def _coerce(name: str, typ: Any, text: str) -> Any:
 
 def parse_overrides(items: list[str] | tuple[str, ...] | None) -> dict[str, Any]:
     """`["current_speed=0.8", "n_usv=4"]` -> `{"current_speed": 0.8, "n_usv": 4}`, typed by field."""
-    types = {f.name: f.type for f in dataclasses.fields(ScenarioConfig) if f.name != "extra"}
+    types = {f.name: f.type for f in dataclasses.fields(ScenarioConfig)}
     out: dict[str, Any] = {}
     for item in items or ():
         if "=" not in item:
