@@ -130,7 +130,7 @@ def bench_time_to_coverage(wall_budget_s: float, encoders, recipe: list[str], ou
     from services.mixer_trainer.evaluation import baseline_actions, run_episodes
     from services.mixer_trainer.trainer import Trainer
 
-    cfg = TrainConfig().with_overrides(recipe + ['task.scenario="simple"', "experiment.budget_steps=10000000", "experiment.eval_episodes=0", "task.shards=false", "experiment.checkpoint_every=100000000"])
+    cfg = TrainConfig().with_overrides(recipe + ['task.scenario="simple"', "experiment.budget_steps=60000", "experiment.eval_episodes=0", "task.shards=false", "experiment.checkpoint_every=100000000"])
     trainer = Trainer(cfg, out_dir, encoders=encoders)
     t0 = time.perf_counter()
     trainer.train(stop_when=lambda: time.perf_counter() - t0 >= wall_budget_s)

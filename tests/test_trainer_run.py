@@ -122,6 +122,8 @@ def test_fleet_train_writes_a_loadable_bundle_with_its_eval_card(tmp_path, encod
     q = bundle.agent(__import__("services.policy.model", fromlist=["x"]).batch_from_arrays(
         np.zeros((2, encoders.spec.total), np.float32), np.zeros((2, 16, 7), np.float32), np.ones((2, 16), bool)))
     assert q.shape == (2, 9)
+    assert main(args) == 0  # the same command again: finished, nothing republished
+    assert [r["version"] for r in Registry(tmp_path / "models").list()] == [1]
     shutil.rmtree(tmp_path / "run" / "shards")
 
 

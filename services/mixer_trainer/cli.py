@@ -74,6 +74,9 @@ def run(args: argparse.Namespace) -> int:
     out = Path(cfg.experiment.out)
     if args.fresh and out.exists():
         shutil.rmtree(out)
+    if (out / "bundle.json").exists():
+        print(f"train: {out} is finished and published ({(out / 'bundle.json').read_text().strip()}); --fresh starts over", file=sys.stderr)
+        return 0
     encoders = None
     if args.encoders:
         from services.perception.pipeline import load_encoder_bundle
@@ -84,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
         rep = trainer.preload(args.shards)
         print(f"train: preloaded {rep.records} transitions from {rep.files} shard(s), skipped {rep.skipped}", file=sys.stderr)
     resumed = trainer.resume()
-    logger = RunLogger(out, tensorboard=not args.no_tensorboard)
+    logger = RunLogger(out, tensorboard=not args.no_tensorboard, keep_until_step=trainer.env_steps if resumed else None)
     trainer.logger = logger
     print(
         f"train: {cfg.model.agent}+{cfg.algorithm.mixer} on {cfg.task.scenario}, seed {cfg.experiment.seed}, "

@@ -32,8 +32,8 @@ CHECKPOINT = "checkpoint.pt"
 
 
 def round_seed(seed: int, round_index: int) -> int:
-    """The simulator seed of episode round k of a run seeded `seed` (training seeds stay below 2**31)."""
-    return int(np.random.SeedSequence([seed, round_index]).generate_state(1)[0] % (2**31 - 1))
+    """The simulator seed of episode round k of a run seeded `seed`, in [2**20, 2**31): never a held-out seed like 1000."""
+    return 2**20 + int(np.random.SeedSequence([seed, round_index]).generate_state(1)[0] % (2**31 - 2**20))
 
 
 class Trainer:
@@ -249,8 +249,13 @@ class Trainer:
 class RunLogger:
     """CSV (`metrics.csv`: env_step, wall_s, name, value) and TensorBoard (`tb/`) side by side."""
 
-    def __init__(self, out_dir: str | Path, tensorboard: bool = True) -> None:
+    def __init__(self, out_dir: str | Path, tensorboard: bool = True, keep_until_step: int | None = None) -> None:
+        """`keep_until_step`: on resume, drop rows a dead run logged after its last checkpoint."""
         self.out = Path(out_dir)
+        path = self.out / "metrics.csv"
+        if keep_until_step is not None and path.exists():
+            lines = path.read_text().splitlines(keepends=True)
+            path.write_text("".join(lines[:1] + [ln for ln in lines[1:] if int(ln.split(",", 1)[0]) <= keep_until_step]))
         self.csv = open(self.out / "metrics.csv", "a", buffering=1)  # noqa: SIM115 - closed in close()
         if self.csv.tell() == 0:
             self.csv.write("env_step,wall_s,name,value\n")
