@@ -53,8 +53,12 @@ class SimClock:
             if self.from_clock and self.stamp_s is not None and wall_s > self.wall_s and stamp_s > self.stamp_s:
                 self.rate = 0.7 * self.rate + 0.3 * (stamp_s - self.stamp_s) / (wall_s - self.wall_s)
             self.stamp_s, self.wall_s, self.from_clock = float(stamp_s), float(wall_s), True
-        elif self.stamp_s is None or stamp_s > self.now(wall_s):
-            self.stamp_s, self.wall_s = float(stamp_s), float(wall_s)  # never behind a frame already sent
+        elif self.stamp_s is None:
+            self.stamp_s, self.wall_s = float(stamp_s), float(wall_s)
+        elif not self.from_clock or stamp_s > self.now(wall_s):
+            # Without sim ticks, frames are the clock: each one re-anchors the extrapolation (so it
+            # never stalls at the cap while frames flow) and time never runs backwards.
+            self.stamp_s, self.wall_s = max(float(stamp_s), self.now(wall_s)), float(wall_s)
 
     def now(self, wall_s: float) -> float:
         if self.stamp_s is None:
