@@ -25,6 +25,7 @@ trained `ggt` bundle in models/ if one fits the encoders' feature spec, else unt
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -89,6 +90,8 @@ def shield_effect(policies: list[str], scenario: str, worlds: int, steps: int, s
             r = rows["on" if on else "off"]
             print(f"{name:<14} {'on' if on else 'off':<6} {np.mean(r['collisions_per_episode']):>14.2f} {np.mean(r['coverage_rate']):>9.3f} "
                   f"{np.mean(r['vetoes_per_episode']):>10.1f} {np.mean(r['failsafe_per_episode']):>12.1f}   per world: {r['collisions_per_episode']}")
+        rows["shield_config"] = dataclasses.asdict(ShieldConfig(cruise_speed_m_s=cfg.cruise_speed, max_accel_m_s2=cfg.max_accel))
+        rows["measured_unix_s"] = time.time()
         out["policies"][name] = rows
     return out
 
@@ -232,6 +235,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.shield_steps or args.shield_only:
         torch.set_num_threads(1)
         res = shield_effect(args.shield_policies.split(","), "complex", args.shield_worlds, args.shield_steps or 200, seed=11)
+        if OUT_SHIELD.exists():  # keep other policies measured on the same worlds by an earlier run
+            old = json.loads(OUT_SHIELD.read_text())
+            if all(old.get(k) == res[k] for k in ("scenario", "worlds", "steps", "seed")):
+                res["policies"] = {**old.get("policies", {}), **res["policies"]}
         OUT_SHIELD.parent.mkdir(parents=True, exist_ok=True)
         OUT_SHIELD.write_text(json.dumps(res, indent=2) + "\n")
         print(f"wrote {OUT_SHIELD.relative_to(ROOT)}")

@@ -246,3 +246,16 @@ def test_a_vetoed_baseline_swerves_to_the_nearest_safe_heading():
     d = Decider(BaselinePolicy("east", East()))
     a = d.decide(make_frame(contacts=[(20.0, 0.0, 0.0, 0.0, 3.0, OBST)]))
     assert a.action in (ACTION_NAMES.index("NE"), ACTION_NAMES.index("SE")) and a.flags == ActionFlag.SHIELD_VETO
+
+
+def test_a_policy_that_raises_makes_the_vessel_hold_not_crash():
+    class Broken:
+        name, feature_spec, feature_width = "broken@1", None, None
+
+        def evaluate(self, frames, batch):
+            raise ValueError("shape mismatch")
+
+    d = Decider(Broken())
+    a = d.decide(make_frame())
+    assert a.action == 0 and a.flags == ActionFlag.FAILSAFE and d.counters["failsafe_policy_error"] == 1
+    assert "shape mismatch" in d.last_failsafe

@@ -4,6 +4,7 @@ Pure library code (no Zenoh): the policy service and in-process collectors share
 Order of rules per frame, first match wins:
 1. failsafe hold (FAILSAFE) — feature spec of the frame ≠ the policy's, nav missing, or
    camera, sonar and radar all missing (the vessel cannot see), or non-finite features;
+   also when the policy itself raises (counted as `policy_error`);
 2. shore HOLD (HOLD_COMMANDED) until RESUME;
 3. shore RETURN_TO_START (RETURNING): steer the primitive nearest the bearing to the
    first nav fix this vessel had, hold within `arrival_radius_m` of it;
@@ -31,7 +32,14 @@ from services.policy.model import frames_to_batch
 from services.policy.trg import COL, ground_velocity
 
 EXTEROCEPTION_MISSING = StreamFlag.CAMERA_MISSING | StreamFlag.SONAR_MISSING | StreamFlag.RADAR_MISSING
-FAILSAFE_REASONS: tuple[str, ...] = ("feature_spec_mismatch", "nav_missing", "sensors_missing", "feature_width_mismatch", "non_finite_input")
+FAILSAFE_REASONS: tuple[str, ...] = (
+    "feature_spec_mismatch",
+    "nav_missing",
+    "sensors_missing",
+    "feature_width_mismatch",
+    "non_finite_input",
+    "policy_error",
+)
 COUNTERS: tuple[str, ...] = (
     "decisions",
     "failsafe",
@@ -291,22 +299,27 @@ class Decider:
             else:
                 learned.append(i)
                 steer[i] = True
-        batch = None
-        if learned or steer.any():
-            idx = np.flatnonzero(steer) if not learned else np.union1d(learned, np.flatnonzero(steer))
-            batch = frames_to_batch([frames[i] for i in idx])
-            pos = {int(j): k for k, j in enumerate(idx)}
-            if learned:
-                rows = [pos[i] for i in learned]
-                sub = batch if len(rows) == len(idx) else {k: v[rows] for k, v in batch.items()}
-                s, q = policy.evaluate([frames[i] for i in learned], sub)
+        if learned:
+            batch = frames_to_batch([frames[i] for i in learned])
+            try:
+                s, q = policy.evaluate([frames[i] for i in learned], batch)
+            except Exception as exc:  # noqa: BLE001 - a failing policy must not stop the vessel deciding: hold
+                steer[learned] = False
+                flags[learned] |= ActionFlag.FAILSAFE
+                self.counters["failsafe"] += len(learned)
+                self.counters["failsafe_policy_error"] += len(learned)
+                self.last_failsafe = f"policy_error ({type(exc).__name__}: {exc})"
+            else:
                 scores[learned] = s
                 if q is not None:
                     for k, i in enumerate(learned):
                         q_out[i] = q[k].astype(np.float32)
+        idx = np.flatnonzero(steer)
+        if idx.size:
             sel = scores[idx]
             if self.cfg.shield.enabled:
-                margins = shield_margins(batch["kinematics"], batch["mask"], self.cfg.shield)
+                sb = frames_to_batch([frames[i] for i in idx])
+                margins = shield_margins(sb["kinematics"], sb["mask"], self.cfg.shield)
                 chosen, vetoed = shield_choose(sel, margins, self.cfg.shield)
                 flags[idx[vetoed]] |= ActionFlag.SHIELD_VETO
                 self.counters["shield_vetoes"] += int(vetoed.sum())

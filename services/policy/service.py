@@ -80,7 +80,7 @@ class PolicyService:
         self.decider = Decider(policy, cfg.decider)
         self.reporter = _make_reporter(cfg.usv) if cfg.beacons else None
         self.counters = self.decider.counters
-        self.counters.update(dict.fromkeys(("bad_frames", "foreign_frames", "bad_commands", "swap_requests"), 0))
+        self.counters.update(dict.fromkeys(("bad_frames", "foreign_frames", "bad_commands", "swap_requests", "report_errors"), 0))
         self._settings = zenoh_settings
         self._threads: list[threading.Thread] = []
         self._stopping = threading.Event()
@@ -142,7 +142,11 @@ class PolicyService:
                 )
             self._pub_action.put(encode(action))
             if self.reporter is not None:
-                self._report(frame, action)
+                try:
+                    self._report(frame, action)
+                except Exception as exc:  # noqa: BLE001 - the shore report must never stop decisions
+                    self.counters["report_errors"] += 1
+                    log.warning("policy %d: beacon/status report failed: %s", self.cfg.usv, exc)
 
     def _drain_commands(self) -> None:
         while not self._commands.empty():
