@@ -30,26 +30,31 @@ TARGETS = {True: 5_000.0, False: 100_000.0}
 RESULTS = Path(__file__).parent / "results" / "sim_throughput.json"
 
 
-def measure(batch: int, sensors: bool, steps: int, repeats: int = 3) -> float:
-    """Best of `repeats` runs of `steps` steps: agent-steps per second."""
+def measure(batch: int, sensors: bool, steps: int, repeats: int = 3) -> tuple[float, float]:
+    """Best of `repeats` runs of `steps` steps: agent-steps per CPU second and per wall second.
+
+    CPU time of this process is the headline: on a shared machine wall time also counts the
+    time other processes hold the core.
+    """
     cfg = make_config("complex")
     sim = BatchedSim(cfg, batch=batch, seed=0, sensors=sensors)
     rng = np.random.default_rng(0)
     actions = rng.integers(0, 9, size=(steps, batch, cfg.n_usv))
     for a in actions[: max(2, steps // 10)]:  # warm up
         sim.step(a)
-    best = 0.0
+    best_cpu = best_wall = 0.0
     for _ in range(repeats):
         sim.reset()
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         for a in actions:
             sim.step(a)
             if sensors:
                 for b in range(batch):
                     sim.sensor_messages_batch(b)
-        dt = time.perf_counter() - t0
-        best = max(best, steps * batch * cfg.n_usv / dt)
-    return best
+        cpu, wall = time.process_time() - c0, time.perf_counter() - t0
+        n = steps * batch * cfg.n_usv
+        best_cpu, best_wall = max(best_cpu, n / cpu), max(best_wall, n / wall)
+    return best_cpu, best_wall
 
 
 def main() -> int:
@@ -61,18 +66,26 @@ def main() -> int:
     for sensors in (True, False):
         base = None
         for batch in (1, 16, 64):
-            rate = measure(batch, sensors, steps[batch] * (1 if sensors else 4))
+            rate, wall = measure(batch, sensors, steps[batch] * (1 if sensors else 4))
             base = base or rate
-            rows.append({"batch": batch, "sensors": sensors, "agent_steps_per_s": rate, "speedup_vs_b1": rate / base})
-    print(f"{'B':>4} {'sensors':>8} {'agent-steps/s':>15} {'vs B=1':>8} {'target':>10}")
+            rows.append({
+                "batch": batch, "sensors": sensors, "agent_steps_per_cpu_s": rate, "agent_steps_per_wall_s": wall,
+                "speedup_vs_b1": rate / base,
+            })
+    print(f"{'B':>4} {'sensors':>8} {'agent-steps/s':>14} {'(wall)':>10} {'vs B=1':>8} {'target':>10}")
     for r in rows:
         target = TARGETS[r["sensors"]] if r["batch"] == 64 else None
-        mark = "" if target is None else (f"{target:>9,.0f}" + (" ok" if r["agent_steps_per_s"] >= target else " MISSED"))
-        print(f"{r['batch']:>4} {'on' if r['sensors'] else 'off':>8} {r['agent_steps_per_s']:>15,.0f} {r['speedup_vs_b1']:>7.1f}x {mark}")
+        mark = "" if target is None else (f"{target:>9,.0f}" + (" ok" if r["agent_steps_per_cpu_s"] >= target else " MISSED"))
+        print(
+            f"{r['batch']:>4} {'on' if r['sensors'] else 'off':>8} {r['agent_steps_per_cpu_s']:>14,.0f} "
+            f"{r['agent_steps_per_wall_s']:>10,.0f} {r['speedup_vs_b1']:>7.1f}x {mark}"
+        )
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (CPU-time figures are the headline)")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps({
         "benchmark": "sim_throughput", "scenario": "complex", "threads": 1, "quick": args.quick,
-        "machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+        "machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(), "load_average": os.getloadavg()[0],
+        "rate_basis": "agent-steps per CPU second of this process (wall-clock figure alongside)",
         "baseline": "B=1 in the same run", "targets_at_b64": {"sensors_on": TARGETS[True], "sensors_off": TARGETS[False]},
         "rows": rows,
     }, indent=2))

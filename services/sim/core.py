@@ -102,6 +102,7 @@ class BatchedSim:
         # Launch slots are covered before anyone moves: that is not progress.
         self.stencil.mark(self.w.cover_BHW, self.w.pos_BN2)
         self._initial_cells = covered_count(self.w)
+        self._count = self._initial_cells.copy()
         self._coop = np.zeros((self.batch, self.n_usv), dtype=np.int64)
         self._energy = np.zeros(self.batch)
         self._collisions = np.zeros(self.batch, dtype=np.int64)
@@ -123,21 +124,23 @@ class BatchedSim:
             raise ValueError(f"actions must lie in [0, {N_ACTIONS}), got min {a.min()} max {a.max()}")
         p0, v0 = w.pos_BN2.copy(), w.vel_BN2.copy()
         before = w.cover_BHW.copy()
-        count0 = covered_count(w)
+        count0 = self._count
         set_actions(cfg, w, a)
         h = cfg.dt / cfg.substeps
         coll = np.zeros(self.batch, dtype=np.int64)
         energy = np.zeros((self.batch, self.n_usv))
         near = NearPairs(cfg, w)
+        # Obstacles (<= 0.5 m/s) move once per step, by at most 1 m; vessels are integrated finely.
+        move_obstacles(cfg, w, cfg.dt, self._rng)
         for s in range(cfg.substeps):
-            move_obstacles(cfg, w, h, self._rng if s == 0 else None)
             integrate(cfg, w, h, near)
             coll += contact_events(cfg, w, near)
             if s % 2 == 1 or s == cfg.substeps - 1:
                 # Every second sub-step: marks <= 4 m apart, far inside the 7.5 m swath radius.
                 self.stencil.mark(w.cover_BHW, w.pos_BN2)
             energy += w.speed_BN**2 / cfg.substeps
-        gain = covered_count(w) - count0
+        self._count = covered_count(w)
+        gain = self._count - count0
         energy_B = energy.sum(axis=1)
         reward = cfg.w_cov * gain / self._n_passable - cfg.w_col * coll - cfg.w_energy * energy_B
         coop = metrics.proactive_avoidance(cfg, p0, v0, w.pos_BN2, w.vel_BN2)
@@ -155,7 +158,7 @@ class BatchedSim:
 
     def coverage_rate(self) -> np.ndarray:
         """Covered passable cells / passable cells, per world (B,)."""
-        return covered_count(self.w) / self._n_passable
+        return self._count / self._n_passable
 
     def start_positions(self, b: int) -> np.ndarray:
         """(n_usv, 2) launch slots of world b: the return-to-start targets."""
@@ -180,7 +183,7 @@ class BatchedSim:
             if stream == "nav":
                 sample["data"] = sensors.render_nav(cfg, w, st, rng)
             elif stream == "camera":
-                sample["data"] = sensors.render_camera(cfg, w, st, rng)
+                sample["data"] = sensors.render_cameras(cfg, w, st, rng)
             elif stream == "radar":
                 sample["data"] = sensors.render_radar(cfg, w, st, rng, ~dropped)
             else:
@@ -329,7 +332,7 @@ class BatchedSim:
         """The five metrics of docs/metrics.md for world b's episode so far."""
         w = self.w
         steps = max(self.step_index, 1)
-        new_cells = float(covered_count(w)[b] - self._initial_cells[b])
+        new_cells = float(self._count[b] - self._initial_cells[b])
         path = float(w.path_len_BN[b].sum())
         return {
             "coverage_rate": float(self.coverage_rate()[b]),

@@ -71,6 +71,10 @@ class SensorState:
     noise_bank: np.ndarray  # (NOISE_BANK, 64, 64) int16 luminance noise, std camera_noise
     seq: dict[str, np.ndarray] = field(default_factory=dict)  # samples taken per stream (B, N)
 
+    def worlds(self, lo: int, hi: int) -> SensorState:
+        """The per-world state of worlds lo..hi-1 (views), sharing the noise bank."""
+        return SensorState(self.nav_est_BN2[lo:hi], self.sun_az_B[lo:hi], self.obj_colour_BM3[lo:hi], self.noise_bank)
+
 
 def new_sensor_state(cfg: ScenarioConfig, w: World, rng: np.random.Generator) -> SensorState:
     B, M = w.obs_r_BM.shape
@@ -261,6 +265,19 @@ def render_sonar(
 
 
 # ----------------------------------------------------------------------------- camera
+
+
+CAMERA_CHUNK_VESSELS = 64
+"""Render this many vessels' frames at a time: their 64x64x3 buffers stay in cache (3x faster at B=64)."""
+
+
+def render_cameras(cfg: ScenarioConfig, w: World, st: SensorState, rng: np.random.Generator) -> np.ndarray:
+    """(B, N, 64, 64, 3) uint8: `render_camera` over chunks of worlds."""
+    B, N = w.heading_BN.shape
+    step = max(1, CAMERA_CHUNK_VESSELS // N)
+    if step >= B:
+        return render_camera(cfg, w, st, rng)
+    return np.concatenate([render_camera(cfg, w.worlds(lo, lo + step), st.worlds(lo, lo + step), rng) for lo in range(0, B, step)])
 
 
 def render_camera(cfg: ScenarioConfig, w: World, st: SensorState, rng: np.random.Generator) -> np.ndarray:

@@ -6,7 +6,7 @@ or obstacles: every update is an array operation over (B, N, ...) or (B, M, ...)
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -55,6 +55,10 @@ class World:
     contact_usv_BNN: np.ndarray  # bool, in contact now (symmetric)
     collisions_BN: np.ndarray  # int, cumulative contact events per vessel
     start_BN2: np.ndarray
+
+    def worlds(self, lo: int, hi: int) -> World:
+        """A view of worlds lo..hi-1 (arrays shared, not copied)."""
+        return World(**{f.name: getattr(self, f.name)[lo:hi] for f in fields(self)})
 
 
 def new_world(cfg: ScenarioConfig, batch: int, rng: np.random.Generator) -> World:
@@ -180,14 +184,15 @@ class NearPairs:
 
     def __init__(self, cfg: ScenarioConfig, w: World):
         slack = (cfg.max_speed + cfg.current_speed + cfg.vortex_speed + cfg.obstacle_drift_max) * cfg.dt + 1.0
-        d = np.linalg.norm(w.pos_BN2[:, :, None, :] - w.obs_pos_BM2[:, None, :, :], axis=-1)
+        dx = w.pos_BN2[:, :, None, 0] - w.obs_pos_BM2[:, None, :, 0]
+        dy = w.pos_BN2[:, :, None, 1] - w.obs_pos_BM2[:, None, :, 1]
         reach = w.obs_r_BM[:, None, :] + cfg.usv_radius + cfg.safety_margin + slack
-        self.b, self.i, self.m = np.nonzero(d < reach)
+        self.b, self.i, self.m = np.nonzero(dx * dx + dy * dy < reach * reach)
 
     def distances(self, w: World) -> tuple[np.ndarray, np.ndarray]:
         """(vector obstacle -> vessel (P, 2), distance (P,)) for the near pairs now."""
         rel = w.pos_BN2[self.b, self.i] - w.obs_pos_BM2[self.b, self.m]
-        return rel, np.sqrt((rel**2).sum(-1))
+        return rel, np.hypot(rel[:, 0], rel[:, 1])
 
 
 def _push_out_of_obstacles(cfg: ScenarioConfig, w: World, p_BN2: np.ndarray, near: NearPairs) -> np.ndarray:
@@ -204,14 +209,13 @@ def _push_out_of_obstacles(cfg: ScenarioConfig, w: World, p_BN2: np.ndarray, nea
     return out
 
 
-def move_obstacles(cfg: ScenarioConfig, w: World, h: float, rng: np.random.Generator | None) -> None:
-    """Drift obstacles (random walk on velocity, capped speed, bounce off the quays)."""
+def move_obstacles(cfg: ScenarioConfig, w: World, h: float, rng: np.random.Generator) -> None:
+    """Drift obstacles for h seconds (random walk on velocity, capped speed, bounce off the quays)."""
     if cfg.obstacle_drift_max <= 0 or w.obs_r_BM.shape[1] == 0:
         return
-    if rng is not None:
-        w.obs_vel_BM2 = w.obs_vel_BM2 + rng.normal(0.0, cfg.obstacle_walk_sigma, w.obs_vel_BM2.shape)
-        spd = np.linalg.norm(w.obs_vel_BM2, axis=-1, keepdims=True)
-        w.obs_vel_BM2 = w.obs_vel_BM2 * np.minimum(1.0, cfg.obstacle_drift_max / np.maximum(spd, 1e-9))
+    w.obs_vel_BM2 = w.obs_vel_BM2 + rng.normal(0.0, cfg.obstacle_walk_sigma, w.obs_vel_BM2.shape)
+    spd = np.linalg.norm(w.obs_vel_BM2, axis=-1, keepdims=True)
+    w.obs_vel_BM2 = w.obs_vel_BM2 * np.minimum(1.0, cfg.obstacle_drift_max / np.maximum(spd, 1e-9))
     p = w.obs_pos_BM2 + w.obs_vel_BM2 * h
     lim = np.array([cfg.map_w, cfg.map_h])
     r = w.obs_r_BM[..., None]
