@@ -124,3 +124,35 @@ def test_sensor_faults_drop_and_delay_a_stream():
     assert f.filter(4.0, 1, "sonar", "ping") == "ping"
     f.command("{not json")
     assert f.errors and "refused" in f.errors[0]
+
+
+def test_realtime_ticks_on_the_wall_clock_and_holds_silent_vessels(zenoh_router, zenoh_client, run_name):
+    keys = Keys(run_name)
+    clocks = zenoh_client.declare_subscriber(keys.sim_clock(), zenoh.handlers.FifoChannel(64))
+    pub = zenoh_client.declare_publisher(keys.action(0))
+    time.sleep(0.3)
+    svc, th, stop, results = _start(zenoh_router, run_name, mode="realtime", rate=10.0)
+    try:
+        th.start()
+        stamps = []
+        while True:
+            clock = decode(clocks.recv().payload.to_bytes(), expect=Clock)
+            stamps.append(time.monotonic())
+            if clock.step == 0:  # vessel 0 acts once, for tick 0 only; vessel 1 never
+                pub.put(encode(Action(usv=0, seq=0, stamp_s=0.0, action=1, flags=0, latency_ms=1.0, bundle="t", q_values=np.zeros(9, np.float32))))
+            if clock.done:
+                break
+        th.join(timeout=10)
+        gaps = np.diff(stamps)
+        assert abs(np.median(gaps) - 0.1) < 0.03  # 10 steps per wall second
+        r = results[0]
+        on_time = r["actions_on_time"]  # 1, unless a loaded machine delivered it after the 100 ms tick
+        assert on_time in (0, 1) and r["actions_missing"] == N * STEPS - on_time
+        # a commanded vessel keeps its command one more tick, then holds; a silent one holds from its 2nd miss
+        assert r["failsafe_holds"] == (STEPS - 1 - on_time) + (STEPS - 1)
+    finally:
+        stop.set()
+        th.join(timeout=5)
+        svc.close()
+        clocks.undeclare()
+        pub.undeclare()
