@@ -48,11 +48,11 @@ from services.fleet.zenoh_session import (  # noqa: E402
     open_session,
     router_settings,
 )
+from services.shore_station.fake import entity_frame as make_frame  # noqa: E402
 from services.shore_station.link import LinkParams  # noqa: E402
 from services.shore_station.onboard import OnboardReporter, stamp_attachment  # noqa: E402
 from services.shore_station.service import ServiceOptions, ShoreService  # noqa: E402
 from services.shore_station.station import StationConfig  # noqa: E402
-from tests.test_shore_picture import make_frame  # noqa: E402
 
 CAP_BPS = 5000.0
 TCP_IP_HEADER_B = 52  # IPv4 20 + TCP 20 + timestamps option 12

@@ -12,36 +12,9 @@ from protocol.beacon import Mode
 from protocol.codec import decode
 from protocol.messages import Command, ShoreCommand
 from services.shore_station.api import create_app
-from services.shore_station.link import LinkParams
+from services.shore_station.fake import entity_frame as make_frame
+from services.shore_station.fake import fed_station
 from services.shore_station.onboard import OnboardReporter
-from services.shore_station.station import Station, StationConfig
-from tests.test_shore_picture import make_frame
-
-
-class FakeWall:
-    def __init__(self) -> None:
-        self.t = 1000.0
-
-    def __call__(self) -> float:
-        return self.t
-
-
-def fed_station(n_usv: int = 3, t_end: float = 30.0) -> tuple[Station, FakeWall]:
-    """A station that has heard `t_end` seconds of beacons from every vessel (sim time = wall - 1000)."""
-    wall = FakeWall()
-    st = Station(StationConfig(n_usv=n_usv, link=LinkParams(jitter_s=0.0)))
-    reps = [OnboardReporter(i) for i in range(n_usv)]
-    for k in range(int(t_end / 2) + 1):
-        t = 2.0 * k
-        wall.t = 1000.0 + t
-        st.on_clock(t, wall.t)
-        for i, rep in enumerate(reps):
-            for o in rep.step(make_frame(i, t, 20 + t, 30 + 40 * i), mode=Mode.COVERAGE, coverage=0.3, bundle=f"ggt-v{i}"):
-                st.on_uplink(i, o.frame, o.stamp_s, wall.t)
-        st.tick(wall.t)
-        wall.t += 1.0
-        st.tick(wall.t)
-    return st, wall
 
 
 @pytest.fixture
@@ -63,7 +36,7 @@ def test_fleet_lists_every_vessel_live_with_its_bundle(client):
 
 def test_vessel_view_and_unknown_vessel_is_404_with_a_reason(client):
     v = client.get("/vessels/1").json()
-    assert v["state"] == "live" and abs(v["fix_y"] - 70) < 0.5 and v["link"]["received"] >= 29
+    assert v["state"] == "live" and abs(v["fix_y"] - (120 + 0.3 * 30)) < 0.5 and v["link"]["received"] >= 29
     r = client.get("/vessels/7")
     assert r.status_code == 404 and "not in this fleet" in r.json()["detail"]
     assert client.get("/vessels/-1").status_code == 422
@@ -79,7 +52,7 @@ def test_fault_cut_makes_the_vessel_stale_and_restore_brings_it_back(client):
     for t in range(32, 80, 2):
         wall.t = 1000.0 + t
         st.on_clock(float(t), wall.t)
-        for o in rep.step(make_frame(2, float(t), 20 + t, 110), mode=Mode.COVERAGE, coverage=0.3, bundle="ggt-v2"):
+        for o in rep.step(make_frame(2, float(t), 40 + 1.5 * t, 200 + 0.3 * t, vx=1.5, vy=0.3), mode=Mode.COVERAGE, coverage=0.3, bundle="ggt-v2"):
             st.on_uplink(2, o.frame, o.stamp_s, wall.t)
         st.tick(wall.t)
         if t == 50:

@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 
 from protocol.messages import Truth
+from services.shore_station.fake import fed_station
 from services.shore_station.map import ShoreMap
-from tests.test_shore_api import fed_station
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results"

@@ -7,20 +7,11 @@ import math
 import numpy as np
 
 from protocol.beacon import Mode, decode_beacon, decode_status
-from protocol.messages import N_KIN, N_TOKENS, EntityFrame, StreamFlag, Truth
+from protocol.messages import StreamFlag, Truth
+from services.shore_station.fake import entity_frame as make_frame
 from services.shore_station.link import LinkBank, LinkParams, parse_faults
 from services.shore_station.onboard import OnboardReporter
 from services.shore_station.picture import FleetPicture, PictureConfig
-
-
-def make_frame(usv: int, t: float, x: float, y: float, vx: float = 2.0, vy: float = 0.0, flags: int = 0) -> EntityFrame:
-    nav = np.array([x, y, math.atan2(vy, vx), math.hypot(vx, vy), vx, vy, 3000.0], np.float32)
-    return EntityFrame(
-        usv=usv, seq=int(t // 2), stamp_s=t, feature_spec="test", flags=flags, features=np.zeros(4, np.float32),
-        kinematics=np.zeros((N_TOKENS, N_KIN), np.float32), mask=np.zeros(N_TOKENS, bool),
-        types=np.zeros(N_TOKENS, np.uint8), nav=nav, coverage_crop=np.zeros((16, 16), np.float32),
-        stream_stamps_s=np.full(4, t),
-    )  # fmt: skip
 
 
 def test_reporter_sends_1_hz_beacons_and_0_1_hz_status_from_a_2_s_decision_step():

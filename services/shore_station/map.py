@@ -29,7 +29,7 @@ STATE_RGB = {
     "lost": (230, 30, 30),
     "unknown": (150, 150, 150),
 }
-SEA_RGB = (18, 52, 96)
+SEA_RGB = (40, 95, 170)
 COVERED_RGBA = (70, 150, 230, 110)
 TRUTH_RGB = (255, 255, 255)
 OBSTACLE_RGB = (255, 80, 200)
@@ -101,6 +101,8 @@ class ShoreMap:
         s = self.server.scene
         s.set_up_direction("+z")
         self.server.gui.configure_theme(control_width="large")
+        s.configure_environment_map(None)  # no HDRI: a flat map needs no reflections, and software GL loads it slowly
+        s.configure_default_lights(cast_shadow=False)  # shadows on a flat chart are only artefacts
         w, h = self.w, self.h
         cam = self.server.initial_camera
         cam.position = (w / 2, h / 2 - 0.01 * h, 1.05 * max(w, h))
