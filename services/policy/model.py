@@ -105,17 +105,18 @@ def batch_from_arrays(
 
     Padded tokens are zeroed so nothing non-finite in them can leak through attention.
     """
-    feats = torch.as_tensor(np.asarray(features_BF, np.float32) if not torch.is_tensor(features_BF) else features_BF).float()
-    kin = torch.as_tensor(np.asarray(kinematics_BTK, np.float32) if not torch.is_tensor(kinematics_BTK) else kinematics_BTK).float()
-    mask = torch.as_tensor(np.asarray(mask_BT, bool) if not torch.is_tensor(mask_BT) else mask_BT).bool()
+    feats, kin, mask = _tensor(features_BF).float(), _tensor(kinematics_BTK).float(), _tensor(mask_BT).bool()
     if kin.ndim != 3 or kin.shape[1:] != (N_TOKENS, N_KIN) or mask.shape != kin.shape[:2] or feats.shape[0] != kin.shape[0]:
         raise ValueError(f"batch shapes do not fit: features {tuple(feats.shape)}, kinematics {tuple(kin.shape)}, mask {tuple(mask.shape)}")
     kin = torch.where(mask.unsqueeze(-1), torch.nan_to_num(kin), torch.zeros_like(kin))
     out = {"features": torch.nan_to_num(feats), "kinematics": kin, "mask": mask}
     if crop_BCC is not None:
-        crop = torch.as_tensor(np.asarray(crop_BCC, np.float32) if not torch.is_tensor(crop_BCC) else crop_BCC).float()
-        out["crop"] = torch.nan_to_num(crop, nan=-1.0)
+        out["crop"] = torch.nan_to_num(_tensor(crop_BCC).float(), nan=-1.0)
     return out
+
+
+def _tensor(x: np.ndarray | torch.Tensor) -> torch.Tensor:
+    return x if torch.is_tensor(x) else torch.from_numpy(np.require(x, requirements=["C", "W"]))  # decoded frames are read-only
 
 
 def frames_to_batch(frames: Sequence[EntityFrame]) -> dict[str, torch.Tensor]:
