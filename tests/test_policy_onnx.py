@@ -15,14 +15,15 @@ from tests.policy_frames import DIMS, SPEC, make_frame, random_frame
 def test_onnx_export_matches_eager_for_any_batch_size_and_padding():
     torch.manual_seed(0)
     agent = build_agent("ggt", AgentConfig(feature_dims=DIMS)).eval()
-    sess = onnx_runtime.session(onnx_runtime.export_onnx(agent))
+    model = onnx_runtime.export_onnx(agent)
+    sess = onnx_runtime.session(model)
     for n in (1, 3, 17):
         frames = [random_frame(np.random.default_rng(100 * n + i)) for i in range(n)]
         batch = frames_to_batch(frames)
         with torch.inference_mode():
             q = agent(batch).numpy()
         assert np.abs(onnx_runtime.run(sess, batch) - q).max() < 1e-4
-    int8 = onnx_runtime.session(onnx_runtime.quantize_int8(onnx_runtime.export_onnx(agent)))
+    int8 = onnx_runtime.session(onnx_runtime.quantize_int8(model))
     batch = frames_to_batch([random_frame(np.random.default_rng(i)) for i in range(64)])
     with torch.inference_mode():
         q = agent(batch).numpy()
