@@ -5,7 +5,7 @@
 
 Both are big-endian bit fields, most significant bit first, version in the top bits of byte 0
 so a receiver can tell a layout it does not read before it looks at anything else. Every
-width and resolution is justified in `docs/beacon.md`. Decoders raise `ProtocolError` on a
+width and resolution is justified in `docs/protocol.md` (section "Beacon and status"). Decoders raise `ProtocolError` on a
 short, long, corrupt or wrong-version frame and on any field outside its declared range.
 """
 
