@@ -101,6 +101,14 @@ class Trainer:
                 ep = {**ep, "env_steps": self.env_steps, "wall_s": round(time.perf_counter() - t0, 2)}
                 self.episodes.append(ep)
                 self._log_episode(ep)
+                if progress is not None:
+                    recent = self.episodes[-5:]
+                    progress.set_postfix(
+                        cov=f"{np.mean([e['coverage_rate'] for e in recent]):.3f}",
+                        col=f"{np.mean([e['collisions'] for e in recent]):.1f}",
+                        td=f"{np.mean(self.history[-50:]):.3g}" if self.history else "-",
+                        eps=f"{eps:.2f}",
+                    )
             if self.env_steps >= alg.learning_starts:
                 for _ in range(alg.updates_per_collect):
                     self._update()

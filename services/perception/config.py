@@ -94,6 +94,10 @@ class TrackerConfig:
     """A hull-sized track faster than this (m/s) is a vessel: debris drifts at most 0.5 m/s plus current."""
     unobserved_miss: float = 0.15
     """Miss counted per decision while a track is out of every sensor's view: kept ~25 decisions."""
+    obstacle_accel_std: float = 0.03
+    """Process noise of non-vessel tracks (m/s²): debris velocity random-walks by ~0.05 m/s per step."""
+    obstacle_init_vel_std: float = 0.5
+    """Initial velocity uncertainty of a sonar-born track (m/s): sonar sees debris, which drifts ≤ 0.5 m/s."""
     init_vel_std: float = 1.5
     """Initial velocity uncertainty of a new track (m/s)."""
 

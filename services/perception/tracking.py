@@ -104,15 +104,17 @@ class Tracker:
             return
         F = np.eye(4)
         F[0, 2] = F[1, 3] = dt
-        q = self.cfg.accel_std**2
-        g = np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]]) * q
-        Q = np.zeros((4, 4))
-        Q[np.ix_([0, 2], [0, 2])] = g
-        Q[np.ix_([1, 3], [1, 3])] = g
+        # Vessels manoeuvre; debris only drifts: per-track white-acceleration noise.
+        obstacle = self.types() != int(TokenType.TEAMMATE)
+        q_T = np.where(obstacle, self.cfg.obstacle_accel_std, self.cfg.accel_std) ** 2
+        g = np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]])
+        Q = np.zeros((self.n, 4, 4))
+        Q[:, 0, 0] = Q[:, 1, 1] = g[0, 0] * q_T
+        Q[:, 0, 2] = Q[:, 2, 0] = Q[:, 1, 3] = Q[:, 3, 1] = g[0, 1] * q_T
+        Q[:, 2, 2] = Q[:, 3, 3] = g[1, 1] * q_T
         self.X_T4 = self.X_T4 @ F.T
         self.P_T44 = F @ self.P_T44 @ F.T + Q
         # Debris drifts slowly: a non-vessel track's speed beyond that is estimation noise.
-        obstacle = self.types() != int(TokenType.TEAMMATE)
         speed = np.linalg.norm(self.X_T4[:, 2:], axis=1)
         cap = obstacle & (speed > self.cfg.obstacle_max_speed)
         self.X_T4[cap, 2:] *= (self.cfg.obstacle_max_speed / speed[cap])[:, None]
@@ -163,8 +165,8 @@ class Tracker:
             X[:, :2] = c.xy_M2[new]
             P = np.zeros((k, 4, 4))
             P[:, 0, 0] = P[:, 1, 1] = c.std_M[new] ** 2
-            P[:, 2, 2] = P[:, 3, 3] = self.cfg.init_vel_std**2
             radar = c.source == SOURCE_RADAR
+            P[:, 2, 2] = P[:, 3, 3] = (self.cfg.init_vel_std if radar else self.cfg.obstacle_init_vel_std) ** 2
             votes = np.zeros(k)
             if radar and teammate_flags_M is not None:
                 votes = np.where(teammate_flags_M[new], 1.0, -1.0)

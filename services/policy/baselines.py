@@ -44,8 +44,10 @@ EDGE_LOOK_M = 5.0
 """...checked this far ahead of the bow (the quays do not move; a short look suffices)."""
 REACHED_M = 6.0
 """A waypoint counts as reached within this distance (noisy GPS, 2.5 m sigma)."""
-STUCK_STEPS = 40
-"""A frontier target not reached in this many steps is abandoned (likely blocked)."""
+STUCK_STEPS = 6
+"""A frontier target we have not come closer to in this many steps is abandoned (likely blocked)."""
+PROGRESS_M = 1.0
+"""Coming this much closer to a target counts as progress."""
 MEMORY_STEPS = 4
 """Contacts are remembered this many steps (8 s): past abeam, and across a missed sonar ping."""
 
@@ -207,7 +209,7 @@ class Boustrophedon(_Planner):
     def __init__(self, cfg: ScenarioConfig, batch: int = 1):
         super().__init__(cfg, batch)
         strip = cfg.map_w / cfg.n_usv
-        lane = 1.8 * cfg.swath_radius
+        lane = 1.6 * cfg.swath_radius
         n_lanes = max(1, math.ceil(strip / lane))
         lanes_x = np.arange(n_lanes) * min(lane, strip / n_lanes) + min(lane, strip / n_lanes) / 2  # (L,)
         y_lo, y_hi = cfg.swath_radius * 0.8, cfg.map_h - cfg.swath_radius * 0.8
@@ -263,12 +265,14 @@ class Frontier(_Planner):
         super().__init__(cfg, batch)
         self.regions = block_regions(cfg).reshape(cfg.n_usv, -1)  # (N, H*W)
         self.target = np.full(self.slots, -1, dtype=np.int64)
-        self.age = np.zeros(self.slots, dtype=np.int64)
+        self.age = np.zeros(self.slots, dtype=np.int64)  # steps since the target last came closer
+        self.best = np.full(self.slots, np.inf)  # closest we have been to the target
 
     def reset(self) -> None:
         super().reset()
         self.target[:] = -1
         self.age[:] = 0
+        self.best[:] = np.inf
 
     def _desired_heading(self, slot: np.ndarray, nav: np.ndarray) -> np.ndarray:
         belief = self.belief[slot].reshape(len(slot), -1)
@@ -276,16 +280,20 @@ class Frontier(_Planner):
         open_ = ~belief & ~blocked  # (A, H*W)
         cur = self.target[slot]
         have = cur >= 0
+        dist = np.linalg.norm(self.cell_xy[np.maximum(cur, 0)] - nav[:, 0:2], axis=1)
+        closer = dist < self.best[slot] - PROGRESS_M
+        self.best[slot] = np.where(closer, dist, self.best[slot])
+        self.age[slot] = np.where(closer, 0, self.age[slot] + 1)
         still = have & open_[np.arange(len(slot)), np.maximum(cur, 0)] & (self.age[slot] < STUCK_STEPS)
         stale = have & ~still & (self.age[slot] >= STUCK_STEPS)
-        if stale.any():  # a target we could not reach is marked blocked in our belief
+        if stale.any():  # a target we stopped closing on (behind an obstacle) is given up
             self.blocked.reshape(self.slots, -1)[slot[stale], cur[stale]] = True
         need = ~still
         if need.any():
             s = np.flatnonzero(need)
             self.target[slot[s]] = self._choose(slot[s], nav[s], open_[s])
             self.age[slot[s]] = 0
-        self.age[slot] += 1
+            self.best[slot[s]] = np.inf
         tgt = self.target[slot]
         xy = np.where((tgt >= 0)[:, None], self.cell_xy[np.maximum(tgt, 0)], nav[:, 0:2])
         to = xy - nav[:, 0:2]
