@@ -209,7 +209,7 @@ class Boustrophedon(_Planner):
     def __init__(self, cfg: ScenarioConfig, batch: int = 1):
         super().__init__(cfg, batch)
         strip = cfg.map_w / cfg.n_usv
-        lane = 1.6 * cfg.swath_radius
+        lane = 1.8 * cfg.swath_radius
         n_lanes = max(1, math.ceil(strip / lane))
         lanes_x = np.arange(n_lanes) * min(lane, strip / n_lanes) + min(lane, strip / n_lanes) / 2  # (L,)
         y_lo, y_hi = cfg.swath_radius * 0.8, cfg.map_h - cfg.swath_radius * 0.8
