@@ -11,7 +11,7 @@ def test_scenarios_follow_design_table():
     s, c = make_config("simple"), make_config("complex")
     assert (s.map_w, s.n_usv, s.n_obstacles, s.current_speed, s.gps_sigma, s.episode_steps) == (200, 4, 15, 0, 1.0, 300)
     assert (c.map_w, c.n_usv, c.n_obstacles, c.gps_sigma, c.episode_steps) == (300, 8, 50, 2.5, 400)
-    assert 0.3 <= c.current_speed and c.current_speed + c.vortex_speed <= 0.8
+    assert c.current_speed - c.vortex_speed >= 0.3 and c.current_speed + c.vortex_speed <= 0.8
     assert c.sonar_miss_prob == 0.1 and c.sonar_ghost_prob == 0.05 and c.obstacle_drift_max == 0.5
     assert s.swath_radius == c.swath_radius == 7.5 and s.cell_m == 5 and s.dt == 2
 
@@ -19,7 +19,7 @@ def test_scenarios_follow_design_table():
 def test_make_config_applies_overrides():
     cfg = make_config("complex", current_speed=0.8, n_usv=4)
     assert cfg.current_speed == 0.8 and cfg.n_usv == 4 and cfg.map_w == 300
-    assert SCENARIOS["complex"].current_speed == 0.5  # the registry is untouched
+    assert SCENARIOS["complex"].current_speed == 0.55  # the registry is untouched
 
 
 def test_unknown_override_lists_valid_names():

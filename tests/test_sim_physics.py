@@ -74,7 +74,7 @@ def test_vortex_current_is_within_scenario_band():
     xs = np.linspace(0, cfg.map_w, 25)
     pts = np.stack(np.meshgrid(xs, xs), -1).reshape(1, -1, 2).repeat(4, axis=0)
     speed = np.linalg.norm(current_at(cfg, sim.w, pts), axis=-1)
-    assert speed.min() >= 0.5 - 0.3 - 1e-9 and speed.max() <= 0.8 + 1e-9
+    assert speed.min() >= 0.3 - 1e-9 and speed.max() <= 0.8 + 1e-9
 
 
 def _one_obstacle_ahead(sim: BatchedSim, dist: float) -> None:

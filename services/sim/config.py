@@ -77,9 +77,9 @@ class ScenarioConfig:
 
     # --- current field --------------------------------------------------------------------
     current_speed: float = 0.0
-    """Uniform drift speed, m/s, random direction per episode (complex: 0.5)."""
+    """Uniform drift speed, m/s, random direction per episode (complex: 0.55)."""
     vortex_speed: float = 0.0
-    """Peak tangential speed of the vortex, m/s (complex: 0.3, total 0.3-0.8 m/s)."""
+    """Peak tangential speed of the vortex, m/s (complex: 0.25, so the total lies in 0.3-0.8 m/s)."""
     vortex_radius: float = 60.0
     """Radius of the vortex core where the tangential speed peaks, metres."""
 
@@ -222,8 +222,8 @@ SCENARIOS: dict[str, ScenarioConfig] = {
         n_obstacles=50,
         obstacle_drift_max=0.5,
         submerged_fraction=0.3,
-        current_speed=0.5,
-        vortex_speed=0.3,
+        current_speed=0.55,
+        vortex_speed=0.25,
         gps_sigma=2.5,
         multipath_radius_min=6.0,
         camera_noise=8.0,

@@ -107,7 +107,7 @@ class BatchedSim:
         self._energy = np.zeros(self.batch)
         self._collisions = np.zeros(self.batch, dtype=np.int64)
         self._sst = sensors.new_sensor_state(self.cfg, self.w, self._srng)
-        self._contact_world: dict[str, tuple[np.ndarray, np.ndarray, float] | None] = {"radar": None, "sonar": None}
+        self._contacts: dict[str, tuple[np.ndarray, np.ndarray, float] | None] = {"radar": None, "sonar": None}
         self._render()
 
     @property
@@ -211,7 +211,7 @@ class BatchedSim:
             other = TokenType.OBSTACLE_SURFACE if stream == "radar" else TokenType.OBSTACLE_SUBMERGED
             small = rows[:, 2] <= self.cfg.usv_radius + 0.5
             kind = np.where(small, float(TokenType.TEAMMATE), float(other))[:, None]
-            self._contact_world[stream] = (agent, np.concatenate([rel, rows[:, 2:3], kind], 1), self.time_s)
+            self._contacts[stream] = (agent, np.concatenate([rel, rows[:, 2:3], kind], 1), self.time_s)
 
     def vessel_view(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """What each vessel knows, as entity-frame arrays over all B·N vessels.
@@ -228,7 +228,7 @@ class BatchedSim:
         self._last_nav = nav
         kin = np.zeros((A, MAX_CONTACTS, N_KIN), dtype=np.float32)
         mask = np.zeros((A, MAX_CONTACTS), dtype=bool)
-        parts = [c for c in self._contact_world.values() if c is not None]
+        parts = [c for c in self._contacts.values() if c is not None]
         if parts:
             agent = np.concatenate([p[0] for p in parts])
             rows = np.concatenate([p[1] for p in parts])
