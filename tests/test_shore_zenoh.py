@@ -66,3 +66,33 @@ def test_fake_vessel_beacons_over_a_router_reach_the_picture_and_commands_come_b
         finally:
             stop.set()
             loop.join(timeout=5)
+
+
+def test_process_restarts_and_fault_events_reach_the_station(zenoh_router, zenoh_client, run_name):
+    keys = Keys(run_name)
+    opts = ServiceOptions(zenoh=client_settings(zenoh_router), run=run_name, map_port=None, api_port=0, station=StationConfig(n_usv=2))
+    stop = threading.Event()
+    with ShoreService(opts) as svc:
+        loop = threading.Thread(target=svc.run, args=(stop,), daemon=True)
+        loop.start()
+        try:
+            token = zenoh_client.liveliness().declare_token(keys.alive("policy", 1))
+            time.sleep(0.3)
+            token.undeclare()
+            time.sleep(0.3)
+            token = zenoh_client.liveliness().declare_token(keys.alive("policy", 1))
+            zenoh_client.put(keys.fault_events(), json.dumps({"t_s": 8.0, "phase": "start", "kind": "kill", "process": "policy-1"}))
+            zenoh_client.put(keys.fault_events(), b"not json")
+            deadline = time.monotonic() + 5
+            while time.monotonic() < deadline and not svc.station.processes_of(1).get("policy", {}).get("restarts"):
+                time.sleep(0.05)
+            vessel = json.loads(urllib.request.urlopen(f"{svc.api_url}/vessels/1", timeout=5).read())
+            assert vessel["processes"]["policy"]["up"] is True
+            assert vessel["processes"]["policy"]["restarts"] == 1 and vessel["processes"]["policy"]["downs"] == 1
+            fleet = json.loads(urllib.request.urlopen(f"{svc.api_url}/fleet", timeout=5).read())
+            assert fleet["fault_events"] == [{"t_s": 8.0, "phase": "start", "kind": "kill", "process": "policy-1"}]
+            assert svc.errors.get("JSONDecodeError") == 1
+            token.undeclare()
+        finally:
+            stop.set()
+            loop.join(timeout=5)

@@ -67,10 +67,16 @@ fleet = APIRouter(prefix="/fleet", tags=["fleet"])
 def get_fleet(station: StationDep, wall: WallDep) -> FleetOut:
     with station.lock:
         t = station.clock.now(wall)
-        views = [VesselOut.of(v) for v in station.picture.vessels(t)]
+        views = [_with_processes(VesselOut.of(v), station) for v in station.picture.vessels(t)]
         cov = CoverageOut.of(station.picture.coverage())
+        events = list(station.fault_events)
     counts = {s: sum(v.state == s for v in views) for s in ("unknown", "live", "stale", "lost")}
-    return FleetOut(t_s=t, n_usv=station.n_usv, counts=counts, coverage=cov, vessels=views)
+    return FleetOut(t_s=t, n_usv=station.n_usv, counts=counts, coverage=cov, vessels=views, fault_events=events)
+
+
+def _with_processes(out: VesselOut, station) -> VesselOut:
+    out.processes = station.processes_of(out.usv)
+    return out
 
 
 vessels = APIRouter(prefix="/vessels", tags=["vessels"])
@@ -80,7 +86,7 @@ vessels = APIRouter(prefix="/vessels", tags=["vessels"])
 def get_vessel(usv: UsvPath, station: StationDep, wall: WallDep) -> VesselOut:
     _require(station, usv)
     with station.lock:
-        return VesselOut.of(station.picture.vessel(usv, station.clock.now(wall)))
+        return _with_processes(VesselOut.of(station.picture.vessel(usv, station.clock.now(wall))), station)
 
 
 @vessels.post(

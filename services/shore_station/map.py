@@ -254,13 +254,31 @@ class ShoreMap:
             f"**t = {t:.0f} s** · live {counts['live']} · stale {counts['stale']} · lost {counts['lost']}"
             f" · unknown {counts['unknown']}  \ncoverage (shore) {cov.rate:.1%}{truth}"
         )
-        rows = ["| usv | state | age s | rx | lost | dup | bad | bit/s | bundle | mode |", "|---|---|---|---|---|---|---|---|---|---|"]
+        rows = ["| usv | state | age s | rx | lost | dup | bad | bit/s | bundle | mode | procs |", "|---|---|---|---|---|---|---|---|---|---|---|"]
         for v in views:
             c = v.counters
             age = "-" if v.age_s is None else f"{v.age_s:.0f}"
             s = v.status
             rows.append(
                 f"| {v.usv} | {v.state} | {age} | {c.received} | {c.lost} | {c.duplicates} | {c.corrupt} | "
-                f"{v.rx_bps:.0f}/{v.cap_bps:.0f} | {s.bundle if s else '?'} | {s.mode.name.lower() if s else '?'} |"
+                f"{v.rx_bps:.0f}/{v.cap_bps:.0f} | {s.bundle if s else '?'} | {s.mode.name.lower() if s else '?'} | "
+                f"{_procs(self.station.processes_of(v.usv))} |"
             )
+        events = list(self.station.fault_events)[-4:]
+        if events:
+            rows.append("")
+            rows.append("**faults**: " + "; ".join(f"t={e.get('t_s', 0):.0f} s {e.get('phase', '')} {e.get('kind', '')} "
+                                                   f"{e.get('process') or ('usv ' + str(e.get('usv')))}" for e in events))  # fmt: skip
         self.md_table.content = "\n".join(rows)
+
+
+def _procs(procs: dict[str, dict]) -> str:
+    """`P✓ Q✗2`: perception / policy up or down, with restart counts (twin infrastructure view)."""
+    out = []
+    for name, short in (("perception", "P"), ("policy", "Q")):
+        rec = procs.get(name)
+        if rec is None:
+            out.append(f"{short}?")
+            continue
+        out.append(f"{short}{'✓' if rec['up'] else '✗'}{rec['restarts'] or ''}")
+    return " ".join(out)

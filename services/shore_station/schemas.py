@@ -40,6 +40,15 @@ class LinkCountersOut(BaseModel):
     cap_bps: float
 
 
+class ProcessOut(BaseModel):
+    """A fleet process of this vessel, from its Zenoh liveliness token (twin infrastructure, not radio)."""
+
+    up: bool
+    since_s: float
+    restarts: int
+    downs: int
+
+
 class VesselOut(BaseModel):
     """The shore's view of one vessel: last fix, dead-reckoned estimate, state, link, status."""
 
@@ -62,6 +71,7 @@ class VesselOut(BaseModel):
     status: StatusOut | None
     truth_error_m: float | None = None
     truth_inside: bool | None = None
+    processes: dict[str, ProcessOut] = Field(default_factory=dict, description="perception / policy liveliness and restarts")
 
     @classmethod
     def of(cls, v: VesselView) -> VesselOut:
@@ -109,6 +119,7 @@ class FleetOut(BaseModel):
     counts: dict[str, int] = Field(description="vessels per state")
     coverage: CoverageOut
     vessels: list[VesselOut]
+    fault_events: list[dict] = Field(default_factory=list, description="faults the injector fired or cleared, newest last")
 
 
 class LinkParamsOut(BaseModel):

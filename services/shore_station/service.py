@@ -9,6 +9,7 @@ Subscribers use FIFO/ring channels drained by one loop thread; nothing blocks in
 
 from __future__ import annotations
 
+import json
 import signal
 import socket
 import threading
@@ -71,6 +72,8 @@ class ShoreService:
             self._clock = s.declare_subscriber(k.sim_clock(), zenoh.handlers.RingChannel(64))
             self._truth = s.declare_subscriber(k.truth(), zenoh.handlers.RingChannel(2))
             self._token = s.liveliness().declare_token(k.alive("shore"))
+            self._alive = s.liveliness().declare_subscriber(k.alive_all(), zenoh.handlers.FifoChannel(1024), history=True)
+            self._faults = s.declare_subscriber(k.fault_events(), zenoh.handlers.FifoChannel(256))
             self._pubs = {i: s.declare_publisher(k.shore_command(i)) for i in range(self.station.n_usv)}
             if self.opts.map_port is not None:
                 from services.shore_station.map import ShoreMap
@@ -129,6 +132,18 @@ class ShoreService:
                 st.on_truth(decode(sample.payload.to_bytes(), Truth), wall)
             except ProtocolError as exc:
                 self._count(exc)
+        while (sample := self._alive.try_recv()) is not None:
+            parts = str(sample.key_expr).split("/")
+            if len(parts) >= 2 and parts[-1].isdigit():
+                st.on_alive(parts[-2], int(parts[-1]), sample.kind == zenoh.SampleKind.PUT, wall)
+        while (sample := self._faults.try_recv()) is not None:
+            try:
+                event = json.loads(sample.payload.to_bytes())
+            except ValueError as exc:
+                self._count(exc)
+                continue
+            if isinstance(event, dict):
+                st.on_fault_event(event)
         for sub in (self._beacons, self._status):
             while (sample := sub.try_recv()) is not None:
                 n += 1

@@ -84,6 +84,9 @@ class Station:
         self.delivered_log: deque[tuple[int, float, float]] | None = None
         self.frames_in = 0
         self.episode = 0
+        # Twin infrastructure view (not radio): fleet processes' liveliness and injected faults.
+        self.processes: dict[tuple[str, int], dict] = {}
+        self.fault_events: deque[dict] = deque(maxlen=200)
 
     @property
     def n_usv(self) -> int:
@@ -119,6 +122,26 @@ class Station:
         with self.lock:
             self.truth, self.truth_wall_s = truth, wall_s
             self.picture.on_truth(truth)
+
+    def on_alive(self, service: str, usv: int, up: bool, wall_s: float) -> None:
+        """A fleet process's liveliness token appeared or vanished (restarts are counted)."""
+        with self.lock:
+            t = self.clock.now(wall_s)
+            rec = self.processes.setdefault((service, usv), {"up": False, "since_s": t, "restarts": 0, "downs": 0, "seen": False})
+            if up and not rec["up"] and rec["seen"]:
+                rec["restarts"] += 1
+            if not up and rec["up"]:
+                rec["downs"] += 1
+            rec.update(up=up, since_s=t)
+            rec["seen"] |= up
+
+    def processes_of(self, usv: int) -> dict[str, dict]:
+        with self.lock:
+            return {svc: {k: v for k, v in rec.items() if k != "seen"} for (svc, u), rec in self.processes.items() if u == usv}
+
+    def on_fault_event(self, event: dict) -> None:
+        with self.lock:
+            self.fault_events.append(event)
 
     def _new_episode(self) -> None:
         self.episode += 1
