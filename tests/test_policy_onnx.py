@@ -40,3 +40,21 @@ def test_onnx_policy_drives_the_decider():
         q = agent(frames_to_batch([f]))[0].numpy()
     assert np.allclose(a.q_values, q, atol=1e-4) and a.bundle == "ggt@1"
     assert d.decide(make_frame(spec="other")).flags == ActionFlag.FAILSAFE
+
+
+def test_service_loads_a_bundle_into_onnx_runtime(tmp_path):
+    import pytest
+
+    from services.policy.bundle import BundleError, Registry
+    from services.policy.service import load_policy
+
+    torch.manual_seed(0)
+    reg = Registry(tmp_path)
+    reg.publish(build_agent("ggt", AgentConfig(feature_dims=DIMS, feature_spec=SPEC)), "ggt")
+    eager, onnx = load_policy("ggt@1", reg), load_policy("ggt@1", reg, runtime="onnx")
+    assert isinstance(onnx, onnx_runtime.OnnxPolicy) and onnx.name == eager.name == "ggt@1"
+    frames = [random_frame(np.random.default_rng(i)) for i in range(4)]
+    batch = frames_to_batch(frames)
+    assert np.abs(onnx.evaluate(frames, batch)[0] - eager.evaluate(frames, batch)[0]).max() < 1e-4
+    with pytest.raises(BundleError, match="unknown runtime"):
+        load_policy("ggt@1", reg, runtime="tensorrt")

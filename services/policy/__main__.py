@@ -21,6 +21,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--feature-spec", default=None, help="feature-spec id this vessel's perception produces (default: the bundle's)")
     p.add_argument("--scenario", default="complex", help="scenario the baselines plan on (map, fleet size)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="K=V", help="scenario override, e.g. n_usv=4 (repeatable)")
+    p.add_argument("--runtime", choices=("torch", "onnx"), default="torch", help="run learned bundles in eager PyTorch or ONNX Runtime")
     p.add_argument("--no-shield", action="store_true", help="turn the runtime safety shield off (it is on by default)")
     p.add_argument("--no-beacons", action="store_true", help="do not publish beacon/status frames")
     add_zenoh_arguments(p)
@@ -50,6 +51,7 @@ def main(argv: list[str] | None = None) -> int:
             feature_spec=args.feature_spec,
             scenario=scenario,
             decider=DeciderConfig(shield=shield),
+            runtime=args.runtime,
             beacons=not args.no_beacons,
         )
         service = PolicyService(cfg, client_settings(args.router))

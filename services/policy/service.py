@@ -37,10 +37,12 @@ POLL_S = 0.2
 """How often idle worker threads look at the stop flag (bounds shutdown time, not latency)."""
 
 
-def load_policy(ref: str, registry: Registry, expect_feature_spec: str | None = None, scenario=None) -> Policy:
+def load_policy(ref: str, registry: Registry, expect_feature_spec: str | None = None, scenario=None, runtime: str = "torch") -> Policy:
     """A learned bundle (`name@3`, `name@latest`, a .safetensors path) or `baseline:NAME`; raises BundleError.
 
     Baselines plan on the scenario's map (`scenario`: a `ScenarioConfig`; default "complex").
+    `runtime="onnx"` runs a learned bundle through ONNX Runtime (exported at load, fp32: the
+    same Q-values, about half the CPU time of eager PyTorch at batch 1).
     """
     if ref.startswith(BASELINE_PREFIX):
         name = ref.removeprefix(BASELINE_PREFIX)
@@ -51,7 +53,18 @@ def load_policy(ref: str, registry: Registry, expect_feature_spec: str | None = 
             return BaselinePolicy(name, baselines.make_policy(name, scenario if scenario is not None else make_config("complex")))
         except ValueError as exc:
             raise BundleError(f"baseline {name!r}: {exc}") from exc
-    return LearnedPolicy(registry.load(ref, expect_feature_spec))
+    bundle = registry.load(ref, expect_feature_spec)
+    if runtime == "torch":
+        return LearnedPolicy(bundle)
+    if runtime == "onnx":
+        from services.policy import onnx_runtime
+
+        try:
+            model = onnx_runtime.export_onnx(bundle.agent)
+        except Exception as exc:  # noqa: BLE001 - any exporter failure is one refusal
+            raise BundleError(f"{bundle.ref}: ONNX export failed ({type(exc).__name__}: {exc}); run with --runtime torch") from exc
+        return onnx_runtime.OnnxPolicy(bundle.ref, bundle.feature_spec, bundle.agent.cfg.feature_width, model)
+    raise BundleError(f"unknown runtime {runtime!r}; expected torch or onnx")
 
 
 @dataclass
@@ -65,6 +78,8 @@ class PolicyServiceConfig:
     scenario: object = None
     """`ScenarioConfig` the baselines plan on (map size, fleet size); None = make_config("complex")."""
     decider: DeciderConfig = DeciderConfig()
+    runtime: str = "torch"
+    """How learned bundles run: "torch" (eager) or "onnx" (ONNX Runtime, exported at load)."""
     beacons: bool = True
     """Publish beacon/status frames through `services.shore_station.onboard.OnboardReporter`."""
 
@@ -76,7 +91,7 @@ class PolicyService:
         self.cfg = cfg
         self.keys = Keys(cfg.run)
         self.registry = Registry(cfg.models)
-        policy = load_policy(cfg.bundle, self.registry, cfg.feature_spec, cfg.scenario)
+        policy = load_policy(cfg.bundle, self.registry, cfg.feature_spec, cfg.scenario, cfg.runtime)
         self.decider = Decider(policy, cfg.decider)
         self.reporter = _make_reporter(cfg.usv) if cfg.beacons else None
         self.counters = self.decider.counters
@@ -185,7 +200,9 @@ class PolicyService:
         op = req.get("op") if isinstance(req, dict) else None
         try:
             if op == "swap":
-                policy = load_policy(str(req.get("to", "")), self.registry, self.cfg.feature_spec or self._active_spec(), self.cfg.scenario)
+                policy = load_policy(
+                    str(req.get("to", "")), self.registry, self.cfg.feature_spec or self._active_spec(), self.cfg.scenario, self.cfg.runtime
+                )
                 self.decider.stage(policy)
                 self.counters["swap_requests"] += 1
                 return {**self.status(), "ok": True, "next": policy.name}
