@@ -22,15 +22,16 @@ def setup(tmp_path):
 
 
 @pytest.mark.parametrize("policy", ["bundle", "baseline:boustrophedon"])
-def test_eval_prints_and_writes_mean_std_table(setup, policy, capsys):
+@pytest.mark.parametrize("deployed", [False, True])
+def test_eval_prints_and_writes_mean_std_table(setup, policy, deployed, capsys):
     tmp_path, enc, ref = setup
     name = ref if policy == "bundle" else policy
     out = tmp_path / "eval" / "res"
     rc = main(["eval", "--bundle", name, "--scenario", "simple", "--set", "episode_steps=6", "--episodes", "2", "--seeds", "1000-1001",
-               "--registry", str(tmp_path / "models"), "--encoders", str(enc), "--out", str(out)])
+               "--registry", str(tmp_path / "models"), "--encoders", str(enc), "--out", str(out)] + (["--deployed"] if deployed else []))
     assert rc == 0
     report = json.loads(out.with_suffix(".json").read_text())
-    assert report["policy"] == name and report["seeds"] == [1000, 1001] and len(report["episodes"]) == 2
+    assert report["policy"] == name and ("shield" in report["mode"]) and report["seeds"] == [1000, 1001] and len(report["episodes"]) == 2
     assert {"coverage_rate", "collisions", "synergy", "path_efficiency", "energy"} <= set(report["summary"])
     assert "±" in out.with_suffix(".md").read_text() and "coverage_rate" in capsys.readouterr().out
 

@@ -3,8 +3,10 @@
     ./fleet eval --bundle ggt-qmix-complex@1 --scenario complex --episodes 20 --seeds 1000-1019
     ./fleet eval --bundle baseline:boustrophedon --scenario complex --episodes 20 --seeds 1000-1019
 
-Prints the table as Markdown and JSON (and writes both with --out). Learned policies act
-greedily (argmax Q, no safety shield, as in training); baselines see the same entity frames.
+Prints the table as Markdown and JSON (and writes both with --out). By default learned
+policies act greedily (argmax Q, no safety shield, as in training) and baselines see the
+same entity frames; `--deployed` runs either through the policy service's Decider
+(failsafe + safety shield), i.e. as `./fleet up` acts.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", default="1000-1019", help="held-out seeds: a range 1000-1019 or a list 1,2,3 (training seeds differ)")
     p.add_argument("--registry", default="models", help="policy registry folder")
     p.add_argument("--encoders", default=None, help="encoder bundle file (default: the shipped one)")
+    p.add_argument("--deployed", action="store_true", help="act through services.policy.decide.Decider (failsafe + safety shield)")
     p.add_argument("--out", default=None, help="write <out>.json and <out>.md")
 
 
@@ -32,6 +35,7 @@ def run(args: argparse.Namespace) -> int:
 
     from services.mixer_trainer.evaluation import (
         baseline_actions,
+        deployed_actions,
         greedy_actions,
         markdown_table,
         parse_seeds,
@@ -51,13 +55,30 @@ def run(args: argparse.Namespace) -> int:
     encoders = load_encoder_bundle(args.encoders)
     reset = None
     if args.bundle.startswith("baseline:"):
-        act, reset = baseline_actions(args.bundle.removeprefix("baseline:"), cfg)
         name = args.bundle
+        if args.deployed:
+            from services.policy.baselines import make_policy
+            from services.policy.decide import BaselinePolicy
+
+            planner = make_policy(name.removeprefix("baseline:"), cfg)
+            act, reset_decider = deployed_actions(BaselinePolicy(name.removeprefix("baseline:"), planner))
+
+            def reset() -> None:
+                planner.reset()
+                reset_decider()
+        else:
+            act, reset = baseline_actions(name.removeprefix("baseline:"), cfg)
     else:
         from services.policy.bundle import Registry
 
         bundle = Registry(args.registry).load(args.bundle, expect_feature_spec=encoders.spec.id)
-        act, name = greedy_actions(bundle.agent), bundle.ref
+        name = bundle.ref
+        if args.deployed:
+            from services.policy.decide import LearnedPolicy
+
+            act, reset = deployed_actions(LearnedPolicy(bundle))
+        else:
+            act = greedy_actions(bundle.agent)
     t0 = time.perf_counter()
 
     def show(row: dict) -> None:
@@ -65,10 +86,11 @@ def run(args: argparse.Namespace) -> int:
 
     rows = run_episodes(act, cfg, seeds, encoders, on_episode=show, reset_hook=reset)
     summary = summarize(rows)
-    report = {"policy": name, "scenario": args.scenario, "overrides": args.set, "seeds": seeds, "summary": summary, "episodes": rows, "wall_s": round(time.perf_counter() - t0, 1)}
-    md = markdown_table(f"{name} on {args.scenario}", summary, len(rows))
+    mode = "deployed (Decider: failsafe + shield)" if args.deployed else "greedy, no shield"
+    report = {"policy": name, "mode": mode, "scenario": args.scenario, "overrides": args.set, "seeds": seeds, "summary": summary, "episodes": rows, "wall_s": round(time.perf_counter() - t0, 1)}
+    md = markdown_table(f"{name} on {args.scenario}, {mode}", summary, len(rows))
     print(md)
-    print(json.dumps({"policy": name, "scenario": args.scenario, "summary": summary}, indent=2))
+    print(json.dumps({"policy": name, "mode": mode, "scenario": args.scenario, "summary": {k: {"mean": v["mean"], "std": v["std"]} for k, v in summary.items()}}, indent=2))
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out + ".json").write_text(json.dumps(report, indent=2) + "\n")

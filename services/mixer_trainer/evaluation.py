@@ -39,6 +39,24 @@ def baseline_actions(name: str, scenario_cfg, seed: int = 0) -> tuple[ActFn, Cal
     return (lambda frames: np.asarray(planner.decide(list(frames)), dtype=np.int64)), planner.reset
 
 
+def deployed_actions(policy) -> tuple[ActFn, Callable[[], None]]:
+    """(act, reset) through `services.policy.decide.Decider`: failsafe and safety shield, as a deployed vessel acts.
+
+    `policy` is a `LearnedPolicy` or `BaselinePolicy`; reset gives a fresh Decider per episode.
+    """
+    from services.policy.decide import Decider
+
+    holder = {"decider": Decider(policy)}
+
+    def act(frames: list[EntityFrame]) -> np.ndarray:
+        return np.array([a.action for a in holder["decider"].decide_batch(frames)], dtype=np.int64)
+
+    def reset() -> None:
+        holder["decider"] = Decider(policy)
+
+    return act, reset
+
+
 def run_episodes(
     act: ActFn,
     scenario_cfg,
