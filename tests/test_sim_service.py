@@ -6,6 +6,7 @@ import json
 import threading
 import time
 
+import jsonschema
 import numpy as np
 import zenoh
 from mcap.reader import make_reader
@@ -88,16 +89,19 @@ def test_missing_actions_hit_the_deadline_and_failsafe(zenoh_router, run_name, t
         schemas = set()
         for schema, channel, message in reader.iter_messages():
             topics[channel.topic] = topics.get(channel.topic, 0) + 1
-            if schema is not None:
-                schemas.add(schema.name)
-                assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
             obj = json.loads(message.data)
+            if schema is not None:
+                assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
+                if schema.name not in schemas:  # every message kind fits its schema
+                    jsonschema.validate(obj, json.loads(schema.data))
+                schemas.add(schema.name)
             if channel.topic.endswith("/sim/truth"):
                 assert obj["_type"] == "truth" and obj["usv"]["shape"] == [N, 7]
     keys = Keys(run_name)
     assert topics[keys.truth()] == STEPS + 1 and topics[keys.sim_clock()] == STEPS + 1
     assert topics[keys.sensor(0, "camera")] == STEPS + 1 and topics["/foxglove/scene"] == STEPS + 1
-    assert {"usv_fleet.nav", "usv_fleet.camera", "usv_fleet.truth", "foxglove.SceneUpdate", "usv_fleet.global_state"} <= schemas
+    assert topics["/foxglove/coverage"] == STEPS + 1
+    assert {"usv_fleet.nav", "usv_fleet.camera", "usv_fleet.truth", "foxglove.SceneUpdate", "foxglove.Grid", "usv_fleet.global_state"} <= schemas
 
 
 def test_action_book_failsafe_keeps_last_command_once_then_holds():
@@ -156,3 +160,29 @@ def test_realtime_ticks_on_the_wall_clock_and_holds_silent_vessels(zenoh_router,
         svc.close()
         clocks.undeclare()
         pub.undeclare()
+
+
+def test_lockstep_waits_only_for_live_policies(zenoh_router, zenoh_client, run_name):
+    keys = Keys(run_name)
+    token = zenoh_client.liveliness().declare_token(keys.alive("policy", 0))  # vessel 1's policy never shows up
+    clocks = zenoh_client.declare_subscriber(keys.sim_clock(), zenoh.handlers.FifoChannel(64))
+    pub = zenoh_client.declare_publisher(keys.action(0))
+    time.sleep(0.3)
+    svc, th, stop, results = _start(zenoh_router, run_name, deadline_s=10.0)
+    try:
+        th.start()
+        t0 = time.monotonic()
+        while True:
+            clock = decode(clocks.recv().payload.to_bytes(), expect=Clock)
+            if clock.done:
+                break
+            pub.put(encode(Action(usv=0, seq=clock.step, stamp_s=clock.stamp_s, action=3, flags=0, latency_ms=1.0, bundle="t", q_values=np.zeros(9, np.float32))))
+        th.join(timeout=10)
+        assert time.monotonic() - t0 < 5.0  # never sat out a 10 s deadline for the absent vessel
+        assert results[0]["actions_on_time"] == STEPS and results[0]["failsafe_holds"] == STEPS - 1
+    finally:
+        stop.set()
+        th.join(timeout=5)
+        svc.close()
+        for ent in (token, clocks, pub):
+            ent.undeclare()

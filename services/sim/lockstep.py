@@ -44,9 +44,11 @@ class ActionBook:
         self.received[usv] = int(action)
         return True
 
-    def complete(self) -> bool:
-        """Every vessel has acted for this tick (lockstep may advance)."""
-        return len(self.received) == self.n_usv
+    def complete(self, expected: set[int] | None = None) -> bool:
+        """Every expected vessel (default: all) has acted for this tick: lockstep may advance."""
+        if expected is None:
+            return len(self.received) == self.n_usv
+        return expected.issubset(self.received)
 
     def resolve(self) -> tuple[np.ndarray, np.ndarray]:
         """(actions (N,), failsafe (N,) bool) for this tick; clears the book for the next one."""

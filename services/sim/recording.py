@@ -3,13 +3,15 @@
 Fleet messages (binary frames of `protocol.codec`) are written as `json` with their
 `jsonschema` (`protocol.codec.json_schema` / `to_json`), one channel per key; JSON payloads
 (fault events) go schemaless; anything else (bit-packed beacons) raw. The world also goes out
-as `foxglove.SceneUpdate` on `/foxglove/scene` (vessels, obstacles, in frame `map`), and the
+as `foxglove.SceneUpdate` on `/foxglove/scene` (vessels, obstacles, in frame `map`) and the
+coverage as `foxglove.Grid` on `/foxglove/coverage`, and the
 mixer's global state on `sim/state`, so a recording opens meaningfully in Foxglove and
 carries what a trainer needs.
 """
 
 from __future__ import annotations
 
+import base64
 import json
 import math
 from pathlib import Path
@@ -23,6 +25,7 @@ from protocol.errors import ProtocolError
 from protocol.messages import Truth
 
 SCENE_TOPIC = "/foxglove/scene"
+COVERAGE_TOPIC = "/foxglove/coverage"
 STATE_TOPIC = "sim/state"
 MAP_FRAME = "map"
 
@@ -60,6 +63,22 @@ SCENE_UPDATE_SCHEMA: dict[str, Any] = {
                 },
             },
         },
+    },
+}
+GRID_SCHEMA: dict[str, Any] = {
+    "title": "foxglove.Grid",
+    "description": "A 2D grid of data (Foxglove's schema; the coverage grid, 1 = covered).",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIME,
+        "frame_id": {"type": "string"},
+        "pose": _POSE,
+        "column_count": {"type": "integer"},
+        "cell_size": {"type": "object", "properties": {"x": {"type": "number"}, "y": {"type": "number"}}},
+        "row_stride": {"type": "integer"},
+        "cell_stride": {"type": "integer"},
+        "fields": {"type": "array", "items": {"type": "object", "properties": {"name": {"type": "string"}, "offset": {"type": "integer"}, "type": {"type": "integer"}}}},
+        "data": {"type": "string", "contentEncoding": "base64"},
     },
 }
 STATE_SCHEMA: dict[str, Any] = {
@@ -109,6 +128,19 @@ def scene_update(truth: Truth, t_s: float, usv_radius: float = 2.0) -> dict[str,
         })
     entities.append(_entity(t_s, "obstacles", cylinders=cyl))
     return {"deletions": [], "entities": entities}
+
+
+def coverage_grid(truth: Truth, t_s: float, cell_m: float) -> dict[str, Any]:
+    """Foxglove Grid of the coverage (row 0 = south, column 0 = west; one uint8 per cell)."""
+    cov = np.ascontiguousarray(truth.coverage, dtype=np.uint8)
+    rows, cols = cov.shape
+    return {
+        "timestamp": _time(t_s), "frame_id": MAP_FRAME,
+        "pose": {"position": {"x": 0.0, "y": 0.0, "z": -0.1}, "orientation": _quat_z(0.0)},
+        "column_count": cols, "cell_size": {"x": cell_m, "y": cell_m}, "row_stride": cols, "cell_stride": 1,
+        "fields": [{"name": "covered", "offset": 0, "type": 1}],  # 1 = UINT8
+        "data": base64.b64encode(cov.tobytes()).decode(),
+    }
 
 
 class McapRecorder:

@@ -5,9 +5,10 @@ Writes  Keys.sensor(i, s)   Nav / Camera / Sonar / Radar of vessel i when due (a
         Keys.sim_clock()    Clock, every step, after that step's sensor samples
 Reads   Keys.all_actions()  Action of every vessel; `seq` = the step it is for
         Keys.sim_control()  JSON sensor-stream faults from the fault injector
-        Keys.alive_all()    liveliness of the fleet's processes (logged)
+        Keys.alive_all()    liveliness: once policies announce themselves, lockstep stops waiting for lost ones
 Token   Keys.alive("sim")
-Records (--record FILE.mcap) every sample under fleet/<run>/, plus /foxglove/scene and sim/state.
+Records (--record FILE.mcap) every sample under fleet/<run>/, plus /foxglove/scene, /foxglove/coverage
+        and sim/state.
 
 Zenoh callbacks only enqueue; the main loop does all the work.
 """
@@ -31,11 +32,14 @@ from services.sim.config import ScenarioConfig
 from services.sim.core import BatchedSim
 from services.sim.lockstep import ActionBook, SensorFaults
 from services.sim.recording import (
+    COVERAGE_TOPIC,
+    GRID_SCHEMA,
     SCENE_TOPIC,
     SCENE_UPDATE_SCHEMA,
     STATE_SCHEMA,
     STATE_TOPIC,
     McapRecorder,
+    coverage_grid,
     scene_update,
 )
 
@@ -80,6 +84,8 @@ class SimService:
         self.failsafe_holds = 0
         self._session = None
         self._entities: list = []
+        self._policies_alive: set[int] = set()
+        self._policy_seen = False  # once any policy announced itself, lockstep waits only for live ones
 
     # ------------------------------------------------------------------ wiring
     def start(self) -> None:
@@ -92,7 +98,7 @@ class SimService:
             *self._pub.values(), self._pub_truth, self._pub_clock,
             s.declare_subscriber(k.all_actions(), lambda smp: self._inbox.put(("action", smp.payload.to_bytes()))),
             s.declare_subscriber(k.sim_control(), lambda smp: self._inbox.put(("control", smp.payload.to_bytes()))),
-            s.liveliness().declare_subscriber(k.alive_all(), lambda smp: self._inbox.put(("alive", (str(smp.key_expr), smp.kind)))),
+            s.liveliness().declare_subscriber(k.alive_all(), lambda smp: self._inbox.put(("alive", (str(smp.key_expr), smp.kind))), history=True),
             s.liveliness().declare_token(k.alive("sim")),
         ]
         if self.recorder is not None:
@@ -141,7 +147,7 @@ class SimService:
                 if stop.is_set():
                     return None
                 self._handle_inbox(tick)
-                if self.cfg.mode == "lockstep" and self.book.complete():
+                if self.cfg.mode == "lockstep" and self.book.complete(self._policies_alive if self._policy_seen else None):
                     break
             actions, failsafe = self.book.resolve()
             self.failsafe_holds += int(failsafe.sum())
@@ -169,9 +175,13 @@ class SimService:
                 log.warning("sim: %s", self.faults.errors.pop(0))
         elif kind == "alive":
             key, sample_kind = payload
-            service, index = key.split("/")[-2:] if key.count("/") >= 1 else (key, "")
+            service, index = key.split("/")[-2:]
+            up = sample_kind == zenoh.SampleKind.PUT
+            if service == "policy" and index.isdigit():
+                self._policy_seen = True
+                (self._policies_alive.add if up else self._policies_alive.discard)(int(index))
             if service != "sim":
-                log.info("sim: %s %s %s", service, index, "up" if sample_kind == zenoh.SampleKind.PUT else "lost")
+                log.info("sim: %s %s %s", service, index, "up" if up else "lost")
 
     def _publish(self, done: bool) -> None:
         sim, t = self.sim, self.sim.time_s
@@ -187,6 +197,7 @@ class SimService:
         if self.recorder is not None:
             t_rec = self._record_time(t)
             self.recorder.write_json(SCENE_TOPIC, "foxglove.SceneUpdate", SCENE_UPDATE_SCHEMA, scene_update(truth, t_rec, self.scenario.usv_radius), t_rec)
+            self.recorder.write_json(COVERAGE_TOPIC, "foxglove.Grid", GRID_SCHEMA, coverage_grid(truth, t_rec, self.scenario.cell_m), t_rec)
             state = {"step": sim.step_index, "episode": self.episode, "state": sim.global_state()[0].astype(float).tolist()}
             self.recorder.write_json(STATE_TOPIC, STATE_SCHEMA["title"], STATE_SCHEMA, state, t_rec)
             self._drain_recording()
