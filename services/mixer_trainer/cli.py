@@ -87,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
         rep = trainer.preload(args.shards)
         print(f"train: preloaded {rep.records} transitions from {rep.files} shard(s), skipped {rep.skipped}", file=sys.stderr)
     resumed = trainer.resume()
-    logger = RunLogger(out, tensorboard=not args.no_tensorboard, keep_until_step=trainer.env_steps if resumed else None)
+    logger = RunLogger(out, tensorboard=not args.no_tensorboard, keep_until_step=trainer.env_steps if resumed else None, wall_offset_s=trainer.wall_s)
     trainer.logger = logger
     print(
         f"train: {cfg.model.agent}+{cfg.algorithm.mixer} on {cfg.task.scenario}, seed {cfg.experiment.seed}, "

@@ -69,8 +69,6 @@ class TaskConfig:
     """`field=value` overrides of the scenario (typed by `parse_overrides`)."""
     n_envs: int = 4
     """Worlds stepped together by the batched collector; more amortises torch calls, fewer keeps the step budget fresh."""
-    perception: str = "fast"
-    """Perception setting for collection (`fast` where perception offers one; see docs/training.md)."""
     shards: bool = True
     """Write the collected transitions as MCAP shards under the run folder."""
     shard_records: int = 2_000

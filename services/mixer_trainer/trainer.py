@@ -245,7 +245,14 @@ class Trainer:
 
     def summary(self) -> dict:
         """Counters for the bundle's provenance."""
+        import subprocess
+
+        try:
+            commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, cwd=Path(__file__).parent).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            commit = ""
         return {
+            "git_commit": commit,
             "env_steps": self.env_steps,
             "updates": self.learner.updates,
             "episodes": len(self.episodes),
@@ -257,8 +264,9 @@ class Trainer:
 class RunLogger:
     """CSV (`metrics.csv`: env_step, wall_s, name, value) and TensorBoard (`tb/`) side by side."""
 
-    def __init__(self, out_dir: str | Path, tensorboard: bool = True, keep_until_step: int | None = None) -> None:
-        """`keep_until_step`: on resume, drop rows a dead run logged after its last checkpoint."""
+    def __init__(self, out_dir: str | Path, tensorboard: bool = True, keep_until_step: int | None = None, wall_offset_s: float = 0.0) -> None:
+        """On resume: `keep_until_step` drops rows a dead run logged after its last checkpoint,
+        `wall_offset_s` (the run's wall time so far) keeps the wall_s column continuous."""
         self.out = Path(out_dir)
         path = self.out / "metrics.csv"
         if keep_until_step is not None and path.exists():
@@ -267,7 +275,7 @@ class RunLogger:
         self.csv = open(self.out / "metrics.csv", "a", buffering=1)  # noqa: SIM115 - closed in close()
         if self.csv.tell() == 0:
             self.csv.write("env_step,wall_s,name,value\n")
-        self.t0 = time.time()
+        self.t0 = time.time() - wall_offset_s
         self.tb = None
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
