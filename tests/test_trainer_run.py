@@ -134,3 +134,27 @@ def test_preloading_a_runs_shards_rebuilds_its_replay(reference_run, tmp_path, e
     assert len(fresh.replay) == len(reference_run.replay)
     for name, col in reference_run.replay.cols.items():
         assert np.array_equal(fresh.replay.cols[name][: len(fresh.replay)], col[: len(fresh.replay)]), name
+
+
+def test_live_recorder_records_are_training_input(tmp_path, encoders):
+    from services.mixer_trainer.collector import record_from_frames
+    from services.mixer_trainer.shards import ShardWriter
+    from services.perception.pipeline import BatchedPerception
+    from services.sim.config import make_config
+    from services.sim.core import BatchedSim
+
+    cfg = make_config("simple", episode_steps=6)
+    sim = BatchedSim(cfg, batch=1, seed=5)
+    perception = BatchedPerception(cfg.n_usv, 1, cfg, encoders)
+    frames, state = perception.step(sim.time_s, sim.sensor_messages_batch(0)), sim.global_state()[0]
+    with ShardWriter(tmp_path / "live" / "rec.mcap") as w:
+        for k in range(3):
+            actions = np.full(cfg.n_usv, 3)
+            res = sim.step(actions[None])
+            nxt, nxt_state = perception.step(sim.time_s, sim.sensor_messages_batch(0)), sim.global_state()[0]
+            w.write(record_from_frames(frames, nxt, state, nxt_state, actions, float(res.reward_B[0]), False, k == 2, 7, k, "live@1"))
+            frames, state = nxt, nxt_state
+    trainer = Trainer(tiny_config(), tmp_path / "run", encoders=encoders)
+    report = trainer.preload([tmp_path / "live"])
+    assert report.records == 3 and report.skipped == 0 and len(trainer.replay) == 3
+    assert trainer.replay.cols["actions"][:3].tolist() == [[3] * cfg.n_usv] * 3

@@ -157,27 +157,10 @@ class Collector:
                 )
                 self._shard_index += 1
             self._writer.write(
-                TransitionRecord(
-                    episode=int(self.episode_ids[e]),
-                    step=int(self.sim.step_index - 1),
-                    bundle=self.bundle_tag,
-                    feature_spec=self.feature_spec.id,
-                    reward=float(tr["reward"][e]),
-                    done=bool(tr["done"][e]),
-                    truncated=bool(tr["truncated"][e]),
-                    actions=tr["actions"][e],
-                    obs_features=obs["features"][e],
-                    obs_kinematics=obs["kinematics"][e],
-                    obs_mask=obs["mask"][e],
-                    obs_flags=obs["flags"][e],
-                    obs_crop=obs["crop"][e],
-                    state=obs["state"][e],
-                    next_features=nxt["features"][e],
-                    next_kinematics=nxt["kinematics"][e],
-                    next_mask=nxt["mask"][e],
-                    next_flags=nxt["flags"][e],
-                    next_crop=nxt["crop"][e],
-                    next_state=nxt["state"][e],
+                stacked_record(
+                    obs, nxt, int(e), episode=int(self.episode_ids[e]), step=int(self.sim.step_index - 1), bundle=self.bundle_tag,
+                    feature_spec=self.feature_spec.id, actions_N=tr["actions"][e], reward=float(tr["reward"][e]),
+                    done=bool(tr["done"][e]), truncated=bool(tr["truncated"][e]),
                 )
             )
 
@@ -185,6 +168,35 @@ class Collector:
         if self._writer is not None:
             self._writer.close()
             self._writer = None
+
+
+def stacked_record(
+    obs: dict[str, np.ndarray], nxt: dict[str, np.ndarray], e: int, *, episode: int, step: int, bundle: str,
+    feature_spec: str, actions_N: np.ndarray, reward: float, done: bool, truncated: bool,
+) -> TransitionRecord:
+    """World e's transition from (E, N, ...) frame columns (`frames_to_arrays` + `state`)."""
+    return TransitionRecord(
+        episode=episode, step=step, bundle=bundle, feature_spec=feature_spec, reward=reward, done=done, truncated=truncated,
+        actions=np.asarray(actions_N, np.uint8),
+        obs_features=obs["features"][e], obs_kinematics=obs["kinematics"][e], obs_mask=obs["mask"][e],
+        obs_flags=obs["flags"][e], obs_crop=obs["crop"][e], state=obs["state"][e],
+        next_features=nxt["features"][e], next_kinematics=nxt["kinematics"][e], next_mask=nxt["mask"][e],
+        next_flags=nxt["flags"][e], next_crop=nxt["crop"][e], next_state=nxt["state"][e],
+    )
+
+
+def record_from_frames(
+    frames: list[EntityFrame], next_frames: list[EntityFrame], state_S: np.ndarray, next_state_S: np.ndarray, actions_N: np.ndarray,
+    reward: float, done: bool, truncated: bool, episode: int, step: int, bundle: str,
+) -> TransitionRecord:
+    """A live recorder's transition (`./fleet up --record`): the N vessels' frames of one step and the next."""
+    n = len(frames)
+    obs, nxt = frames_to_arrays(frames, 1, n), frames_to_arrays(next_frames, 1, n)
+    obs["state"], nxt["state"] = np.asarray(state_S, np.float32)[None], np.asarray(next_state_S, np.float32)[None]
+    return stacked_record(
+        obs, nxt, 0, episode=episode, step=step, bundle=bundle, feature_spec=frames[0].feature_spec, actions_N=actions_N,
+        reward=reward, done=done, truncated=truncated,
+    )
 
 
 def record_to_step(rec: TransitionRecord) -> dict[str, np.ndarray]:
