@@ -162,3 +162,11 @@ def test_multipath_outages_near_large_obstacles():
     sim.w.obs_r_BM[:] = 7.0
     sim._render()
     assert not sim.sensor_messages(0, 0)["nav"].gps_valid
+
+
+def test_vessel_view_with_slower_nav_keeps_the_last_fix():
+    sim = BatchedSim(make_config("simple", nav_period=2), batch=1, seed=0, sensors=("nav", "radar"))
+    sim.step(np.zeros((1, 4), dtype=int))
+    assert sim.sensor_messages(0, 0)["nav"] is None and sim.sensor_messages(0, 0)["radar"] is not None
+    nav, kin, mask = sim.vessel_view()
+    assert nav.shape == (4, 7) and np.all(np.isfinite(nav))

@@ -182,6 +182,7 @@ class BatchedSim:
             sample = {"dropped": dropped, "stamp": stamp, "seq": seq}
             if stream == "nav":
                 sample["data"] = sensors.render_nav(cfg, w, st, rng)
+                self._last_nav = sample["data"].reshape(B * N, -1)  # the vessels' latest own estimate
             elif stream == "camera":
                 sample["data"] = sensors.render_cameras(cfg, w, st, rng)
             elif stream == "radar":
@@ -193,10 +194,9 @@ class BatchedSim:
 
     def _update_contacts(self) -> None:
         """Radar and sonar contacts relative to the vessel (north-up, metres), placed with its own heading."""
-        nav = self._samples.get("nav")
-        if nav is None:
+        if "nav" not in self.streams:
             return
-        flat = nav["data"].reshape(-1, nav["data"].shape[-1])
+        flat = self._last_nav
         for stream in ("radar", "sonar"):
             s = self._samples.get(stream)
             if s is None:
@@ -224,8 +224,7 @@ class BatchedSim:
         A = self.batch * self.n_usv
         if "nav" not in self.streams:
             raise ValueError("vessel_view needs the nav stream: create the sim with sensors=True or including 'nav'")
-        nav = self._last_nav if self._samples.get("nav") is None else self._samples["nav"]["data"].reshape(A, -1)
-        self._last_nav = nav
+        nav = self._last_nav
         kin = np.zeros((A, MAX_CONTACTS, N_KIN), dtype=np.float32)
         mask = np.zeros((A, MAX_CONTACTS), dtype=bool)
         parts = [c for c in self._contacts.values() if c is not None]
