@@ -175,11 +175,12 @@ class PolicyService:
                 log.warning("policy %d: dropped shore command: %s", self.cfg.usv, exc)
 
     def _report(self, frame: EntityFrame, action) -> None:
-        from services.shore_station.onboard import mode_from_action_flags
+        from services.shore_station.onboard import mode_from_action_flags, stamp_attachment
 
         vetoes = 1 if action.flags & ActionFlag.SHIELD_VETO else 0
         for out in self.reporter.step(frame, mode=mode_from_action_flags(action.flags), coverage=None, bundle=action.bundle, vetoes=vetoes):
-            (self._pub_beacon if out.kind == "beacon" else self._pub_status).put(out.frame)
+            # The sim time rides in the attachment: the shore's link emulator is clocked by it.
+            (self._pub_beacon if out.kind == "beacon" else self._pub_status).put(out.frame, attachment=stamp_attachment(out.stamp_s))
 
     # --- control (swap / rollback / status) --------------------------------------------
     def _control_loop(self) -> None:
