@@ -50,11 +50,17 @@ def teammate_flags(size_M: np.ndarray, cfg: PerceptionConfig) -> np.ndarray:
     return (size_M >= lo) & (size_M <= hi)
 
 
-def sonar_contact_std(clusters_K3: np.ndarray, sizes_K: np.ndarray, own_xy: np.ndarray, cfg: PerceptionConfig) -> np.ndarray:
-    """Position noise per sonar cluster: arcs cut short by the range or seen with few echoes fit worse."""
-    rng = np.linalg.norm(clusters_K3[:, :2] - own_xy, axis=1) if len(clusters_K3) else np.zeros(0)
-    clipped = rng + clusters_K3[:, 2] > cfg.sonar_range_m - 2.0
-    return cfg.tracker.sonar_std_m * np.sqrt(96.0 / np.maximum(sizes_K, 10)) * np.where(clipped, 3.0, 1.0)
+def sonar_contact_std(clusters_K3: np.ndarray, sizes_K: np.ndarray, own_xy: np.ndarray, heading: float, cfg: PerceptionConfig) -> np.ndarray:
+    """Position noise per sonar cluster: arcs cut short by the range or the fan's edge, or seen
+    with few echoes, fit worse."""
+    if len(clusters_K3) == 0:
+        return np.zeros(0)
+    rel = clusters_K3[:, :2] - own_xy
+    rng = np.linalg.norm(rel, axis=1)
+    bearing = np.abs(np.angle(np.exp(1j * (np.arctan2(rel[:, 1], rel[:, 0]) - heading))))
+    half = np.arcsin(np.clip(clusters_K3[:, 2] / np.maximum(rng, 1e-6), 0, 1))
+    clipped = (rng + clusters_K3[:, 2] > cfg.sonar_range_m - 2.0) | (bearing + half > cfg.sonar_fov_rad / 2 - 0.05)
+    return cfg.tracker.sonar_std_m * np.sqrt(96.0 / np.maximum(sizes_K, 10)) * np.where(clipped, 4.0, 1.0)
 
 
 class PerceptionPipeline:
@@ -153,7 +159,7 @@ class PerceptionPipeline:
         if have_pose and sonar_msg is not None and sel.fresh["sonar"]:
             self.last_sonar = process_sweep(sonar_msg.points, pose_at(float(sonar_msg.stamp_s)), s.sonar)
             cl = self.last_sonar.clusters_world_K3
-            self.tracker.associate(Contacts(cl[:, :2], cl[:, 2], SOURCE_SONAR, sonar_contact_std(cl, self.last_sonar.cluster_sizes_K, own_xy, s)))
+            self.tracker.associate(Contacts(cl[:, :2], cl[:, 2], SOURCE_SONAR, sonar_contact_std(cl, self.last_sonar.cluster_sizes_K, own_xy, heading, s)))
         elif sonar_msg is None:
             self.last_sonar = None
         if have_pose:

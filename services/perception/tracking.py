@@ -203,10 +203,12 @@ class Tracker:
         if keep.sum() > 1:
             xy = self.X_T4[:, :2]
             d = np.linalg.norm(xy[:, None] - xy[None], axis=2)
-            near = d < np.maximum(self.cfg.gate_m * 0.4, 0.7 * np.maximum(self.size_T[:, None], self.size_T[None, :]))
+            # Centres inside the larger one's radius: one object (obstacles do not overlap).
+            near = d < np.maximum(self.cfg.gate_m * 0.4, np.maximum(self.size_T[:, None], self.size_T[None, :]))
+            rank = self.hits_T + 100.0 * (self.radar_hits_T > 0)  # radar places surface objects best
             for i, j in zip(*np.nonzero(np.triu(near, 1))):
                 if keep[i] and keep[j]:
-                    keep[j if self.hits_T[i] >= self.hits_T[j] else i] = False
+                    keep[j if rank[i] >= rank[j] else i] = False
         self._select(keep)
 
     def _select(self, keep: np.ndarray) -> None:
@@ -222,7 +224,9 @@ class Tracker:
         speed = np.linalg.norm(self.X_T4[:, 2:], axis=1)
         recent = self.misses_T <= 1.0
         coasting = (self.hits_T >= c.coast_min_hits) & (speed <= c.coast_max_speed)
-        return (self.hits_T >= need) & (recent | coasting)
+        # A hull-sized echo that radar never saw is a teammate beyond radar range, not debris.
+        hull = (self.radar_hits_T == 0) & (self.size_T < c.teammate_size_m[1] + 0.1)
+        return (self.hits_T >= need) & (recent | coasting) & ~hull
 
     def types(self) -> np.ndarray:
         """TokenType per track: teammate by radar size votes or by a hull-sized track moving faster
