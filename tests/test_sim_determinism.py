@@ -78,3 +78,12 @@ def test_parallel_env_same_seed_identical_episode():
         return out
 
     assert episode() == episode()
+
+
+def test_global_state_coverage_blocks_are_block_means():
+    for g in (10, 7):  # divides the 60x60 grid, and does not
+        sim = BatchedSim(make_config("complex", state_grid=g), batch=1, seed=0, sensors=False)
+        sim.w.cover_BHW[:] = False
+        sim.w.cover_BHW[0, :30, :] = True  # the southern half covered
+        cov = sim.global_state()[0, 8 * 6 : 8 * 6 + g * g].reshape(g, g)
+        assert np.isclose(cov.mean(), 0.5, atol=0.05) and cov[0].min() == 1.0 and cov[-1].max() == 0.0

@@ -314,13 +314,16 @@ class BatchedSim:
         ).reshape(B, -1)
         g = cfg.state_grid
         H, W = cfg.grid_shape
-        rows = np.minimum(np.arange(H) * g // H, g - 1)
-        cols = np.minimum(np.arange(W) * g // W, g - 1)
-        block = np.zeros((B, g, g))
-        np.add.at(block, (slice(None), rows[:, None], cols[None, :]), w.cover_BHW.astype(np.float64))
-        counts = np.zeros((g, g))
-        np.add.at(counts, (rows[:, None], cols[None, :]), 1.0)
-        cov = (block / counts).reshape(B, -1)
+        if H % g == 0 and W % g == 0:  # the usual case: equal blocks, a reshape does it
+            cov = w.cover_BHW.reshape(B, g, H // g, g, W // g).mean(axis=(2, 4)).reshape(B, -1)
+        else:
+            rows = np.minimum(np.arange(H) * g // H, g - 1)
+            cols = np.minimum(np.arange(W) * g // W, g - 1)
+            block = np.zeros((B, g, g))
+            np.add.at(block, (slice(None), rows[:, None], cols[None, :]), w.cover_BHW.astype(np.float64))
+            counts = np.zeros((g, g))
+            np.add.at(counts, (rows[:, None], cols[None, :]), 1.0)
+            cov = (block / counts).reshape(B, -1)
         obs = np.concatenate(
             [w.obs_pos_BM2 / scale, w.obs_r_BM[..., None] / 10.0, w.obs_sub_BM[..., None].astype(float)], axis=-1
         ).reshape(B, -1)
