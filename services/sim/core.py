@@ -89,6 +89,8 @@ class BatchedSim:
     def reset(self, seed: int | None = None) -> None:
         """Start a new episode in every world; `seed` restarts the seed sequence."""
         if seed is not None:
+            if int(seed) < 0:
+                raise ValueError(f"seed {seed} must be >= 0")
             self._base_seed = int(seed)
             self.episode = -1
         self.episode += 1
