@@ -38,11 +38,13 @@ class PretrainConfig:
     seed: int = 0
     heldout_seed: int = 10_000
     batch_size: int = 32
-    train_points: int = 256
-    """Sonar points per training cloud (a random subset of the 1024): 4× cheaper, max-pooling barely cares."""
+    train_points: int = 128
+    """Sonar points per training cloud (a random subset of the 1024): 8× cheaper, max-pooling barely cares."""
     lr: float = 2e-3
     threads: int = 2
     resnet_width: int = 32
+    sonar_state_share: float = 0.3
+    """Share of the training budget for the PointNet and state MLP (the rest trains the ResNet)."""
 
 
 # ----------------------------------------------------------------------------- labels
@@ -142,21 +144,29 @@ def _heads(enc_cfg):
     )
 
 
-def _losses(enc, heads, batch):
+def _losses(enc, heads, batch, parts: tuple[str, ...] = ("vision", "sonar", "state")):
+    """Auxiliary losses and predictions of the requested encoders only (each trains on its own)."""
     import torch
     import torch.nn.functional as F
 
-    fv, fs, fst = enc.parts(batch["img"], batch["pts"], batch["state_in"])
-    hv, hs, hst = heads["vision"](fv), heads["sonar"](fs), heads["state"](fst)
     S = N_SECTORS
-    out = {}
-    out["vision_occ"] = F.binary_cross_entropy_with_logits(hv[:, :S], batch["v_occ"])
-    out["vision_rng"] = (torch.abs(torch.sigmoid(hv[:, S:]) - batch["v_rng"]) * batch["v_occ"]).sum() / batch["v_occ"].sum().clamp(min=1)
-    out["sonar_occ"] = F.binary_cross_entropy_with_logits(hs[:, :S], batch["s_occ"])
-    out["sonar_rng"] = (torch.abs(torch.sigmoid(hs[:, S : 2 * S]) - batch["s_rng"]) * batch["s_occ"]).sum() / batch["s_occ"].sum().clamp(min=1)
-    out["sonar_sub"] = F.binary_cross_entropy_with_logits(hs[:, 2 * S :], batch["s_sub"])
-    out["state"] = F.mse_loss(hst, batch["state"])
-    preds = {"v_occ": hv[:, :S] > 0, "v_rng": torch.sigmoid(hv[:, S:]), "s_occ": hs[:, :S] > 0, "s_rng": torch.sigmoid(hs[:, S : 2 * S]), "s_sub": hs[:, 2 * S :] > 0, "state": hst}
+    out, preds = {}, {}
+    if "vision" in parts:
+        img = (batch["img"].permute(0, 3, 1, 2).float() / 127.5 - 1.0).contiguous(memory_format=torch.channels_last)
+        hv = heads["vision"](enc.vision(img))
+        out["vision_occ"] = F.binary_cross_entropy_with_logits(hv[:, :S], batch["v_occ"])
+        out["vision_rng"] = (torch.abs(torch.sigmoid(hv[:, S:]) - batch["v_rng"]) * batch["v_occ"]).sum() / batch["v_occ"].sum().clamp(min=1)
+        preds |= {"v_occ": hv[:, :S] > 0, "v_rng": torch.sigmoid(hv[:, S:])}
+    if "sonar" in parts:
+        hs = heads["sonar"](enc.sonar(batch["pts"].float() / enc.cfg.sonar_scale_m))
+        out["sonar_occ"] = F.binary_cross_entropy_with_logits(hs[:, :S], batch["s_occ"])
+        out["sonar_rng"] = (torch.abs(torch.sigmoid(hs[:, S : 2 * S]) - batch["s_rng"]) * batch["s_occ"]).sum() / batch["s_occ"].sum().clamp(min=1)
+        out["sonar_sub"] = F.binary_cross_entropy_with_logits(hs[:, 2 * S :], batch["s_sub"])
+        preds |= {"s_occ": hs[:, :S] > 0, "s_rng": torch.sigmoid(hs[:, S : 2 * S]), "s_sub": hs[:, 2 * S :] > 0}
+    if "state" in parts:
+        hst = heads["state"](enc.state(batch["state_in"].float()))
+        out["state"] = F.mse_loss(hst, batch["state"])
+        preds["state"] = hst
     return out, preds
 
 
@@ -216,37 +226,42 @@ def pretrain(cfg: PretrainConfig, out_path: Path, plot_path: Path | None = None,
 
     enc_cfg = EncoderConfig(resnet_width=cfg.resnet_width)
     enc, heads = Encoders(enc_cfg), _heads(enc_cfg)
-    params = list(enc.parameters()) + list(heads.parameters())
-    opt = torch.optim.Adam(params, lr=cfg.lr)
     rng = np.random.default_rng(cfg.seed)
     history: list[dict] = []
-    t1, it = time.time(), 0
-    budget = cfg.minutes * 60
-    with tqdm(total=int(budget), desc="train", unit="s") as bar:
-        while (elapsed := time.time() - t1) < budget:
-            frac = elapsed / budget
-            for g in opt.param_groups:
-                g["lr"] = cfg.lr * 0.5 * (1 + np.cos(np.pi * frac))  # cosine decay over the time budget
-            batch = _to_torch(train, rng.integers(0, len(train["img"]), cfg.batch_size))
-            batch["pts"] = batch["pts"][:, rng.choice(batch["pts"].shape[1], cfg.train_points, replace=False)]
-            losses, _ = _losses(enc, heads, batch)
-            total = sum(losses.values())
-            opt.zero_grad()
-            total.backward()
-            torch.nn.utils.clip_grad_norm_(params, 5.0)
-            opt.step()
-            it += 1
-            if it % 20 == 0:
-                history.append({"it": it, "t_s": elapsed, **{k: float(v) for k, v in losses.items()}})
-                bar.set_postfix(loss=f"{float(total):.3f}")
-            bar.n = int(min(elapsed, budget))
-            bar.refresh()
+    iterations: dict[str, int] = {}
+    t1 = time.time()
+    # The ResNet costs ~50x the PointNet and MLP per sample: each phase trains one group, so the
+    # cheap encoders get thousands of steps in a fraction of the budget.
+    phases = (("vision", ("vision",), 1.0 - cfg.sonar_state_share), ("sonar+state", ("sonar", "state"), cfg.sonar_state_share))
+    for phase, parts, share in phases:
+        params = [p for name in parts for p in [*getattr(enc, name).parameters(), *heads[name].parameters()]]
+        opt = torch.optim.Adam(params, lr=cfg.lr)
+        budget, t_phase, it = cfg.minutes * 60 * share, time.time(), 0
+        with tqdm(total=int(budget), desc=f"train {phase}", unit="s") as bar:
+            while (elapsed := time.time() - t_phase) < budget:
+                for g in opt.param_groups:
+                    g["lr"] = cfg.lr * 0.5 * (1 + np.cos(np.pi * elapsed / budget))  # cosine decay over the phase
+                batch = _to_torch(train, rng.integers(0, len(train["img"]), cfg.batch_size))
+                batch["pts"] = batch["pts"][:, rng.choice(batch["pts"].shape[1], cfg.train_points, replace=False)]
+                losses, _ = _losses(enc, heads, batch, parts)
+                total = sum(losses.values())
+                opt.zero_grad()
+                total.backward()
+                torch.nn.utils.clip_grad_norm_(params, 5.0)
+                opt.step()
+                it += 1
+                if it % 10 == 0:
+                    history.append({"phase": phase, "it": it, "t_s": elapsed, **{k: float(v) for k, v in losses.items()}})
+                    bar.set_postfix(loss=f"{float(total):.3f}", it=it)
+                bar.n = int(min(elapsed, budget))
+                bar.refresh()
+        iterations[phase] = it
     scores = evaluate(enc, heads, held)
     log("held-out: " + ", ".join(f"{k}={v:.3f}" for k, v in scores.items()))
     card = {
         "trained": True,
         "recipe": asdict(cfg),
-        "iterations": it,
+        "iterations": iterations,
         "train_frames": int(len(train["img"])),
         "heldout_frames": int(len(held["img"])),
         "data_seconds": round(gen_s, 1),
@@ -273,12 +288,12 @@ def _plot(history: list[dict], scores: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
-    if history:
-        its = [h["it"] for h in history]
-        for k in history[0]:
-            if k not in ("it", "t_s"):
-                a.plot(its, [h[k] for h in history], label=k)
-    a.set_xlabel("iteration")
+    for phase in dict.fromkeys(h["phase"] for h in history):
+        rows = [h for h in history if h["phase"] == phase]
+        for k in rows[0]:
+            if k not in ("phase", "it", "t_s"):
+                a.plot([h["it"] for h in rows], [h[k] for h in rows], label=f"{k} ({phase})")
+    a.set_xlabel("iteration of its phase")
     a.set_ylabel("training loss")
     a.set_yscale("log")
     a.legend(fontsize=7)
