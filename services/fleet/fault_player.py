@@ -58,10 +58,10 @@ class FaultPlayer:
 
     def _loop(self) -> None:
         while not self._stop.is_set():
-            try:
-                sample = self._sub.recv()  # FifoChannel.recv blocks; stop() undeclares to wake it
-            except Exception:  # noqa: BLE001 - the channel closes when the subscriber is undeclared
-                return
+            sample = self._sub.try_recv()  # polled: a blocking recv cannot be woken from another thread
+            if sample is None:
+                self._stop.wait(0.02)
+                continue
             try:
                 clock = decode(sample.payload.to_bytes(), expect=Clock)
             except ProtocolError:
