@@ -106,12 +106,14 @@ def run(args: argparse.Namespace) -> int:
     try:
         why = sup.run_until(lambda: bool(args.duration) and time.monotonic() - t0 > args.duration)
     finally:
-        if player is not None:
-            player.stop()
-        sup.stop_all()
-        if control is not None:
-            control.close()
-        router.close()
+        try:
+            if player is not None:
+                player.stop()
+        finally:
+            sup.stop_all()  # whatever else failed, never leave children behind
+            if control is not None:
+                control.close()
+            router.close()
     summary = sup.summary()
     restarts = {k: v["restarts"] for k, v in summary.items() if v["restarts"]}
     print(f"[fleet] stopped ({why}); restarts: {restarts or 'none'}", flush=True)
