@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from services.perception.encoders import DEFAULT_BUNDLE
+from services.perception.config import DEFAULT_BUNDLE
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

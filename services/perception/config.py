@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+DEFAULT_BUNDLE = Path(__file__).resolve().parents[2] / "models" / "encoders" / "encoders.safetensors"
+"""The shipped encoder bundle (committed; `./fleet perception pretrain` rewrites it)."""
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,8 @@ import numpy as np
 import torch
 from torch import nn
 
-DEFAULT_BUNDLE = Path(__file__).resolve().parents[2] / "models" / "encoders" / "encoders.safetensors"
+from services.perception.config import DEFAULT_BUNDLE
+
 STATE_DIM = 12
 """Inputs of the state MLP (see `state_vector`)."""
 

@@ -251,8 +251,8 @@ def pretrain(cfg: PretrainConfig, out_path: Path, plot_path: Path | None = None,
                 opt.step()
                 it += 1
                 if it % 10 == 0:
-                    history.append({"phase": phase, "it": it, "t_s": elapsed, **{k: float(v) for k, v in losses.items()}})
-                    bar.set_postfix(loss=f"{float(total):.3f}", it=it)
+                    history.append({"phase": phase, "it": it, "t_s": elapsed, **{k: v.item() for k, v in losses.items()}})
+                    bar.set_postfix(loss=f"{total.item():.3f}", it=it)
                 bar.n = int(min(elapsed, budget))
                 bar.refresh()
         iterations[phase] = it
