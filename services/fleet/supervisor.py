@@ -18,6 +18,18 @@ from pathlib import Path
 
 from services.fleet.topology import ProcessSpec
 
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    """In the child: get SIGTERM if the supervisor dies, so a killed `fleet up` leaves no orphans."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass
+
 RESTART_BACKOFF_S = (0.5, 1.0, 2.0, 4.0, 8.0)
 """Delays before restart 1, 2, 3, ...; a child that stayed up for `HEALTHY_S` resets it."""
 HEALTHY_S = 20.0
@@ -71,7 +83,7 @@ class Supervisor:
         env = dict(self.env, FLEET_PROCESS=child.spec.name)
         child.proc = subprocess.Popen(
             child.spec.argv(self.python), stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            env=env, start_new_session=True,
+            env=env, start_new_session=True, preexec_fn=_die_with_parent,
         )
         log.close()
         child.started_at = time.monotonic()
