@@ -217,32 +217,41 @@ def render_sonar(
     if not points:
         return Ragged(np.zeros((0, 3), np.float32), np.zeros(B * N + 1, np.int64)), contact_rag
 
-    # True echoes: K points on the visible arc of each target circle, in world coordinates.
+    # True echoes: K points on the visible arc of each target circle, computed in the sensor
+    # frame in float32 (the bulk of the sonar's cost).
     P = b.size
-    c = tpos[b, t]  # (P, 2)
-    me = w.pos_BN2[b, i]
-    back = np.arctan2(me[:, 1] - c[:, 1], me[:, 0] - c[:, 0])
-    vis = np.arccos(np.clip(tr[b, t] / np.maximum(d[b, i, t], 1e-6), 0, 1))
-    phi = back[:, None] + rng.uniform(-1, 1, (P, K)) * vis[:, None]
-    px = c[:, 0:1] + tr[b, t][:, None] * np.cos(phi)
-    py = c[:, 1:2] + tr[b, t][:, None] * np.sin(phi)
-    hd = w.heading_BN[b, i][:, None]
-    dx, dy = px - me[:, 0:1], py - me[:, 1:2]
-    xs = np.cos(hd) * dx + np.sin(hd) * dy
-    ys = -np.sin(hd) * dx + np.cos(hd) * dy
+    f32 = np.float32
+    hd = w.heading_BN[b, i]
+    rel = tpos[b, t] - w.pos_BN2[b, i]  # (P, 2) target centre relative to the vessel, world axes
+    cx = (np.cos(hd) * rel[:, 0] + np.sin(hd) * rel[:, 1]).astype(f32)[:, None]  # sensor frame
+    cy = (-np.sin(hd) * rel[:, 0] + np.cos(hd) * rel[:, 1]).astype(f32)[:, None]
+    r = tr[b, t].astype(f32)[:, None]
+    back = np.arctan2(-cy, -cx)  # direction from the target centre back to the sensor
+    vis = np.arccos(np.clip(r / np.maximum(d[b, i, t].astype(f32)[:, None], 1e-6), 0, 1))
+    phi = back + (2 * rng.random((P, K), dtype=f32) - 1) * vis
+    xs = cx + r * np.cos(phi)
+    ys = cy + r * np.sin(phi)
     sub = tsub[b, t][:, None]
-    z = np.where(sub, rng.uniform(-cfg.submerged_depth - 2.5, -cfg.submerged_depth, (P, K)), rng.uniform(-1.5, 0.5, (P, K)))
-    rho = np.hypot(xs, ys) + rng.normal(0, cfg.sonar_range_sigma, (P, K))
-    beta = np.arctan2(ys, xs) + rng.normal(0, cfg.sonar_bearing_sigma, (P, K))
+    z_lo = np.where(sub, -cfg.submerged_depth - 2.5, -1.5).astype(f32)
+    z_hi = np.where(sub, -cfg.submerged_depth, 0.5).astype(f32)
+    z = z_lo + (z_hi - z_lo) * rng.random((P, K), dtype=f32)
+    # Range and bearing noise, applied along and across the ray (bearing noise is small).
+    rho = np.sqrt(xs * xs + ys * ys)
+    ux, uy = xs / np.maximum(rho, 1e-6), ys / np.maximum(rho, 1e-6)
+    d_rng = rng.standard_normal((P, K), dtype=f32) * f32(cfg.sonar_range_sigma)
+    d_brg = rng.standard_normal((P, K), dtype=f32) * f32(cfg.sonar_bearing_sigma) * rho
+    xyz = [np.stack([xs + d_rng * ux - d_brg * uy, ys + d_rng * uy + d_brg * ux, z], axis=-1).reshape(-1, 3)]
     pts_agent = [np.repeat(agent, K)]
-    pts = [np.stack([rho, beta, z], axis=-1).reshape(-1, 3)]
+
+    def polar_to_xyz(rng_m: np.ndarray, brg: np.ndarray, zz: np.ndarray) -> np.ndarray:
+        return np.stack([rng_m * np.cos(brg), rng_m * np.sin(brg), zz], axis=-1).reshape(-1, 3).astype(f32)
 
     # Ghost clusters: dense like a real target (they survive a clutter filter), at random places.
     G = g_agent.size
     if G:
         gx = g_rng[:, None] + rng.normal(0, 1, (G, K)) * g_r[:, None] / 2
         gb = g_brg[:, None] + rng.normal(0, 1, (G, K)) * (g_r / g_rng)[:, None] / 2
-        pts.append(np.stack([gx, gb, rng.uniform(-3.0, 0.0, (G, K))], axis=-1).reshape(-1, 3))
+        xyz.append(polar_to_xyz(gx, gb, rng.uniform(-3.0, 0.0, (G, K))))
         pts_agent.append(np.repeat(g_agent, K))
     # Fish schools: loose clusters of few points (a DBSCAN with min_points ~50 drops them).
     C, Q = cfg.sonar_clutter_clusters, cfg.sonar_clutter_points
@@ -254,14 +263,14 @@ def render_sonar(
         f_brg = rng.uniform(-cfg.sonar_fov / 2, cfg.sonar_fov / 2, F)
         fr = f_rng[:, None] + rng.normal(0, 2.5, (F, Q))
         fb = f_brg[:, None] + rng.normal(0, 2.5, (F, Q)) / f_rng[:, None]
-        pts.append(np.stack([fr, fb, rng.uniform(-8.0, -2.0, (F, Q))], axis=-1).reshape(-1, 3))
+        xyz.append(polar_to_xyz(fr, fb, rng.uniform(-8.0, -2.0, (F, Q))))
         pts_agent.append(np.repeat(f_agent, Q))
-    polar = np.concatenate(pts)
+    pts = np.concatenate(xyz)
     all_agent = np.concatenate(pts_agent)
-    keep = (polar[:, 0] > 0) & (polar[:, 0] <= cfg.sonar_range) & (np.abs(polar[:, 1]) <= cfg.sonar_fov / 2)
-    polar, all_agent = polar[keep], all_agent[keep]
-    xyz = np.stack([polar[:, 0] * np.cos(polar[:, 1]), polar[:, 0] * np.sin(polar[:, 1]), polar[:, 2]], axis=1)
-    return _ragged(all_agent, xyz.astype(np.float32), B * N), contact_rag
+    # Inside the fan: range <= max and |bearing| <= fov/2 (< 90 deg, so x > 0 and |y| <= x tan).
+    x, y = pts[:, 0], pts[:, 1]
+    keep = (x * x + y * y <= cfg.sonar_range**2) & (x > 0) & (np.abs(y) <= x * np.tan(cfg.sonar_fov / 2))
+    return _ragged(all_agent[keep], pts[keep], B * N), contact_rag
 
 
 # ----------------------------------------------------------------------------- camera
