@@ -66,6 +66,8 @@ def fleet_topology(opts: FleetOptions) -> list[ProcessSpec]:
         *common, "--scenario", opts.scenario, "--mode", opts.mode, "--rate", str(opts.rate),
         "--seed", str(opts.seed), "--episodes", str(opts.episodes), *sets,
     )
+    if opts.mode == "lockstep":
+        sim_args += ("--wait-for-lost",)  # a dead vessel process costs wall time, never sim time
     if opts.record:
         sim_args += ("--record", opts.record)
     procs = [ProcessSpec("sim", "services.sim", sim_args, "sim", restart=False)]

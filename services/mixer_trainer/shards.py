@@ -109,11 +109,13 @@ class ShardReport:
     foreign: int = 0
     truncated_files: int = 0
     files: int = 0
+    incomplete: int = 0
+    """Live-recording steps without every vessel's entity frame (a blind vessel): not a transition."""
     _warned: set[str] = field(default_factory=set, repr=False)
 
     @property
     def skipped(self) -> int:
-        return self.corrupt + self.unknown_version + self.foreign
+        return self.corrupt + self.unknown_version + self.foreign + self.incomplete
 
     def warn(self, kind: str, text: str) -> None:
         if kind not in self._warned:  # one warning per kind, the counts carry the rest
@@ -243,9 +245,12 @@ def _next_message_record(path: Path, start: int, channels: dict[int, _ChannelInf
 
 def read_shards(paths: Iterable[str | Path], report: ShardReport | None = None) -> Iterator[TransitionRecord]:
     """Yield the good records of several shards (files, or folders searched for `*.mcap`) in order."""
+    from services.mixer_trainer.live import is_live_recording, transitions_from_recording
+
     report = ShardReport() if report is None else report
     for p in shard_paths(paths):
-        yield from read_shard(p, report)
+        # A live `fleet up --record` recording is a valid training input too.
+        yield from (transitions_from_recording(p, report) if is_live_recording(p) else read_shard(p, report))
 
 
 def shard_paths(paths: Iterable[str | Path]) -> list[Path]:

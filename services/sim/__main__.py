@@ -22,6 +22,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"))
     p.add_argument("--rate", type=float, default=5.0, help="realtime: decision steps per wall second")
     p.add_argument("--deadline-s", type=float, default=1.0, help="lockstep: wall seconds to wait for a tick's actions")
+    p.add_argument("--fleet-wait-s", type=float, default=120.0, help="lockstep: wait this long for every vessel's processes before the first tick")
+    p.add_argument("--wait-for-lost", action="store_true",
+                   help="lockstep: wait the deadline for a vessel whose policy is down too (faults play out in sim time)")
     p.add_argument("--episodes", type=int, default=1, help="episodes to run (0 = until stopped)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--record", default=None, metavar="FILE.mcap", help="record every channel to MCAP")
@@ -43,6 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = SimServiceConfig(
         run=args.run, mode=args.mode, rate=args.rate, deadline_s=args.deadline_s,
         episodes=args.episodes, seed=args.seed, record=args.record,
+        fleet_wait_s=args.fleet_wait_s, wait_for_lost=args.wait_for_lost,
     )
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

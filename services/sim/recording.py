@@ -81,6 +81,20 @@ GRID_SCHEMA: dict[str, Any] = {
         "data": {"type": "string", "contentEncoding": "base64"},
     },
 }
+APPLIED_TOPIC = "sim/applied"
+APPLIED_SCHEMA: dict[str, Any] = {
+    "title": "usv_fleet.applied_commands",
+    "description": "The command every vessel got at a step and its source (policy: arrived in time, kept: last one for one tick, hold: failsafe), and the step's shared reward.",
+    "type": "object",
+    "properties": {
+        "step": {"type": "integer"}, "episode": {"type": "integer"},
+        "actions": {"type": "array", "items": {"type": "integer", "minimum": 0, "maximum": 8}},
+        "source": {"type": "array", "items": {"enum": ["policy", "kept", "hold"]}},
+        "reward": {"type": "number"}, "collisions": {"type": "integer"},
+        "done": {"type": "boolean"}, "truncated": {"type": "boolean"},
+    },
+    "required": ["step", "episode", "actions", "source", "reward", "collisions", "done", "truncated"],
+}
 STATE_SCHEMA: dict[str, Any] = {
     "title": "usv_fleet.global_state",
     "description": "The mixer's global state of the sim at a step (BatchedSim.global_state layout).",

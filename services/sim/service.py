@@ -32,6 +32,8 @@ from services.sim.config import ScenarioConfig
 from services.sim.core import BatchedSim
 from services.sim.lockstep import ActionBook, SensorFaults
 from services.sim.recording import (
+    APPLIED_SCHEMA,
+    APPLIED_TOPIC,
     COVERAGE_TOPIC,
     GRID_SCHEMA,
     SCENE_TOPIC,
@@ -56,6 +58,11 @@ class SimServiceConfig:
     """lockstep: advance when every vessel has acted or `deadline_s` passed; realtime: `rate` steps per second."""
     rate: float = 5.0
     """Realtime decision steps per wall second (DESIGN §2: 5, i.e. 10x real time at 2 s steps)."""
+    fleet_wait_s: float = 0.0
+    """Lockstep: wall seconds to wait for every vessel's perception and policy before the first tick."""
+    wait_for_lost: bool = False
+    """Lockstep: also wait `deadline_s` for vessels whose policy is down (DESIGN §2's rule as written:
+    a dead process costs wall time, not sim time, so a fault scenario plays out the same way)."""
     deadline_s: float = 1.0
     """Lockstep: wall seconds to wait for a tick's actions before the failsafe takes the missing ones."""
     episodes: int = 1
@@ -85,6 +92,7 @@ class SimService:
         self._session = None
         self._entities: list = []
         self._policies_alive: set[int] = set()
+        self._perception_alive: set[int] = set()
         self._policy_seen = False  # once any policy announced itself, lockstep waits only for live ones
 
     # ------------------------------------------------------------------ wiring
@@ -119,6 +127,8 @@ class SimService:
     def run(self, stop: threading.Event) -> list[dict]:
         """Run the configured episodes (or until `stop`); returns each finished episode's metrics."""
         results = []
+        if self.cfg.mode == "lockstep":
+            self._wait_for_fleet(stop)
         while not stop.is_set() and (self.cfg.episodes == 0 or self.episode < self.cfg.episodes):
             if self.episode > 0:
                 self.sim.reset()
@@ -135,6 +145,23 @@ class SimService:
             self.episode += 1
         return results
 
+    def _wait_for_fleet(self, stop: threading.Event) -> None:
+        """Lockstep starts when every vessel's perception and policy are up (or `fleet_wait_s` passed).
+
+        Otherwise the first ticks of a reproducible run would be failsafe holds of processes
+        still importing torch.
+        """
+        n = self.scenario.n_usv
+        deadline = time.monotonic() + self.cfg.fleet_wait_s
+        while not stop.is_set() and time.monotonic() < deadline:
+            if len(self._policies_alive) >= n and len(self._perception_alive) >= n:
+                log.info("sim: all %d vessels up; starting", n)
+                return
+            self._handle_inbox(self.sim.step_index)
+        if not stop.is_set() and self.cfg.fleet_wait_s > 0:
+            log.warning("sim: starting without the whole fleet (%d/%d policies, %d/%d perception up after %.0f s)",
+                        len(self._policies_alive), n, len(self._perception_alive), n, self.cfg.fleet_wait_s)  # fmt: skip
+
     def _episode(self, stop: threading.Event) -> dict | None:
         period = 1.0 / self.cfg.rate
         t0 = time.monotonic()
@@ -147,12 +174,15 @@ class SimService:
                 if stop.is_set():
                     return None
                 self._handle_inbox(tick)
-                if self.cfg.mode == "lockstep" and self.book.complete(self._policies_alive if self._policy_seen else None):
+                expected = self._policies_alive if self._policy_seen and not self.cfg.wait_for_lost else None
+                if self.cfg.mode == "lockstep" and self.book.complete(expected):
                     break
             actions, failsafe = self.book.resolve()
             self.failsafe_holds += int(failsafe.sum())
             res = self.sim.step(actions[None])
             done = bool(res.done_B[0] or res.truncated_B[0])
+            if self.recorder is not None:
+                self._record_applied(tick, actions, res)
             self._publish(done)
         return self.sim.episode_metrics(0)
 
@@ -180,6 +210,8 @@ class SimService:
             if service == "policy" and index.isdigit():
                 self._policy_seen = True
                 (self._policies_alive.add if up else self._policies_alive.discard)(int(index))
+            if service == "perception" and index.isdigit():
+                (self._perception_alive.add if up else self._perception_alive.discard)(int(index))
             if service != "sim":
                 log.info("sim: %s %s %s", service, index, "up" if up else "lost")
 
@@ -201,6 +233,22 @@ class SimService:
             state = {"step": sim.step_index, "episode": self.episode, "state": sim.global_state()[0].astype(float).tolist()}
             self.recorder.write_json(STATE_TOPIC, STATE_SCHEMA["title"], STATE_SCHEMA, state, t_rec)
             self._drain_recording()
+
+    def _record_applied(self, tick: int, actions: np.ndarray, res) -> None:
+        """What every vessel did at this tick and why (its policy's action, the last one kept, or
+        hold), and what the step gave: the shared reward, collisions, done/truncated.
+
+        One record per step with one entry per vessel, so a recording accounts for every step
+        of every vessel even when a vessel's actions never arrived; with the entity frames and
+        `sim/state` it is also a training input (`services.mixer_trainer.live`).
+        """
+        source = ["policy" if m == 0 else "kept" if m == 1 else "hold" for m in self.book.missed.tolist()]
+        rec = {
+            "step": int(tick), "episode": self.episode, "actions": [int(a) for a in actions], "source": source,
+            "reward": float(res.reward_B[0]), "collisions": int(res.collisions_B[0]),
+            "done": bool(res.done_B[0]), "truncated": bool(res.truncated_B[0]),
+        }
+        self.recorder.write_json(APPLIED_TOPIC, APPLIED_SCHEMA["title"], APPLIED_SCHEMA, rec, self._record_time(self.sim.time_s))
 
     def _record_time(self, t_s: float) -> float:
         """Recording time: sim time, episodes laid end to end so the log never runs backwards."""
