@@ -92,6 +92,7 @@ APPLIED_SCHEMA: dict[str, Any] = {
         "source": {"type": "array", "items": {"enum": ["policy", "kept", "hold"]}},
         "reward": {"type": "number"}, "collisions": {"type": "integer"},
         "done": {"type": "boolean"}, "truncated": {"type": "boolean"},
+        "tick_ms": {"type": "number", "description": "wall ms from the tick's sensor samples to its last action"},
     },
     "required": ["step", "episode", "actions", "source", "reward", "collisions", "done", "truncated"],
 }

@@ -169,6 +169,7 @@ class SimService:
         self._publish(done)
         while not done:
             tick = self.sim.step_index
+            tick_start = time.monotonic()
             deadline = (t0 + (tick + 1) * period) if self.cfg.mode == "realtime" else time.monotonic() + self.cfg.deadline_s
             while time.monotonic() < deadline:
                 if stop.is_set():
@@ -182,7 +183,7 @@ class SimService:
             res = self.sim.step(actions[None])
             done = bool(res.done_B[0] or res.truncated_B[0])
             if self.recorder is not None:
-                self._record_applied(tick, actions, res)
+                self._record_applied(tick, actions, res, 1000.0 * (time.monotonic() - tick_start))
             self._publish(done)
         return self.sim.episode_metrics(0)
 
@@ -234,7 +235,7 @@ class SimService:
             self.recorder.write_json(STATE_TOPIC, STATE_SCHEMA["title"], STATE_SCHEMA, state, t_rec)
             self._drain_recording()
 
-    def _record_applied(self, tick: int, actions: np.ndarray, res) -> None:
+    def _record_applied(self, tick: int, actions: np.ndarray, res, tick_ms: float) -> None:
         """What every vessel did at this tick and why (its policy's action, the last one kept, or
         hold), and what the step gave: the shared reward, collisions, done/truncated.
 
@@ -247,6 +248,7 @@ class SimService:
             "step": int(tick), "episode": self.episode, "actions": [int(a) for a in actions], "source": source,
             "reward": float(res.reward_B[0]), "collisions": int(res.collisions_B[0]),
             "done": bool(res.done_B[0]), "truncated": bool(res.truncated_B[0]),
+            "tick_ms": round(tick_ms, 3),  # wall time from this tick's sensor samples to its last action (or deadline)
         }
         self.recorder.write_json(APPLIED_TOPIC, APPLIED_SCHEMA["title"], APPLIED_SCHEMA, rec, self._record_time(self.sim.time_s))
 

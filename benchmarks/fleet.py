@@ -1,0 +1,210 @@
+"""Fleet load and soak: the whole twin as real processes over Zenoh on this machine.
+
+Scale: for each fleet size, a lockstep run of `--steps` steps (complex scenario, the given
+bundle); reports lockstep steps/s, tick latency (sensor samples out -> last action in) p50/p99,
+the policy's decision latency p50/p99 from the actions, and memory of the whole process tree.
+Real time holds at 5 steps/s when the tick p99 stays under 200 ms; the largest such size is
+reported. The baseline row is the bare sim stepping the same world in-process (no Zenoh, no
+vessel processes), measured in the same run, so the overhead of the distributed twin is a ratio.
+
+Soak: a real-time run with random faults (`--soak-minutes`): RSS of every process sampled over
+time (growth bound), stuck processes (no action for > 10 s while alive), faults recovered, and
+the recording's step count against the sim's.
+
+    python benchmarks/fleet.py --sizes 4 8 --steps 40                # scale
+    python benchmarks/fleet.py --soak-minutes 30 --n-usv 4            # soak
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import psutil
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from services.fleet.zenoh_session import free_tcp_port  # noqa: E402
+from tests.e2e import read_recording  # noqa: E402
+
+RESULTS = ROOT / "benchmarks" / "results"
+REALTIME_TICK_MS = 200.0  # 5 steps per wall second
+
+
+def tree_rss_mb(pid: int) -> float:
+    try:
+        p = psutil.Process(pid)
+        procs = [p, *p.children(recursive=True)]
+    except psutil.NoSuchProcess:
+        return 0.0
+    total = 0
+    for q in procs:
+        try:
+            total += q.memory_info().rss
+        except psutil.NoSuchProcess:
+            pass
+    return total / 2**20
+
+
+def fleet_cmd(run: str, out: Path, n_usv: int, extra: list[str]) -> list[str]:
+    return [
+        sys.executable, "-m", "services.fleet", "up", "--run", run, "--n-usv", str(n_usv), "--scenario", "complex",
+        "--router-port", str(free_tcp_port()), "--api-port", str(free_tcp_port()), "--map-port", "-1",
+        "--record", str(out / f"{run}.mcap"), *extra,
+    ]
+
+
+def bare_sim_steps_per_s(n_usv: int, steps: int) -> float:
+    from services.sim.config import make_config
+    from services.sim.core import BatchedSim
+
+    sim = BatchedSim(make_config("complex", n_usv=n_usv), batch=1, seed=0, sensors=True)
+    sim.reset()
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        sim.step(rng.integers(0, 9, size=(1, n_usv)))
+        for i in range(n_usv):
+            sim.sensor_messages(0, i)
+    return steps / (time.perf_counter() - t0)
+
+
+def scale_row(n_usv: int, steps: int, bundle: str, out: Path) -> dict:
+    run = f"bench{n_usv}"
+    cmd = fleet_cmd(run, out, n_usv, ["--mode", "lockstep", "--episodes", "1", "--set", f"episode_steps={steps}", "--bundle", bundle])
+    t0 = time.monotonic()
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    peak = 0.0
+    while proc.poll() is None:
+        peak = max(peak, tree_rss_mb(proc.pid))
+        time.sleep(0.5)
+    wall = time.monotonic() - t0
+    topics = read_recording(out / f"{run}.mcap")
+    applied = [m for _, m in topics.get("sim/applied", [])]
+    tick_ms = np.array([a["tick_ms"] for a in applied[1:]]) if len(applied) > 1 else np.array([np.nan])  # tick 0 includes warm-up
+    lat = np.array([m["latency_ms"] for i in range(n_usv) for _, m in topics.get(f"fleet/{run}/usv/{i}/action", [])] or [np.nan])
+    src = np.array([a["source"] for a in applied]) if applied else np.zeros((0, n_usv))
+    ticks_wall = tick_ms.sum() / 1000.0
+    return {
+        "n_usv": n_usv,
+        "processes": 2 * n_usv + 2,
+        "steps": len(applied),
+        "lockstep_steps_per_s": len(applied) / ticks_wall if ticks_wall > 0 else float("nan"),
+        "tick_p50_ms": float(np.nanpercentile(tick_ms, 50)),
+        "tick_p99_ms": float(np.nanpercentile(tick_ms, 99)),
+        "decision_p50_ms": float(np.nanpercentile(lat, 50)),
+        "decision_p99_ms": float(np.nanpercentile(lat, 99)),
+        "on_time_share": float((src == "policy").mean()) if src.size else float("nan"),
+        "holds_realtime": bool(np.nanpercentile(tick_ms, 99) < REALTIME_TICK_MS),
+        "peak_rss_mb": round(peak, 1),
+        "wall_s_incl_startup": round(wall, 1),
+        "baseline_bare_sim_steps_per_s": bare_sim_steps_per_s(n_usv, 100),
+    }
+
+
+def random_faults(minutes: float, n_usv: int, seed: int) -> dict:
+    rng = random.Random(seed)
+    faults, t = [], 20.0
+    horizon = minutes * 60 * 10  # sim seconds at 5 steps/s x 2 s
+    while t < horizon - 60:
+        usv = rng.randrange(n_usv)
+        kind = rng.choice(["link_cut", "kill", "sensor_drop", "vessel_cut", "link_degrade"])
+        f = {"at_s": round(t, 1), "kind": kind}
+        if kind == "kill":
+            f["process"] = rng.choice(["policy", "perception"]) + f"-{usv}"
+        else:
+            f["usv"] = usv
+            f["duration_s"] = rng.choice([10, 20, 30])
+        if kind == "sensor_drop":
+            f["stream"] = rng.choice(["camera", "sonar", "radar"])
+        if kind == "link_degrade":
+            f["loss"] = 0.3
+        faults.append(f)
+        t += rng.uniform(40, 120)
+    return {"faults": faults}
+
+
+def soak(minutes: float, n_usv: int, bundle: str, out: Path) -> dict:
+    faults = random_faults(minutes, n_usv, seed=1)
+    fpath = out / "soak-faults.yaml"
+    fpath.write_text(yaml.safe_dump(faults))
+    run = "soak"
+    cmd = fleet_cmd(run, out, n_usv, ["--mode", "realtime", "--duration", str(minutes * 60), "--faults", str(fpath), "--bundle", bundle])
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=open(out / "soak.log", "w"), stderr=subprocess.STDOUT)
+    samples: list[tuple[float, float]] = []
+    t0 = time.monotonic()
+    while proc.poll() is None:
+        samples.append((time.monotonic() - t0, tree_rss_mb(proc.pid)))
+        time.sleep(5)
+    topics = read_recording(out / f"{run}.mcap")
+    applied = [m for _, m in topics.get("sim/applied", [])]
+    clocks = len(topics.get(f"fleet/{run}/sim/clock", []))
+    src = np.array([a["source"] for a in applied]) if applied else np.zeros((0, n_usv))
+    # a vessel is stuck if it goes > 5 ticks (10 s sim) without a policy action outside any fault window
+    stuck = 0
+    for i in range(n_usv):
+        run_len = 0
+        for s in src[:, i] if src.size else []:
+            run_len = 0 if s == "policy" else run_len + 1
+            stuck = max(stuck, run_len)
+    rss = np.array([m for _, m in samples]) if samples else np.array([0.0])
+    half = len(rss) // 2
+    events = [m for _, m in topics.get(f"fleet/{run}/faults", [])]
+    return {
+        "minutes": minutes,
+        "n_usv": n_usv,
+        "faults_planned": len(faults["faults"]),
+        "fault_events_recorded": len(events),
+        "steps_recorded": len(applied),
+        "clock_ticks_recorded": clocks,
+        "rss_first_half_mean_mb": float(rss[:half].mean()) if half else float(rss.mean()),
+        "rss_second_half_mean_mb": float(rss[half:].mean()),
+        "rss_max_mb": float(rss.max()),
+        "longest_blind_run_ticks": int(stuck),
+        "exit_code": proc.returncode,
+    }
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--sizes", type=int, nargs="*", default=[4, 8])
+    p.add_argument("--steps", type=int, default=40)
+    p.add_argument("--bundle", default="baseline:boustrophedon", help="policy for every vessel (a bundle, or baseline:NAME)")
+    p.add_argument("--soak-minutes", type=float, default=0.0)
+    p.add_argument("--n-usv", type=int, default=4, help="soak fleet size")
+    p.add_argument("--out", default="runs/bench-fleet")
+    args = p.parse_args()
+    out = ROOT / args.out
+    out.mkdir(parents=True, exist_ok=True)
+    result: dict = {"machine": {"cpus": os.cpu_count(), "mem_gb": round(psutil.virtual_memory().total / 2**30, 1)}, "bundle": args.bundle}
+    rows = [scale_row(n, args.steps, args.bundle, out) for n in args.sizes]
+    result["scale"] = rows
+    ok = [r["n_usv"] for r in rows if r["holds_realtime"]]
+    result["largest_realtime_fleet"] = max(ok) if ok else None
+    print(f"{'usv':>4} {'procs':>5} {'steps/s':>8} {'bare sim':>9} {'tick p50':>9} {'tick p99':>9} {'dec p50':>8} {'dec p99':>8} {'on time':>8} {'RSS MB':>8}")
+    for r in rows:
+        print(f"{r['n_usv']:>4} {r['processes']:>5} {r['lockstep_steps_per_s']:>8.1f} {r['baseline_bare_sim_steps_per_s']:>9.1f} "
+              f"{r['tick_p50_ms']:>9.1f} {r['tick_p99_ms']:>9.1f} {r['decision_p50_ms']:>8.2f} {r['decision_p99_ms']:>8.2f} "
+              f"{r['on_time_share']:>8.1%} {r['peak_rss_mb']:>8.0f}")  # fmt: skip
+    print(f"largest fleet holding real time (tick p99 < {REALTIME_TICK_MS:.0f} ms): {result['largest_realtime_fleet']}")
+    if args.soak_minutes:
+        result["soak"] = s = soak(args.soak_minutes, args.n_usv, args.bundle, out)
+        print(json.dumps(s, indent=2))
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    name = "fleet_soak.json" if args.soak_minutes and not args.sizes else "fleet.json"
+    (RESULTS / name).write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {RESULTS / name}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
