@@ -1,0 +1,123 @@
+"""Refresh the README's headline table from `benchmarks/results/*.json`.
+
+    python benchmarks/headline.py            # rewrite the block between the headline markers
+    python benchmarks/headline.py --check    # exit 1 if the README is stale (used by a test)
+
+Every number comes from a results file a benchmark (or `./fleet eval --out`) wrote; a missing
+file shows as "not measured" rather than a number.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+README = ROOT / "README.md"
+BEGIN, END = "<!-- headline:begin -->", "<!-- headline:end -->"
+EVAL_ORDER = (
+    "ggt-qmix-complex", "transformer-qmix-complex", "mlp-qmix-complex", "baseline-frontier", "baseline-boustrophedon",
+)
+
+
+def _load(name: str) -> dict | None:
+    p = RESULTS / name
+    try:
+        return json.loads(p.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _get(d: dict | None, *path, default=None):
+    for k in path:
+        if not isinstance(d, dict) or k not in d:
+            return default
+        d = d[k]
+    return d
+
+
+def _f(x, fmt: str = ".1f", unit: str = "") -> str:
+    if x is None or (isinstance(x, float) and x != x):
+        return "not measured"
+    return f"{x:{fmt}}{unit}"
+
+
+def rows() -> list[tuple[str, str, str, str]]:
+    out: list[tuple[str, str, str, str]] = []
+    sim = _load("sim_throughput.json")
+    for sensors, target in ((True, 5000), (False, 100000)):
+        row = next((r for r in _get(sim, "rows", default=[]) if r["batch"] == 64 and r["sensors"] is sensors), None)
+        rate = _get(row, "agent_steps_per_cpu_s") or _get(row, "agent_steps_per_s")
+        out.append((f"sim, complex, B=64, sensors {'on' if sensors else 'off'}", f"{_f(rate, ',.0f')} agent-steps/s (1 thread)", f"≥ {target:,}", "sim_throughput.json"))
+
+    per = _load("perception.json")
+    full = _get(per, "scenarios", "complex", "detection", "full")
+    if full:
+        out.append(("perception, complex: obstacle recall / precision ≤ 30 m", f"{_f(full.get('recall'), '.3f')} / {_f(full.get('precision'), '.3f')}", "≥ 0.90 / ≥ 0.95", "perception.json"))
+        out.append(("perception, complex: position / velocity RMSE", f"{_f(full.get('pos_rmse_m'), '.2f')} m / {_f(full.get('vel_rmse_ms'), '.2f')} m/s", "≤ 2.0 m", "perception.json"))
+        lat = full.get("latency_ms", {})
+        out.append(("perception latency per vessel per decision, p50 / p99", f"{_f(lat.get('p50'), '.1f')} / {_f(lat.get('p99'), '.1f')} ms", "p99 ≤ 20 ms", "perception.json"))
+
+    pol = _load("policy_inference.json")
+    ggt = _get(pol, "variants", "ggt", "decide_b1")
+    mlp = _get(pol, "variants", "mlp", "decide_b1")
+    if ggt:
+        out.append(("decision (entity frame → action), GGT / QMIX-MLP, p50", f"{_f(ggt['p50_ms'], '.2f')} / {_f(_get(mlp, 'p50_ms'), '.2f')} ms", "paper: 4.5 / 0.8 ms (RTX 4090)", "policy_inference.json"))
+    best = _get(pol, "summary", "full_ggt_stack_best")
+    if best:
+        out.append(("full GGT stack (encoders + policy), best runtime, p50", f"{_f(best['p50_ms'], '.2f')} ms ({best['runtime']})", "≤ 4.5 ms", "policy_inference.json"))
+
+    for name in EVAL_ORDER:
+        ev = _load(f"eval/{name}.json")
+        if ev is None:
+            continue
+        s = ev["summary"]
+        cov, col = s["coverage_rate"], s["collisions"]
+        out.append((
+            f"{ev['policy']}, {len(ev['episodes'])} held-out complex episodes",
+            f"coverage {cov['mean']:.1%} ± {cov['std']:.1%}, collisions {col['mean']:.2f} ± {col['std']:.2f}",
+            "GGT-QMIX ≥ 90 %, ≤ 1.0 (paper 95.3 %, 0.4)" if name.startswith("ggt") else "",
+            f"eval/{name}.json",
+        ))
+
+    shore = _load("shore.json")
+    if shore:
+        out.append(("shore uplink per vessel: frames over the emulated radio (IPv4/UDP)", f"{_f(_get(shore, 'bytes', 'radio_bps_ipv4_udp'), ',.0f')} bit/s", "< 5,000 bit/s", "shore.json"))
+        out.append(("shore uplink per vessel: over Zenoh/TCP incl. headers, 1 s lease", f"{_f(_get(shore, 'bytes', 'zenoh', '1000', 'tcp_ip_bps'), ',.0f')} bit/s", "< 5,000 bit/s", "shore.json"))
+        out.append(("beacon → shore picture latency, p50 / p99", f"{_f(_get(shore, 'latency', 'picture_p50_ms'), '.0f')} / {_f(_get(shore, 'latency', 'picture_p99_ms'), '.0f')} ms", "", "shore.json"))
+
+    fleet = _load("fleet.json")
+    for r in _get(fleet, "scale", default=[]):
+        out.append((f"whole fleet, {r['n_usv']} vessels ({r['processes']} processes), lockstep", f"{r['lockstep_steps_per_s']:.1f} steps/s, tick p99 {r['tick_p99_ms']:.0f} ms", "real time: 5 steps/s", "fleet.json"))
+    return out
+
+
+def table() -> str:
+    lines = ["| what | measured | target | source (benchmarks/results/) |", "|---|---|---|---|"]
+    lines += [f"| {a} | {b} | {c} | `{d}` |" for a, b, c, d in rows()]
+    return "\n".join(lines)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--check", action="store_true")
+    args = p.parse_args()
+    text = README.read_text()
+    head, rest = text.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    new = f"{head}{BEGIN}\n{table()}\n{END}{tail}"
+    if args.check:
+        if new != text:
+            print("README headline table is stale: run python benchmarks/headline.py", file=sys.stderr)
+            return 1
+        return 0
+    README.write_text(new)
+    print(table())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
