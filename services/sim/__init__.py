@@ -1,0 +1,12 @@
+"""The maritime simulator (DESIGN §4).
+
+config.py     ScenarioConfig, the `simple` and `complex` scenarios, overrides
+world.py      world state and physics of B worlds (kinematics, currents, obstacles, contacts, coverage)
+sensors.py    nav, camera, sonar and radar rendering with the scenario's degradations
+metrics.py    synergy, path efficiency (docs/metrics.md)
+core.py       BatchedSim: the batched core every other part uses
+env.py        PettingZoo ParallelEnv over one world
+lockstep.py   the service's tick logic: action book and failsafe, injected sensor faults
+recording.py  MCAP recording with JSON schemas and Foxglove views
+service.py    Zenoh wiring (`python -m services.sim`); cli.py: `./fleet sim`
+"""
