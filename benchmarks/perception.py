@@ -73,6 +73,7 @@ def run_detection(scenario: str, settings: PerceptionConfig, enc, episodes: int,
     sub_tp = sub_n = surf_tp = surf_n = 0
     lat_ms: list[float] = []
     prep_ms: list[float] = []
+    cpu_ms: list[float] = []  # CPU time of this thread: what the step costs without other processes' contention
     for ep in range(episodes):
         sim = BatchedSim(cfg, batch=1, seed=HELDOUT_SEED + ep)
         driver = make_policy("boustrophedon", cfg)
@@ -81,15 +82,16 @@ def run_detection(scenario: str, settings: PerceptionConfig, enc, episodes: int,
             truth = sim.truth(0)
             msgs = sim.sensor_messages_batch(0)
             for i, p in enumerate(pipes):
-                t0 = time.perf_counter()
+                c0, t0 = time.thread_time(), time.perf_counter()
                 q = p.prepare(sim.time_s, msgs[i])
                 t1 = time.perf_counter()
                 feats = enc.encode(q.image_HW3[None], q.cloud_N3[None], q.state_S[None])[0]
                 frame = p.finish(q, feats)
-                t2 = time.perf_counter()
+                t2, c2 = time.perf_counter(), time.thread_time()
                 if timing:
                     lat_ms.append((t2 - t0) * 1e3)
                     prep_ms.append((t1 - t0) * 1e3)
+                    cpu_ms.append((c2 - c0) * 1e3)
                 if k < WARMUP_STEPS:
                     continue
                 s = score_frame(frame, truth)
@@ -103,6 +105,7 @@ def run_detection(scenario: str, settings: PerceptionConfig, enc, episodes: int,
     if timing:
         out["latency_ms"] = {"p50": float(np.percentile(lat_ms, 50)), "p99": float(np.percentile(lat_ms, 99)), "n": len(lat_ms)}
         out["prepare_ms"] = {"p50": float(np.percentile(prep_ms, 50)), "p99": float(np.percentile(prep_ms, 99))}
+        out["cpu_ms"] = {"p50": float(np.percentile(cpu_ms, 50)), "p99": float(np.percentile(cpu_ms, 99))}
     return out
 
 
@@ -227,6 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     result: dict = {
         "machine": {"python": platform.python_version(), "torch": torch.__version__, "cpu": platform.processor() or platform.machine(), "threads": 1},
         "encoders": {"feature_spec": enc.spec.id, "dims": enc.spec.dims, "note": bundle_note, "parameters": parameter_counts(enc.model), "heldout": enc.card.get("heldout"), "recipe": enc.card.get("recipe")},
+        "load_average_at_start": os.getloadavg(),
         "setup": {"episodes": args.episodes, "steps": args.steps, "heldout_seed": HELDOUT_SEED, "driver": "boustrophedon baseline", "warmup_steps": WARMUP_STEPS},
         "targets_complex": TARGETS,
         "scenarios": {},
@@ -239,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
         for name, settings in variants(base).items():
             rows[name] = run_detection(scenario, settings, enc, args.episodes, args.steps, timing=(name == "full"))
         naive = replace(base, sonar=replace(base.sonar, backend="numpy" if base.sonar.backend == "open3d" else "open3d"))
-        rows["full, other sonar backend (" + naive.sonar.backend + ")"] = run_detection(scenario, naive, enc, 1, min(args.steps, 30), timing=True)
+        rows["full, other sonar backend (" + naive.sonar.backend + ")"] = run_detection(scenario, naive, enc, args.episodes, args.steps, timing=True)
         result["scenarios"][scenario] = {
             "detection": rows,
             "ghosts": run_ghosts(scenario, base, args.episodes, args.steps),
@@ -258,10 +262,12 @@ def print_table(r: dict) -> None:
     print(f"encoders {r['encoders']['feature_spec']} ({r['encoders']['note']}), params {r['encoders']['parameters']}")
     for scen, s in r["scenarios"].items():
         print(f"\n== {scen}: obstacles within 30 m vs truth ({r['setup']['episodes']} held-out episodes x {r['setup']['steps']} steps)")
-        print(f"{'variant':34s} {'recall':>7s} {'prec':>6s} {'posRMSE':>8s} {'velRMSE':>8s} {'surf':>6s} {'subm':>6s} {'type':>6s} {'mateR':>6s} {'mateP':>6s} {'p50ms':>6s} {'p99ms':>6s}")
+        print(f"{'variant':34s} {'recall':>7s} {'prec':>6s} {'posRMSE':>8s} {'velRMSE':>8s} {'surf':>6s} {'subm':>6s} {'type':>6s} {'mateR':>6s} {'mateP':>6s} {'p50ms':>6s} {'p99ms':>6s} {'cpu50':>6s} {'cpu99':>6s}")
         for name, d in s["detection"].items():
-            lat = d.get("latency_ms", {})
-            print(f"{name:34s} {d['recall']:7.3f} {d['precision']:6.3f} {d['pos_rmse_m']:8.2f} {d['vel_rmse_ms']:8.2f} {d['recall_surface']:6.3f} {d['recall_submerged']:6.3f} {d['type_accuracy']:6.3f} {d['teammate_recall']:6.3f} {d['teammate_precision']:6.3f} {lat.get('p50', float('nan')):6.2f} {lat.get('p99', float('nan')):6.2f}")
+            lat, cpu = d.get("latency_ms", {}), d.get("cpu_ms", {})
+            nan = float("nan")
+            print(f"{name:34s} {d['recall']:7.3f} {d['precision']:6.3f} {d['pos_rmse_m']:8.2f} {d['vel_rmse_ms']:8.2f} {d['recall_surface']:6.3f} {d['recall_submerged']:6.3f} {d['type_accuracy']:6.3f} {d['teammate_recall']:6.3f} {d['teammate_precision']:6.3f} {lat.get('p50', nan):6.2f} {lat.get('p99', nan):6.2f} {cpu.get('p50', nan):6.2f} {cpu.get('p99', nan):6.2f}")
+        print("(p50ms/p99ms: wall time per vessel per decision, one thread; cpu50/cpu99: that thread's CPU time, i.e. without other processes' contention)")
         print(f"ghost sonar clusters per sweep ({s['ghosts']['sweeps']} sweeps):")
         for name, g in s["ghosts"].items():
             if name != "sweeps":

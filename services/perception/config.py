@@ -87,6 +87,8 @@ class TrackerConfig:
     """Hits before a track is still reported while coasting out of view."""
     obstacle_max_speed: float = 1.2
     """Speed cap of non-vessel tracks (m/s): debris drifts ≤ 0.5 m/s plus current ≤ 0.8 m/s."""
+    coast_max_s: float = 12.0
+    """How long a coasting track is still reported after its last hit: unseen debris drifts up to 0.5 m/s."""
     coast_max_speed: float = 0.8
     """Only tracks slower than this (m/s) are still reported while coasting out of view (drifting debris)."""
     max_misses: int = 3

@@ -88,6 +88,7 @@ class Tracker:
         self.camera_hits_T = np.zeros(0)
         self.size_T = np.zeros(0)
         self.mate_votes_T = np.zeros(0)
+        self.last_hit_T = np.zeros(0)
         self.t_s = np.nan
         self.hit_now_T = np.zeros(0, bool)
 
@@ -149,6 +150,7 @@ class Tracker:
                 self.hits_T[cols] += 1
                 self.misses_T[cols] = 0
                 self.hit_now_T[cols] = True
+                self.last_hit_T[cols] = self.t_s
                 a = 0.3  # size: exponential average, radar sizes weigh fully, sonar extents half
                 self.size_T[cols] = (1 - a) * self.size_T[cols] + a * c.size_M[rows]
                 if c.source == SOURCE_RADAR:
@@ -180,6 +182,7 @@ class Tracker:
             self.size_T = np.concatenate([self.size_T, c.size_M[new]])
             self.mate_votes_T = np.concatenate([self.mate_votes_T, votes])
             self.hit_now_T = np.concatenate([self.hit_now_T, np.ones(k, bool)])
+            self.last_hit_T = np.concatenate([self.last_hit_T, np.full(k, self.t_s)])
 
     def confirm_by_camera(self, own_xy: np.ndarray, heading: float, detections_D3: np.ndarray, fov_rad: float) -> None:
         """Count camera confirmations: a track whose bearing lies inside a detection's width."""
@@ -212,7 +215,7 @@ class Tracker:
         self._select(keep)
 
     def _select(self, keep: np.ndarray) -> None:
-        for name in ("X_T4", "P_T44", "hits_T", "misses_T", "radar_hits_T", "sonar_hits_T", "camera_hits_T", "size_T", "mate_votes_T", "hit_now_T"):
+        for name in ("X_T4", "P_T44", "hits_T", "misses_T", "radar_hits_T", "sonar_hits_T", "camera_hits_T", "size_T", "mate_votes_T", "hit_now_T", "last_hit_T"):
             setattr(self, name, getattr(self, name)[keep])
 
     # ------------------------------------------------------------------ outputs
@@ -223,7 +226,7 @@ class Tracker:
         need = np.where(self.radar_hits_T > 0, c.confirm_hits, c.confirm_hits_sonar)
         speed = np.linalg.norm(self.X_T4[:, 2:], axis=1)
         recent = self.misses_T <= 1.0
-        coasting = (self.hits_T >= c.coast_min_hits) & (speed <= c.coast_max_speed)
+        coasting = (self.hits_T >= c.coast_min_hits) & (speed <= c.coast_max_speed) & (self.t_s - self.last_hit_T <= c.coast_max_s)
         # A hull-sized echo that radar never saw is a teammate beyond radar range, not debris.
         hull = (self.radar_hits_T == 0) & (self.size_T < c.teammate_size_m[1] + 0.1)
         return (self.hits_T >= need) & (recent | coasting) & ~hull
