@@ -103,3 +103,35 @@ def test_service_survives_malformed_duplicated_out_of_order_and_foreign_frames(z
     finally:
         svc.stop()
         sub.undeclare()
+
+
+def test_service_process_runs_the_shipped_bundle_and_exits_cleanly_on_sigterm(zenoh_router, zenoh_client, run_name):
+    import signal
+    import subprocess
+    import sys
+
+    keys = Keys(run_name)
+    frames: list[EntityFrame] = []
+    sub = zenoh_client.declare_subscriber(keys.entities(0), lambda s: frames.append(decode(s.payload.to_bytes(), expect=EntityFrame)))
+    proc = subprocess.Popen([sys.executable, "-m", "services.perception", "--usv", "0", "--scenario", "simple", "--router", zenoh_router, "--run", run_name],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        assert wait_for(lambda: any(True for _ in zenoh_client.liveliness().get(keys.alive("perception", 0))), 60)
+        pubs = {s: zenoh_client.declare_publisher(keys.sensor(0, s)) for s in ("nav", "camera", "sonar", "radar")}
+        time.sleep(0.3)
+        for step in range(2):
+            for stream, msg in samples(0, step, 10.0).items():
+                pubs[stream].put(encode(msg))
+            time.sleep(0.2)
+        assert wait_for(lambda: len(frames) >= 2, 20)
+        from services.perception.encoders import load_encoder_bundle
+
+        shipped = load_encoder_bundle().spec
+        assert frames[0].feature_spec == shipped.id and frames[0].features.shape == (shipped.total,)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        sub.undeclare()

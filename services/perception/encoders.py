@@ -195,12 +195,18 @@ class EncoderBundle:
     runtime: Encoders | None = None
     """Inference copy (BatchNorm folded, channels-last); built on first use."""
 
+    def warm_up(self) -> None:
+        """Build the inference copy and run it once, so the first real decision is not the slow one."""
+        rt = copy.deepcopy(self.model).eval()
+        rt.vision = fuse_resnet(rt.vision)
+        self.runtime = rt
+        with torch.inference_mode():
+            rt(torch.zeros((1, 64, 64, 3), dtype=torch.uint8), torch.zeros((1, self.model.cfg.n_points, 3)), torch.zeros((1, STATE_DIM)))
+
     def encode(self, img_BHW3: np.ndarray, pts_BN3: np.ndarray, state_BS: np.ndarray) -> np.ndarray:
         """Batched Self features (B, F) as float32; fp32 inference, no autograd."""
         if self.runtime is None:
-            rt = copy.deepcopy(self.model).eval()
-            rt.vision = fuse_resnet(rt.vision)
-            self.runtime = rt
+            self.warm_up()
         with torch.inference_mode():
             out = self.runtime(torch.from_numpy(np.ascontiguousarray(img_BHW3)), torch.from_numpy(np.ascontiguousarray(pts_BN3, np.float32)), torch.from_numpy(np.ascontiguousarray(state_BS, np.float32)))
         return out.numpy()

@@ -71,6 +71,8 @@ class PerceptionPipeline:
         self.settings = PerceptionConfig.from_scenario(cfg, settings)
         self.encoders = encoders if encoders is not None else load_encoder_bundle()
         s = self.settings
+        if s.sonar.backend == "open3d":
+            import open3d  # noqa: F401 - a ~1 s import: pay it here, not inside the first decision
         self.sync = SyncBuffer(s.sync)
         self.ownship = self._ownship()
         self.camera = CameraPreprocessor(s.camera)

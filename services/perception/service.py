@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from protocol import ProtocolError, decode, encode
 from protocol.keys import SENSOR_STREAMS, Keys
 from protocol.messages import Camera, Clock, Nav, Radar, Sonar
-from services.fleet.zenoh_session import ZenohSettings, open_session
+from services.fleet.zenoh_session import DECISION_QOS, ZenohSettings, open_session
 
 log = logging.getLogger("perception")
 STREAM_TYPES = {"nav": Nav, "camera": Camera, "sonar": Sonar, "radar": Radar}
@@ -62,9 +62,10 @@ class PerceptionService:
 
     # ------------------------------------------------------------------ wiring
     def start(self) -> None:
+        self.pipe.encoders.warm_up()
         s = self._session = open_session(self._settings)
         k, i = self.keys, self.cfg.usv
-        self._pub = s.declare_publisher(k.entities(i))
+        self._pub = s.declare_publisher(k.entities(i), **DECISION_QOS)
         self._sub_sensors = s.declare_subscriber(k.sensors_of(i), lambda smp: self._inbox.put((str(smp.key_expr), smp.payload.to_bytes())))
         self._sub_clock = s.declare_subscriber(k.sim_clock(), lambda smp: self._inbox.put(("clock", smp.payload.to_bytes())))
         self._token = s.liveliness().declare_token(k.alive("perception", i))
