@@ -91,6 +91,8 @@ class TrackerConfig:
     """How long a coasting track is still reported after its last hit: unseen debris drifts up to 0.5 m/s."""
     coast_max_speed: float = 0.8
     """Only tracks slower than this (m/s) are still reported while coasting out of view (drifting debris)."""
+    merge_frac: float = 1.0
+    """Two tracks closer than this fraction of the larger one's radius are merged (one object)."""
     max_misses: int = 3
     """Decisions without a hit before a track is dropped (sonar comes every second step)."""
     teammate_size_m: tuple[float, float] = (1.5, 2.5)

@@ -207,7 +207,7 @@ class Tracker:
             xy = self.X_T4[:, :2]
             d = np.linalg.norm(xy[:, None] - xy[None], axis=2)
             # Centres inside the larger one's radius: one object (obstacles do not overlap).
-            near = d < np.maximum(self.cfg.gate_m * 0.4, np.maximum(self.size_T[:, None], self.size_T[None, :]))
+            near = d < np.maximum(self.cfg.gate_m * 0.4, self.cfg.merge_frac * np.maximum(self.size_T[:, None], self.size_T[None, :]))
             rank = self.hits_T + 100.0 * (self.radar_hits_T > 0)  # radar places surface objects best
             for i, j in zip(*np.nonzero(np.triu(near, 1))):
                 if keep[i] and keep[j]:

@@ -27,7 +27,7 @@ import zenoh
 from protocol import ProtocolError, decode, encode
 from protocol.keys import Keys
 from protocol.messages import ActionFlag, EntityFrame, ShoreCommand
-from services.fleet.zenoh_session import ZenohSettings, open_session
+from services.fleet.zenoh_session import DECISION_QOS, ZenohSettings, open_session
 from services.policy.bundle import DEFAULT_ROOT, BundleError, Registry
 from services.policy.decide import BaselinePolicy, Decider, DeciderConfig, LearnedPolicy, Policy
 
@@ -104,7 +104,7 @@ class PolicyService:
     def start(self) -> None:
         s = self._session = open_session(self._settings)
         k, i = self.keys, self.cfg.usv
-        self._pub_action = s.declare_publisher(k.action(i))
+        self._pub_action = s.declare_publisher(k.action(i), **DECISION_QOS)
         self._pub_beacon = s.declare_publisher(k.beacon(i))
         self._pub_status = s.declare_publisher(k.status(i))
         self._frames: queue.Queue = queue.Queue()

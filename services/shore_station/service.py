@@ -22,7 +22,7 @@ from protocol.codec import decode
 from protocol.errors import ProtocolError
 from protocol.keys import Keys, parse_usv
 from protocol.messages import Clock, Truth
-from services.fleet.zenoh_session import ZenohSettings, open_session
+from services.fleet.zenoh_session import DECISION_QOS, ZenohSettings, open_session
 from services.shore_station.link import FaultEvent
 from services.shore_station.onboard import parse_stamp_attachment
 from services.shore_station.station import Station, StationConfig
@@ -74,7 +74,7 @@ class ShoreService:
             self._token = s.liveliness().declare_token(k.alive("shore"))
             self._alive = s.liveliness().declare_subscriber(k.alive_all(), zenoh.handlers.FifoChannel(1024), history=True)
             self._faults = s.declare_subscriber(k.fault_events(), zenoh.handlers.FifoChannel(256))
-            self._pubs = {i: s.declare_publisher(k.shore_command(i)) for i in range(self.station.n_usv)}
+            self._pubs = {i: s.declare_publisher(k.shore_command(i), **DECISION_QOS) for i in range(self.station.n_usv)}
             if self.opts.map_port is not None:
                 from services.shore_station.map import ShoreMap
 

@@ -67,6 +67,10 @@ class SimClock:
         return self.stamp_s + ahead
 
 
+VESSEL_PROCESSES = ("perception", "policy")
+"""Per-vessel services; singletons (sim, shore) hold index 0 in their tokens and are not a vessel's."""
+
+
 class Station:
     """Links + picture + clock + command counter behind one lock."""
 
@@ -137,7 +141,10 @@ class Station:
 
     def processes_of(self, usv: int) -> dict[str, dict]:
         with self.lock:
-            return {svc: {k: v for k, v in rec.items() if k != "seen"} for (svc, u), rec in self.processes.items() if u == usv}
+            return {
+                svc: {k: v for k, v in rec.items() if k != "seen"}
+                for (svc, u), rec in self.processes.items() if u == usv and svc in VESSEL_PROCESSES
+            }
 
     def on_fault_event(self, event: dict) -> None:
         with self.lock:

@@ -22,7 +22,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"))
     p.add_argument("--rate", type=float, default=5.0, help="realtime: decision steps per wall second")
     p.add_argument("--deadline-s", type=float, default=1.0, help="lockstep: wall seconds to wait for a tick's actions")
-    p.add_argument("--fleet-wait-s", type=float, default=120.0, help="lockstep: wait this long for every vessel's processes before the first tick")
+    p.add_argument("--fleet-wait-s", type=float, default=120.0, help="wait this long for every vessel's processes before the first tick (0 = start at once)")
     p.add_argument("--wait-for-lost", action="store_true",
                    help="lockstep: wait the deadline for a vessel whose policy is down too (faults play out in sim time)")
     p.add_argument("--episodes", type=int, default=1, help="episodes to run (0 = until stopped)")
@@ -36,6 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     from services.sim.config import make_config, parse_overrides
+    from services.sim.recording import MAX_RAW_BYTES
     from services.sim.service import SimService, SimServiceConfig, metrics_summary
 
     try:
@@ -60,6 +61,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"[sim] {len(results)} episode(s): {metrics_summary(results)}", flush=True)
     if args.record:
         print(f"[sim] recorded {service.recorder.count} messages to {args.record}", flush=True)
+        if service.recorder.dropped:
+            print(f"[sim] not recorded (undecodable, over {MAX_RAW_BYTES} B): {service.recorder.dropped}", flush=True)
     return 0
 
 

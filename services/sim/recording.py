@@ -24,6 +24,8 @@ from protocol.codec import REGISTRY, decode, json_schema, peek, to_json
 from protocol.errors import ProtocolError
 from protocol.messages import Truth
 
+MAX_RAW_BYTES = 1024
+"""Bit-packed beacons and status frames are <= 100 B; anything bigger that is not a fleet frame is junk."""
 SCENE_TOPIC = "/foxglove/scene"
 COVERAGE_TOPIC = "/foxglove/coverage"
 STATE_TOPIC = "sim/state"
@@ -171,6 +173,9 @@ class McapRecorder:
         self._channels: dict[tuple[str, str], int] = {}
         self._seq = 0
         self.count = 0
+        self.dropped: dict[str, int] = {}
+        """Undecodable payloads over `MAX_RAW_BYTES` per topic: counted, not written (a flood of junk
+        must not slow the sim's loop or fill the disk)."""
 
     def _schema(self, name: str, schema: dict | None) -> int:
         if schema is None:
@@ -204,6 +209,9 @@ class McapRecorder:
             try:
                 obj = json.loads(payload)
             except (ValueError, UnicodeDecodeError):
+                if len(payload) > MAX_RAW_BYTES:
+                    self.dropped[topic] = self.dropped.get(topic, 0) + 1
+                    return
                 self._write(self._channel(topic, "application/octet-stream", "", None), t_s, bytes(payload))
                 return
             self.write_json(topic, "", None, obj, t_s)

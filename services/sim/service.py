@@ -27,7 +27,7 @@ import zenoh
 from protocol import ProtocolError, decode, encode
 from protocol.keys import SENSOR_STREAMS, Keys
 from protocol.messages import Action, Clock
-from services.fleet.zenoh_session import ZenohSettings, open_session
+from services.fleet.zenoh_session import DECISION_QOS, ZenohSettings, open_session
 from services.sim.config import ScenarioConfig
 from services.sim.core import BatchedSim
 from services.sim.lockstep import ActionBook, SensorFaults
@@ -59,7 +59,7 @@ class SimServiceConfig:
     rate: float = 5.0
     """Realtime decision steps per wall second (DESIGN §2: 5, i.e. 10x real time at 2 s steps)."""
     fleet_wait_s: float = 0.0
-    """Lockstep: wall seconds to wait for every vessel's perception and policy before the first tick."""
+    """Wall seconds to wait for every vessel's perception and policy before the first tick (0 = start at once)."""
     wait_for_lost: bool = False
     """Lockstep: also wait `deadline_s` for vessels whose policy is down (DESIGN §2's rule as written:
     a dead process costs wall time, not sim time, so a fault scenario plays out the same way)."""
@@ -99,9 +99,9 @@ class SimService:
     def start(self) -> None:
         s = self._session = open_session(self._settings)
         k, n = self.keys, self.scenario.n_usv
-        self._pub = {(i, st): s.declare_publisher(k.sensor(i, st)) for i in range(n) for st in SENSOR_STREAMS}
+        self._pub = {(i, st): s.declare_publisher(k.sensor(i, st), **DECISION_QOS) for i in range(n) for st in SENSOR_STREAMS}
         self._pub_truth = s.declare_publisher(k.truth())
-        self._pub_clock = s.declare_publisher(k.sim_clock())
+        self._pub_clock = s.declare_publisher(k.sim_clock(), **DECISION_QOS)
         self._entities = [
             *self._pub.values(), self._pub_truth, self._pub_clock,
             s.declare_subscriber(k.all_actions(), lambda smp: self._inbox.put(("action", smp.payload.to_bytes()))),
@@ -127,8 +127,7 @@ class SimService:
     def run(self, stop: threading.Event) -> list[dict]:
         """Run the configured episodes (or until `stop`); returns each finished episode's metrics."""
         results = []
-        if self.cfg.mode == "lockstep":
-            self._wait_for_fleet(stop)
+        self._wait_for_fleet(stop)  # both clocks: the first tick waits for the processes to be up
         while not stop.is_set() and (self.cfg.episodes == 0 or self.episode < self.cfg.episodes):
             if self.episode > 0:
                 self.sim.reset()
@@ -146,7 +145,7 @@ class SimService:
         return results
 
     def _wait_for_fleet(self, stop: threading.Event) -> None:
-        """Lockstep starts when every vessel's perception and policy are up (or `fleet_wait_s` passed).
+        """The first tick waits until every vessel's perception and policy are up (or `fleet_wait_s` passed).
 
         Otherwise the first ticks of a reproducible run would be failsafe holds of processes
         still importing torch.
@@ -197,7 +196,8 @@ class SimService:
                 a = decode(payload, expect=Action)
             except ProtocolError as exc:
                 self.book.counts["invalid"] += 1
-                log.warning("sim: refused an action frame: %s", exc)
+                if self.book.counts["invalid"] == 1:  # logged once; the count carries the rest
+                    log.warning("sim: refused an action frame: %s (further ones are only counted)", exc)
                 return
             self.book.offer(int(a.usv), int(a.seq), int(a.action), tick)
         elif kind == "control":
