@@ -62,6 +62,22 @@ def options_from_args(args: argparse.Namespace) -> FleetOptions:
     )
 
 
+FALLBACK_BUNDLE = "baseline:frontier"
+
+
+def check_bundle(ref: str) -> str | None:
+    """None if the policy processes can load `ref`, else why not (a clear message before 16 processes start)."""
+    if ref.startswith("baseline:"):
+        return None
+    from services.policy.bundle import BundleError, Registry
+
+    try:
+        Registry().resolve(ref)
+    except (BundleError, OSError, ValueError) as exc:
+        return str(exc)
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
     from services.fleet.faults import FaultFileError
 
@@ -69,6 +85,13 @@ def run(args: argparse.Namespace) -> int:
         opts = replace(options_from_args(args), python=sys.executable)
     except FaultFileError as exc:
         print(f"fleet up: {exc}", file=sys.stderr)
+        return 2
+    problem = check_bundle(opts.bundle)
+    if problem and opts.bundle == DEFAULT_BUNDLE:
+        print(f"[fleet] the default policy bundle is not available ({problem}); running {FALLBACK_BUNDLE} instead", flush=True)
+        opts = replace(opts, bundle=FALLBACK_BUNDLE)
+    elif problem:
+        print(f"fleet up: cannot use bundle {opts.bundle}: {problem}\n(see ./fleet policy list)", file=sys.stderr)
         return 2
     specs = fleet_topology(opts)
     if args.dry_run:
