@@ -18,10 +18,11 @@ ENV_PROCESS = "FLEET_PROCESS"
 """Set by the supervisor to the process name (`policy-3`); becomes a recognisable Zenoh id."""
 ENV_USER = "FLEET_ZENOH_USER"
 ENV_PASSWORD = "FLEET_ZENOH_PASSWORD"
-DECISION_QOS = {"priority": zenoh.Priority.INTERACTIVE_HIGH, "express": True}
+DECISION_QOS = {"priority": zenoh.Priority.INTERACTIVE_HIGH, "express": True, "congestion_control": zenoh.CongestionControl.BLOCK}
 """Publisher options of the decision loop (sensor streams, clock, entity frames, actions, shore
 commands): a higher Zenoh priority than bulk data (truth, beacons, recordings), so a flood of
-ordinary-priority traffic cannot queue a decision behind it; express = no batching delay."""
+ordinary-priority traffic cannot queue a decision behind it; express = no batching delay; block =
+never dropped on a full queue (these frames are small; losing one is a missed decision)."""
 LEASE_MS = 1000
 """Transport lease: a lost process is noticed (liveliness token dropped) within ~1-2 s."""
 

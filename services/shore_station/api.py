@@ -26,6 +26,7 @@ from services.shore_station.schemas import (
     LinkDirectionOut,
     LinkOut,
     LinkParamsOut,
+    ProcessOut,
     VesselLinkOut,
     VesselOut,
 )
@@ -75,7 +76,7 @@ def get_fleet(station: StationDep, wall: WallDep) -> FleetOut:
 
 
 def _with_processes(out: VesselOut, station) -> VesselOut:
-    out.processes = station.processes_of(out.usv)
+    out.processes = {name: ProcessOut(**rec) for name, rec in station.processes_of(out.usv).items()}
     return out
 
 
