@@ -7,11 +7,11 @@ import uuid
 import pytest
 from hypothesis import settings
 
+from services.fleet.zenoh_session import client_settings, free_tcp_port, open_session, router_settings
+
 # Timing deadlines measure the machine, not the code: this suite runs on 2 shared cores.
 settings.register_profile("fleet", deadline=None)
 settings.load_profile("fleet")
-
-from services.fleet.zenoh_session import client_settings, free_tcp_port, open_session, router_settings
 
 
 @pytest.fixture
