@@ -3,8 +3,8 @@
 # Trains the four shipped bundles side by side (two per core on this 2-core machine), then
 # evaluates them and the classical baselines on 20 held-out complex episodes and refreshes the
 # README's headline table. Wall time here: about 50 min of training + 25 min of evaluation.
-# Budgets are what fitted the first session's CPU; raise --budget-steps for better policies
-# (each run resumes from its checkpoint when run again with a larger budget).
+# Budgets are what fitted the first session's CPU; raise them (COMPLEX_STEPS=..., SIMPLE_STEPS=...)
+# for better policies, after moving the old runs/ folders away (an interrupted run resumes).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=.venv/bin/python
