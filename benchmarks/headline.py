@@ -19,7 +19,8 @@ RESULTS = ROOT / "benchmarks" / "results"
 README = ROOT / "README.md"
 BEGIN, END = "<!-- headline:begin -->", "<!-- headline:end -->"
 EVAL_ORDER = (
-    "ggt-qmix-complex", "transformer-qmix-complex", "mlp-qmix-complex", "baseline-frontier", "baseline-boustrophedon",
+    "ggt-qmix-complex", "ggt-qmix-complex-deployed", "transformer-qmix-complex", "mlp-qmix-complex",
+    "baseline-frontier", "baseline-boustrophedon",
 )
 
 
@@ -51,7 +52,12 @@ def rows() -> list[tuple[str, str, str, str]]:
     for sensors, target in ((True, 5000), (False, 100000)):
         row = next((r for r in _get(sim, "rows", default=[]) if r["batch"] == 64 and r["sensors"] is sensors), None)
         rate = _get(row, "agent_steps_per_cpu_s") or _get(row, "agent_steps_per_s")
-        out.append((f"sim, complex, B=64, sensors {'on' if sensors else 'off'}", f"{_f(rate, ',.0f')} agent-steps/s (1 thread)", f"≥ {target:,}", "sim_throughput.json"))
+        wall = _get(row, "agent_steps_per_wall_s")
+        out.append((
+            f"sim, complex, B=64, sensors {'on' if sensors else 'off'}",
+            f"{_f(rate, ',.0f')} agent-steps per CPU-second ({_f(wall, ',.0f')} per wall-second on the shared machine)",
+            f"≥ {target:,}", "sim_throughput.json",
+        ))
 
     per = _load("perception.json")
     full = _get(per, "scenarios", "complex", "detection", "full")
@@ -76,10 +82,11 @@ def rows() -> list[tuple[str, str, str, str]]:
             continue
         s = ev["summary"]
         cov, col = s["coverage_rate"], s["collisions"]
+        mode = " (deployed: shield + failsafe)" if ev.get("mode", "").startswith("deployed") else ""
         out.append((
-            f"{ev['policy']}, {len(ev['episodes'])} held-out complex episodes",
+            f"{ev['policy']}{mode}, {len(ev['episodes'])} held-out complex episodes",
             f"coverage {cov['mean']:.1%} ± {cov['std']:.1%}, collisions {col['mean']:.2f} ± {col['std']:.2f}",
-            "GGT-QMIX ≥ 90 %, ≤ 1.0 (paper 95.3 %, 0.4)" if name.startswith("ggt") else "",
+            "GGT-QMIX ≥ 90 %, ≤ 1.0 (paper 95.3 %, 0.4)" if name.startswith("ggt") else "QMIX paper: 60.3 %, 20.7" if name.startswith("mlp") else "",
             f"eval/{name}.json",
         ))
 
