@@ -55,3 +55,13 @@ def test_missing_and_malformed_files_are_refused(tmp_path):
     bad.write_text("- just a list")
     with pytest.raises(FaultFileError, match="'faults' list"):
         load_faults(bad)
+
+
+def test_fault_times_run_on_across_episodes():
+    from protocol.messages import Clock
+    from services.fleet.fault_player import FaultPlayer
+
+    player = FaultPlayer.__new__(FaultPlayer)  # only the clock arithmetic, no session
+    player._episode, player._offset_s, player._last_stamp_s = 0, 0.0, 0.0
+    times = [player.mission_time(Clock(step=k, stamp_s=2.0 * k, episode=e, done=False)) for e, k in ((0, 0), (0, 399), (1, 0), (1, 10), (2, 1))]
+    assert times == [0.0, 798.0, 798.0, 818.0, 820.0]

@@ -38,6 +38,7 @@ class FaultPlayer:
         self._pending += sorted(((f.end_s, "end", f) for f in faults if f.end_s is not None and f.kind != "link_cut"), key=lambda e: e[0])
         self._pending.sort(key=lambda e: e[0])
         self.log = FaultLog()
+        self._episode, self._offset_s, self._last_stamp_s = 0, 0.0, 0.0
         self._events = session.declare_publisher(keys.fault_events())
         self._control = session.declare_publisher(keys.sim_control())
         self._sub = session.declare_subscriber(keys.sim_clock(), zenoh.handlers.FifoChannel(256))
@@ -66,7 +67,15 @@ class FaultPlayer:
                 clock = decode(sample.payload.to_bytes(), expect=Clock)
             except ProtocolError:
                 continue
-            self.on_time(clock.stamp_s)
+            self.on_time(self.mission_time(clock))
+
+    def mission_time(self, clock: Clock) -> float:
+        """Sim time since the run began: episodes laid end to end (each restarts its own clock at 0)."""
+        if clock.episode != self._episode:
+            self._offset_s += self._last_stamp_s
+            self._episode = clock.episode
+        self._last_stamp_s = clock.stamp_s
+        return self._offset_s + clock.stamp_s
 
     def on_time(self, t_s: float) -> None:
         while self._pending and self._pending[0][0] <= t_s:

@@ -10,7 +10,8 @@ faults:
   - {at_s: 120, kind: vessel_cut,  usv: 1, duration_s: 30}      # Zenoh transport sim <-> vessel 1
   - {at_s: 150, kind: restart,     process: shore}
 ```
-Times are sim seconds (a decision step is 2 s). Parsing is pure and strict: an unknown kind,
+Times are sim seconds since the run began (a decision step is 2 s; episodes are laid end to
+end, so a scenario longer than an episode carries on into the next). Parsing is pure and strict: an unknown kind,
 a missing field or a bad value is a `FaultFileError` naming the entry and the field.
 """
 
