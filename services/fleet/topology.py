@@ -12,6 +12,11 @@ from dataclasses import dataclass, field
 DEFAULT_BUNDLE = "ggt-qmix-complex@latest"
 
 
+def default_bundle(scenario: str) -> str:
+    """The trained GGT-QMIX bundle of the scenario (`ggt-qmix-complex@latest` for complex)."""
+    return f"ggt-qmix-{scenario}@latest"
+
+
 @dataclass(frozen=True)
 class FleetOptions:
     """What `fleet up` was asked for; every field maps to a CLI option."""

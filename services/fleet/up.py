@@ -15,13 +15,14 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from services.fleet.topology import DEFAULT_BUNDLE, FleetOptions, fleet_topology
+from services.fleet.topology import FleetOptions, default_bundle, fleet_topology
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="complex", choices=("simple", "complex"), help="scenario (DESIGN §4)")
     p.add_argument("--n-usv", type=int, default=None, help="vessels (default: the scenario's: simple 4, complex 8)")
-    p.add_argument("--bundle", default=DEFAULT_BUNDLE, help="policy bundle NAME@VERSION for every vessel, or baseline:boustrophedon")
+    p.add_argument("--bundle", default=None,
+                   help="policy bundle NAME@VERSION for every vessel, or baseline:frontier (default: ggt-qmix-<scenario>@latest)")
     p.add_argument("--mode", default="realtime", choices=("realtime", "lockstep"), help="sim clock")
     p.add_argument("--rate", type=float, default=5.0, help="decision steps per wall second in realtime mode")
     p.add_argument("--episodes", type=int, default=0, help="episodes to run before stopping (0 = until Ctrl-C)")
@@ -56,7 +57,7 @@ def options_from_args(args: argparse.Namespace) -> FleetOptions:
         vessel_routers |= any(f.kind == "vessel_cut" for f in load_faults(faults, n_usv))
     return FleetOptions(
         scenario=args.scenario, n_usv=n_usv, run=args.run, router=f"tcp/127.0.0.1:{args.router_port}",
-        mode=args.mode, rate=args.rate, seed=args.seed, episodes=args.episodes, bundle=args.bundle,
+        mode=args.mode, rate=args.rate, seed=args.seed, episodes=args.episodes, bundle=args.bundle or default_bundle(args.scenario),
         record=record, faults=faults, map_host=args.host, map_port=args.map_port, api_port=args.api_port,
         overrides=tuple(overrides), shore=not args.no_shore, vessel_routers=vessel_routers,
     )
@@ -87,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"fleet up: {exc}", file=sys.stderr)
         return 2
     problem = check_bundle(opts.bundle)
-    if problem and opts.bundle == DEFAULT_BUNDLE:
+    if problem and args.bundle is None:
         print(f"[fleet] the default policy bundle is not available ({problem}); running {FALLBACK_BUNDLE} instead", flush=True)
         opts = replace(opts, bundle=FALLBACK_BUNDLE)
     elif problem:
