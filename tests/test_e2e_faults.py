@@ -126,5 +126,5 @@ def test_faulted_lockstep_run_completes_and_accounts_for_everything(tmp_path, ru
 @pytest.mark.slow
 def test_faulted_complex_run_with_the_shipped_bundle(tmp_path, run_name):
     """The issue's scenario: complex, 8 vessels, the shipped GGT-QMIX bundle."""
-    fleet, topics = _run_faulted_fleet(tmp_path, run_name, ["--scenario", "complex"], n_usv=8, steps=60, timeout_s=900)
-    _check_faulted_run(fleet, topics, run_name, n_usv=8, steps=60)
+    fleet, topics = _run_faulted_fleet(tmp_path, run_name, ["--scenario", "complex"], n_usv=8, steps=STEPS, timeout_s=900)
+    _check_faulted_run(fleet, topics, run_name, n_usv=8, steps=STEPS)
