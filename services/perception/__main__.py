@@ -9,14 +9,15 @@ import sys
 import threading
 from pathlib import Path
 
+from services.sim.config import add_scenario_arguments, scenario_from_args
+
 
 def build_parser() -> argparse.ArgumentParser:
     from services.fleet.zenoh_session import add_zenoh_arguments
 
     p = argparse.ArgumentParser(prog="python -m services.perception", description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--usv", type=int, required=True, help="vessel index")
-    p.add_argument("--scenario", default="complex", help="scenario: map size and sensor specification")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="K=V", help="scenario override, e.g. n_usv=4 (repeatable)")
+    add_scenario_arguments(p, "scenario: map size and sensor specification")
     p.add_argument("--encoders", type=Path, default=None, help="encoder bundle (default: the shipped models/encoders/encoders.safetensors)")
     p.add_argument("--grace-ms", type=float, default=50.0, help="wait for a step's remaining samples after its first one")
     add_zenoh_arguments(p)
@@ -32,11 +33,10 @@ def main(argv: list[str] | None = None) -> int:
     from services.perception.encoders import EncoderBundleError, load_encoder_bundle
     from services.perception.pipeline import PerceptionPipeline
     from services.perception.service import PerceptionService, PerceptionServiceConfig
-    from services.sim.config import make_config, parse_overrides
 
     torch.set_num_threads(1)
     try:
-        scenario = make_config(args.scenario, **parse_overrides(args.overrides))
+        scenario = scenario_from_args(args)
         pipe = PerceptionPipeline(args.usv, scenario.n_usv, scenario, load_encoder_bundle(args.encoders))
     except (EncoderBundleError, ValueError) as exc:
         print(f"perception {args.usv}: cannot start: {exc}", file=sys.stderr)

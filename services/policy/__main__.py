@@ -10,6 +10,8 @@ import sys
 import threading
 from pathlib import Path
 
+from services.sim.config import add_scenario_arguments, scenario_from_args
+
 
 def build_parser() -> argparse.ArgumentParser:
     from services.fleet.zenoh_session import add_zenoh_arguments
@@ -19,8 +21,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bundle", required=True, help="policy bundle NAME@VERSION, NAME@latest, a .safetensors path, or baseline:NAME")
     p.add_argument("--models", type=Path, default=None, help="bundle registry folder (default: the repository's models/)")
     p.add_argument("--feature-spec", default=None, help="feature-spec id this vessel's perception produces (default: the bundle's)")
-    p.add_argument("--scenario", default="complex", help="scenario the baselines plan on (map, fleet size)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="K=V", help="scenario override, e.g. n_usv=4 (repeatable)")
+    add_scenario_arguments(p, "scenario the baselines plan on (map, fleet size)")
     p.add_argument("--runtime", choices=("torch", "onnx"), default="torch", help="run learned bundles in eager PyTorch or ONNX Runtime")
     p.add_argument("--no-shield", action="store_true", help="turn the runtime safety shield off (it is on by default)")
     p.add_argument("--no-beacons", action="store_true", help="do not publish beacon/status frames")
@@ -37,11 +38,10 @@ def main(argv: list[str] | None = None) -> int:
     from services.policy.bundle import DEFAULT_ROOT, BundleError
     from services.policy.decide import DeciderConfig, ShieldConfig
     from services.policy.service import PolicyService, PolicyServiceConfig
-    from services.sim.config import make_config, parse_overrides
 
     torch.set_num_threads(1)
     try:
-        scenario = make_config(args.scenario, **parse_overrides(args.overrides))
+        scenario = scenario_from_args(args)
         shield = dataclasses.replace(ShieldConfig(), enabled=not args.no_shield, cruise_speed_m_s=scenario.cruise_speed, max_accel_m_s2=scenario.max_accel)
         cfg = PolicyServiceConfig(
             usv=args.usv,

@@ -13,12 +13,13 @@ import sys
 import threading
 
 from services.fleet.zenoh_session import add_zenoh_arguments, client_settings
+from services.sim.config import add_scenario_arguments, scenario_from_args
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m services.sim", description="maritime simulator as a Zenoh service")
     add_zenoh_arguments(p)
-    p.add_argument("--scenario", default="complex", choices=("simple", "complex"))
+    add_scenario_arguments(p)
     p.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"))
     p.add_argument("--rate", type=float, default=5.0, help="realtime: decision steps per wall second")
     p.add_argument("--deadline-s", type=float, default=1.0, help="lockstep: wall seconds to wait for a tick's actions")
@@ -28,19 +29,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=1, help="episodes to run (0 = until stopped)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--record", default=None, metavar="FILE.mcap", help="record every channel to MCAP")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="K=V", help="scenario override")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    from services.sim.config import make_config, parse_overrides
     from services.sim.recording import MAX_RAW_BYTES
     from services.sim.service import SimService, SimServiceConfig, metrics_summary
 
     try:
-        scenario = make_config(args.scenario, **parse_overrides(args.overrides))
+        scenario = scenario_from_args(args)
     except ValueError as exc:
         print(f"sim: {exc}", file=sys.stderr)
         return 2

@@ -290,3 +290,15 @@ def parse_overrides(items: list[str] | tuple[str, ...] | None) -> dict[str, Any]
             raise ValueError(f"unknown scenario parameter {name!r}; valid ones are: {', '.join(types)}")
         out[name] = _coerce(name, types[name], text.strip())
     return out
+
+
+def add_scenario_arguments(parser, scenario_help: str = "scenario (DESIGN §4)") -> None:
+    """`--scenario NAME` and repeatable `--set K=V`, shared by every service's command line."""
+    parser.add_argument("--scenario", default="complex", choices=sorted(SCENARIOS), help=scenario_help)
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="K=V",
+                        help="scenario override, e.g. n_usv=4 (repeatable)")  # fmt: skip
+
+
+def scenario_from_args(args) -> ScenarioConfig:
+    """The scenario a command line asked for; ValueError names a bad override."""
+    return make_config(args.scenario, **parse_overrides(args.overrides))
