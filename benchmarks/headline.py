@@ -99,6 +99,15 @@ def rows() -> list[tuple[str, str, str, str]]:
     fleet = _load("fleet.json")
     for r in _get(fleet, "scale", default=[]):
         out.append((f"whole fleet, {r['n_usv']} vessels ({r['processes']} processes), lockstep", f"{r['lockstep_steps_per_s']:.1f} steps/s, tick p99 {r['tick_p99_ms']:.0f} ms", "real time: 5 steps/s", "fleet.json"))
+    soak = _get(_load("fleet_soak.json"), "soak")
+    if soak:
+        out.append((
+            f"soak: {soak['n_usv']} vessels, real time, {soak['minutes']:g} min, {soak['faults_planned']} random faults",
+            f"RSS {soak['rss_first_half_mean_mb']:,.0f} → {soak['rss_second_half_mean_mb']:,.0f} MB (first → second half), "
+            f"{soak['steps_recorded']:,} steps recorded of {soak['clock_ticks_recorded']:,} ticks, "
+            f"{soak['fault_events_recorded']} fault events recorded, longest blind run {soak['longest_blind_run_ticks']} ticks",
+            "no growth, nothing stuck, nothing lost", "fleet_soak.json",
+        ))
     return out
 
 
