@@ -104,7 +104,7 @@ def rows() -> list[tuple[str, str, str, str]]:
         out.append((
             f"soak: {soak['n_usv']} vessels, real time, {soak['minutes']:g} min, {soak['faults_planned']} random faults",
             f"RSS {soak['rss_first_half_mean_mb']:,.0f} → {soak['rss_second_half_mean_mb']:,.0f} MB (first → second half), "
-            f"{soak['steps_recorded']:,} steps recorded of {soak['clock_ticks_recorded']:,} ticks, "
+            f"{soak['steps_recorded']:,} applied-command records for {soak['clock_ticks_recorded']:,} clock ticks (one per episode start has none), "
             f"{soak['fault_events_recorded']} fault events recorded, longest blind run {soak['longest_blind_run_ticks']} ticks",
             "no growth, nothing stuck, nothing lost", "fleet_soak.json",
         ))
