@@ -20,7 +20,7 @@ README = ROOT / "README.md"
 BEGIN, END = "<!-- headline:begin -->", "<!-- headline:end -->"
 EVAL_ORDER = (
     "ggt-qmix-complex", "ggt-qmix-complex-deployed", "transformer-qmix-complex", "mlp-qmix-complex",
-    "baseline-frontier", "baseline-boustrophedon",
+    "baseline-frontier", "baseline-frontier-deployed", "baseline-boustrophedon",
 )
 
 

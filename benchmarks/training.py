@@ -134,7 +134,7 @@ def bench_time_to_coverage(wall_budget_s: float, encoders, recipe: list[str], ou
     trainer = Trainer(cfg, out_dir, encoders=encoders)
     t0 = time.perf_counter()
     trainer.train(stop_when=lambda: time.perf_counter() - t0 >= wall_budget_s)
-    curve = [(ep["wall_s"], ep["env_steps"], ep["coverage_rate"]) for ep in trainer.episodes]
+    curve = [(ep["wall_s"], ep["env_steps"], ep["coverage_rate"]) for ep in trainer.episodes if not ep.get("demo")]  # the planner's episodes do not count
     reached: dict[str, float | None] = {"0.8": None, "0.9": None}
     for k in reached:
         for i in range(4, len(curve)):
@@ -160,16 +160,21 @@ def bench_time_to_coverage(wall_budget_s: float, encoders, recipe: list[str], ou
 
 
 def time_to_coverage_from_run(run_dir: Path) -> dict:
-    """The same 80 % / 90 % wall times, read from a finished run's metrics.csv (wall_s column)."""
+    """The same 80 % / 90 % wall times, read from a finished run's metrics.csv (wall_s column).
+
+    Episodes of a demonstration phase (the planner acted: env steps ≤ task.demo_steps) do not count;
+    the wall time still includes the demo phase and pretraining."""
+    cfg = json.loads((run_dir / "config.json").read_text())
+    demo_steps = cfg["task"].get("demo_steps", 0) if cfg["task"].get("demo_policy") else 0
     rows = []
     with open(run_dir / "metrics.csv") as f:
         next(f)
         for line in f:
             step, wall, name, value = line.rstrip("\n").split(",")
-            if name == "charts/coverage":
+            if name == "charts/coverage" and int(step) > demo_steps:
                 rows.append((float(wall), int(step), float(value)))
     cov = np.array([r[2] for r in rows])
-    out = {"run": str(run_dir), "episodes": len(rows), "wall_s_to_80pct": None, "wall_s_to_90pct": None}
+    out = {"run": str(run_dir), "episodes": len(rows), "demo_steps": demo_steps, "wall_s_to_80pct": None, "wall_s_to_90pct": None}
     for k, key in ((0.8, "wall_s_to_80pct"), (0.9, "wall_s_to_90pct")):
         for i in range(4, len(cov)):
             if cov[i - 4 : i + 1].mean() >= k:

@@ -1,30 +1,42 @@
 #!/usr/bin/env bash
-# The first trained fleet, reproducible by one command: `bash scripts/train_first_fleet.sh`.
-# Trains the four shipped bundles side by side (two per core on this 2-core machine), then
-# evaluates them and the classical baselines on 20 held-out complex episodes and refreshes the
-# README's headline table. Wall time here: about 50 min of training + 25 min of evaluation.
-# Budgets are what fitted the first session's CPU; raise them (COMPLEX_STEPS=..., SIMPLE_STEPS=...)
-# for better policies, after moving the old runs/ folders away (an interrupted run resumes).
+# The trained fleet, reproducible by one command: `bash scripts/train_first_fleet.sh`.
+# Recipe v2 (the @2 bundles): DQfD-style demonstrations. Each run first lets the frontier
+# planner (services/policy/baselines.py, the same code `fleet up` runs as baseline:frontier)
+# act for DEMO_STEPS env steps, pretrains on those demonstrations (TD + large-margin loss),
+# then collects ε-greedy (ε 0.1 → 0.02) with the margin term kept on the demo rows.
+# The three complex runs (GGT, Standard TransQMIX, MLP-QMIX) share one recipe and budget and
+# run side by side on this 2-core machine; then they are evaluated on 20 held-out complex
+# episodes and the README's headline table is refreshed.
+# Wall time here: about 60 min of training + 25 min of evaluation (see docs/training.md).
+# Raise COMPLEX_STEPS / DEMO_STEPS for better policies (new RUNS folder, or an interrupted
+# run resumes from its checkpoint).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=.venv/bin/python
-COMPLEX_STEPS=${COMPLEX_STEPS:-10000}
-SIMPLE_STEPS=${SIMPLE_STEPS:-12000}
-train() { nice -n 5 $PY -m services.fleet train --quiet "$@"; }
-mkdir -p runs
-train --scenario complex --agent ggt         --mixer qmix --seed 0 --budget-steps "$COMPLEX_STEPS" > runs/log-ggt-complex.txt 2>&1 &
-train --scenario complex --agent mlp         --mixer qmix --seed 0 --budget-steps "$COMPLEX_STEPS" > runs/log-mlp-complex.txt 2>&1 &
-train --scenario complex --agent transformer --mixer qmix --seed 0 --budget-steps "$COMPLEX_STEPS" > runs/log-transformer-complex.txt 2>&1 &
-train --scenario simple  --agent ggt         --mixer qmix --seed 0 --budget-steps "$SIMPLE_STEPS"  > runs/log-ggt-simple.txt 2>&1 &
+COMPLEX_STEPS=${COMPLEX_STEPS:-20800}
+DEMO_STEPS=${DEMO_STEPS:-4800}
+PRETRAIN_UPDATES=${PRETRAIN_UPDATES:-1500}
+RUNS=${RUNS:-runs/v2}
+RECIPE=(--recipe dqfd --set "task.demo_steps=$DEMO_STEPS" --set "algorithm.pretrain_updates=$PRETRAIN_UPDATES")
+train() { nice -n 5 $PY -m services.fleet train --quiet --scenario complex --mixer qmix --seed 0 --budget-steps "$COMPLEX_STEPS" "${RECIPE[@]}" "$@"; }
+mkdir -p "$RUNS"
+train --agent ggt         --out "$RUNS/complex-ggt-qmix-s0"         > "$RUNS/log-ggt-complex.txt" 2>&1 &
+train --agent transformer --out "$RUNS/complex-transformer-qmix-s0" > "$RUNS/log-transformer-complex.txt" 2>&1 &
+train --agent mlp         --out "$RUNS/complex-mlp-qmix-s0"         > "$RUNS/log-mlp-complex.txt" 2>&1 &
 wait
+version() { $PY -c "import json,sys; print(json.load(open(sys.argv[1]))['bundle'])" "$RUNS/complex-$1-qmix-s0/bundle.json"; }
 mkdir -p benchmarks/results/eval
 evaluate() { nice -n 5 $PY -m services.fleet eval --bundle "$1" --scenario complex --episodes 20 --seeds 1000-1019 --out "benchmarks/results/eval/$2" "${@:3}"; }
-evaluate ggt-qmix-complex@1 ggt-qmix-complex > runs/log-eval-ggt.txt 2>&1 &
-evaluate transformer-qmix-complex@1 transformer-qmix-complex > runs/log-eval-transformer.txt 2>&1 &
-evaluate mlp-qmix-complex@1 mlp-qmix-complex > runs/log-eval-mlp.txt 2>&1 &
+evaluate "$(version ggt)" ggt-qmix-complex > "$RUNS/log-eval-ggt.txt" 2>&1 &
+evaluate "$(version ggt)" ggt-qmix-complex-deployed --deployed > "$RUNS/log-eval-ggt-deployed.txt" 2>&1 &
 wait
-evaluate baseline:boustrophedon baseline-boustrophedon > runs/log-eval-boustrophedon.txt 2>&1 &
-evaluate baseline:frontier baseline-frontier > runs/log-eval-frontier.txt 2>&1 &
-evaluate ggt-qmix-complex@1 ggt-qmix-complex-deployed --deployed > runs/log-eval-ggt-deployed.txt 2>&1 &
+evaluate "$(version transformer)" transformer-qmix-complex > "$RUNS/log-eval-transformer.txt" 2>&1 &
+evaluate "$(version mlp)" mlp-qmix-complex > "$RUNS/log-eval-mlp.txt" 2>&1 &
 wait
+if [ "${BASELINES:-1}" = 1 ]; then
+  evaluate baseline:frontier baseline-frontier > "$RUNS/log-eval-frontier.txt" 2>&1 &
+  evaluate baseline:frontier baseline-frontier-deployed --deployed > "$RUNS/log-eval-frontier-deployed.txt" 2>&1 &
+  wait
+  evaluate baseline:boustrophedon baseline-boustrophedon > "$RUNS/log-eval-boustrophedon.txt" 2>&1
+fi
 $PY benchmarks/headline.py

@@ -78,3 +78,24 @@ def test_suspended_child_stays_down_until_resumed(tmp_path):
     sup.poll()
     assert sup.children["router-1"].proc is not None
     sup.stop_all()
+
+
+def test_a_vessels_processes_restart_promptly_when_its_router_returns(tmp_path):
+    router = ProcessSpec("router-0", "child_process", ("--sleep", "60"), "router", usv=0)
+    policy = ProcessSpec("policy-0", "child_process", ("--sleep", "0", "--code", "1"), "policy", usv=0)
+    other = ProcessSpec("policy-1", "child_process", ("--sleep", "0", "--code", "1"), "policy", usv=1)
+    sup = _sup([router, policy, other], tmp_path)
+    sup.start_all()
+    sup.suspend("router-0")
+    t0 = time.monotonic()
+    # both crash-loop up the back-off ladder while router-0 is down
+    sup.run_until(lambda: sup.children["policy-0"].restarts_in_row >= 4 or time.monotonic() - t0 > 20)
+    sup.run_until(lambda: sup.children["policy-0"].proc is None or time.monotonic() - t0 > 25)
+    waiting = sup.children["policy-0"]
+    assert waiting.proc is None and waiting.next_start_at - time.monotonic() > 1.0  # a 2-8 s back-off ahead
+    sup.resume("router-0")
+    sup.poll()  # router-0 starts: its vessel's waiting process is woken, the other vessel's is not
+    assert sup.children["router-0"].proc is not None
+    assert waiting.restarts_in_row == 0 and waiting.next_start_at - time.monotonic() <= 0.5
+    assert sup.children["policy-1"].restarts_in_row > 0
+    sup.stop_all()

@@ -117,3 +117,59 @@ def test_every_config_field_has_a_docstring_line():
             if isinstance(node, ast.AnnAssign):
                 nxt = body[i + 1] if i + 1 < len(body) else None
                 assert isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant), f"{cls.name}.{node.target.id} lacks a docstring"
+
+
+def test_large_margin_loss_is_zero_only_when_the_demo_action_leads_by_the_margin():
+    from services.mixer_trainer.learner import large_margin_loss
+
+    a = torch.tensor([[2]])
+    q = torch.zeros(1, 1, 9)
+    q[0, 0, 2] = 1.0  # leads every other action by 1.0 > margin 0.8
+    assert float(large_margin_loss(q, a, 0.8)) == 0.0
+    q[0, 0, 5] = 0.5  # leads action 5 by 0.5 only: loss = 0.5 + 0.8 - 1.0
+    assert float(large_margin_loss(q, a, 0.8)) == pytest.approx(0.3)
+    q[0, 0, 5] = 3.0  # another action is preferred: loss = 3.0 + 0.8 - 1.0
+    assert float(large_margin_loss(q, a, 0.8)) == pytest.approx(2.8)
+    assert float(large_margin_loss(q[:0], a[:0], 0.8)) == 0.0
+
+
+def test_demo_rows_teach_the_greedy_policy_the_demonstrators_actions():
+    torch.manual_seed(0)
+    learner = Learner(AlgorithmConfig(mixer="qmix", lr=3e-3), "mlp", AGENT_CFG, N, S)
+    cols = sample_cols(b=5, seed=7)
+    cols["demo"] = np.array([True, True, True, True, False])
+    w = np.ones(5, np.float32)
+    before = learner.update(cols, w)["demo_agreement"]
+    for _ in range(150):
+        out = learner.update(cols, w)
+    assert out["demo_agreement"] == 1.0 and before < 0.6
+    assert out["margin_loss"] < 0.1
+    # without demo rows the term is off: nothing to imitate, agreement undefined
+    cols["demo"][:] = False
+    out = learner.update(cols, w)
+    assert out["margin_loss"] == 0.0 and np.isnan(out["demo_agreement"])
+    # the cross-entropy form imitates too
+    ce = Learner(AlgorithmConfig(mixer="qmix", lr=3e-3, demo_loss="ce"), "mlp", AGENT_CFG, N, S)
+    cols["demo"][:4] = True
+    for _ in range(150):
+        out = ce.update(cols, w)
+    assert out["demo_agreement"] == 1.0 and out["margin_loss"] < 0.5
+    cols["demo"][:] = False
+    # and with λ = 0 the demo rows are plain TD rows
+    off = Learner(AlgorithmConfig(mixer="qmix", demo_weight=0.0), "mlp", AGENT_CFG, N, S)
+    cols["demo"][:] = True
+    assert off.update(cols, w)["margin_loss"] == 0.0
+
+
+def test_named_recipe_applies_before_explicit_overrides():
+    import argparse
+
+    from services.mixer_trainer import cli
+
+    p = argparse.ArgumentParser()
+    cli.add_arguments(p)
+    cfg = cli.build_config(p.parse_args(["--recipe", "dqfd", "--set", "task.demo_steps=800"]))
+    assert cfg.task.demo_policy == "frontier" and cfg.task.demo_steps == 800 and cfg.algorithm.pretrain_updates == 1500
+    assert cli.build_config(p.parse_args([])).task.demo_policy == ""
+    with pytest.raises(SystemExit, match="unknown --recipe"):
+        cli.build_config(p.parse_args(["--recipe", "nope"]))

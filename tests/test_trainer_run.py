@@ -158,3 +158,47 @@ def test_live_recorder_records_are_training_input(tmp_path, encoders):
     report = trainer.preload([tmp_path / "live"])
     assert report.records == 3 and report.skipped == 0 and len(trainer.replay) == 3
     assert trainer.replay.cols["actions"][:3].tolist() == [[3] * cfg.n_usv] * 3
+
+
+DEMO = ["task.demo_policy=frontier", "task.demo_steps=12", "algorithm.pretrain_updates=5"]
+
+
+def test_demonstrator_rounds_are_flagged_pretrained_on_and_resumed_exactly(tmp_path, encoders):
+    from services.mixer_trainer.shards import ShardReport, read_shards
+
+    ref = Trainer(tiny_config(*DEMO), tmp_path / "ref", encoders=encoders)
+    ref.train()
+    recs = list(read_shards([ref.out / "shards"], ShardReport()))
+    tags = [r.bundle for r in recs]
+    assert tags[:12] == ["baseline:frontier"] * 12 and set(tags[12:]) == {f"training:{ref.out.name}"}
+    assert int(ref.replay.cols["demo"][: len(ref.replay)].sum()) == 12
+    assert ref.pretrained and [e["demo"] for e in ref.episodes] == [True, True, False, False, False, False]
+    # the demo actions are the planner's: replaying the planner on the same seed gives the same actions
+    from services.mixer_trainer.trainer import round_seed
+    from services.policy.baselines import make_policy
+    from services.sim.core import BatchedSim
+
+    sim = BatchedSim(ref.scenario, batch=2, seed=0, sensors=True)
+    sim.reset(seed=round_seed(0, 0))
+    planner = make_policy("frontier", ref.scenario, batch=2)
+    first = planner.act_sim(sim)
+    assert np.array_equal(recs[0].actions, first[0]) and np.array_equal(recs[1].actions, first[1])
+    # updates = during the demo round after learning_starts + 5 pretraining updates + the online ones
+    plain = Trainer(tiny_config(), tmp_path / "plain", encoders=encoders)
+    plain.train()
+    assert ref.learner.updates == plain.learner.updates + 5
+    # resume after the demo round (before pretraining) equals the uninterrupted run
+    first_half = Trainer(tiny_config(*DEMO), tmp_path / "half", encoders=encoders)
+    first_half.train(stop_after_rounds=1)
+    resumed = Trainer(tiny_config(*DEMO), tmp_path / "half", encoders=encoders)
+    assert resumed.resume() and not resumed.pretrained
+    resumed.train()
+    assert_same_run(ref, resumed)
+
+
+def test_preloaded_baseline_recordings_count_as_demonstrations(tmp_path, encoders):
+    ref = Trainer(tiny_config(*DEMO), tmp_path / "ref", encoders=encoders)
+    ref.train(stop_after_rounds=1)
+    other = Trainer(tiny_config(), tmp_path / "other", encoders=encoders)
+    rep = other.preload([ref.out / "shards"])
+    assert rep.records == 12 and int(other.replay.cols["demo"][: len(other.replay)].sum()) == 12

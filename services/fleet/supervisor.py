@@ -33,6 +33,8 @@ def _die_with_parent() -> None:
 RESTART_BACKOFF_S = (0.5, 1.0, 2.0, 4.0, 8.0)
 """Delays before restart 1, 2, 3, ...; a child that stayed up for `HEALTHY_S` resets it."""
 HEALTHY_S = 20.0
+DEPENDENT_START_S = 0.5
+"""A vessel's processes waiting out a back-off start this soon after their vessel router (re)starts."""
 STOP_GRACE_S = 6.0
 """SIGTERM, then SIGKILL after this long: services close their Zenoh sessions in well under it."""
 
@@ -88,6 +90,21 @@ class Supervisor:
         log.close()
         child.started_at = time.monotonic()
         self._event(child.spec.name, f"started pid {child.proc.pid}")
+        if child.spec.kind == "router" and child.spec.usv is not None:
+            self._wake_dependents(child.spec.usv, child.started_at)
+
+    def _wake_dependents(self, usv: int, now: float) -> None:
+        """The vessel's router is back: its processes that failed while it was down restart now, back-off reset.
+
+        Without this a process killed during a router outage fails every retry (nothing to
+        connect to), climbs the back-off ladder to 8 s, and stays down that long after the
+        router returns (the soak's longest blind runs)."""
+        for other in self.children.values():
+            if other.proc is None and other.spec.usv == usv and other.spec.kind != "router" and not other.suspended:
+                if other.next_start_at > now + DEPENDENT_START_S:
+                    other.next_start_at = now + DEPENDENT_START_S
+                    self._event(other.spec.name, f"router-{usv} is back: restarting in {DEPENDENT_START_S:.1f} s, back-off reset")
+                other.restarts_in_row = 0
 
     def _event(self, name: str, what: str) -> None:
         with self._lock:

@@ -26,6 +26,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--n-envs", type=int, default=None, help="worlds collected in lockstep")
     p.add_argument("--out", default=None, help="run folder (default runs/<scenario>-<agent>-<mixer>-s<seed>)")
     p.add_argument("--config", default=None, help="a config.json to start from (flags and --set apply on top)")
+    p.add_argument("--recipe", default="plain", help="named override set applied before --set: plain, dqfd (the shipped one; see config.RECIPES)")
     p.add_argument("--set", action="append", default=[], metavar="AXIS.FIELD=VALUE", help="override any config field")
     p.add_argument("--name", default=None, help="bundle name (default <agent>-<mixer>-<scenario>)")
     p.add_argument("--registry", default=None, help="policy registry folder (default models/)")
@@ -39,8 +40,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def build_config(args: argparse.Namespace):
-    from services.mixer_trainer.config import TrainConfig
+    from services.mixer_trainer.config import RECIPES, TrainConfig
 
+    if args.recipe not in RECIPES:
+        raise SystemExit(f"train: unknown --recipe {args.recipe!r}; known: {', '.join(sorted(RECIPES))}")
     cfg = TrainConfig.load(args.config) if args.config else TrainConfig()
     pairs = [f"task.scenario={json.dumps(args.scenario)}", f"model.agent={json.dumps(args.agent)}", f"algorithm.mixer={json.dumps(args.mixer)}", f"experiment.seed={args.seed}"]
     if args.budget_steps is not None:
@@ -53,7 +56,7 @@ def build_config(args: argparse.Namespace):
         pairs.append(f"experiment.bundle_name={json.dumps(args.name)}")
     if args.registry:
         pairs.append(f"experiment.registry={json.dumps(args.registry)}")
-    cfg = cfg.with_overrides(pairs + list(args.set))
+    cfg = cfg.with_overrides(RECIPES[args.recipe] + pairs + list(args.set))
     ex = cfg.experiment
     if not ex.out:
         cfg = cfg.with_overrides([f"experiment.out={json.dumps(args.out or f'runs/{cfg.task.scenario}-{cfg.model.agent}-{cfg.algorithm.mixer}-s{ex.seed}')}"])
@@ -100,7 +103,10 @@ def run(args: argparse.Namespace) -> int:
     finally:
         bar.close()
         logger.close()
-    learning_curve(out / "metrics.csv", out / "learning_curve.png", title=f"{cfg.model.agent}-{cfg.algorithm.mixer} on {cfg.task.scenario} (seed {cfg.experiment.seed})")
+    learning_curve(
+        out / "metrics.csv", out / "learning_curve.png", title=f"{cfg.model.agent}-{cfg.algorithm.mixer} on {cfg.task.scenario} (seed {cfg.experiment.seed})",
+        demo_steps=cfg.task.demo_steps if cfg.task.demo_policy else 0,
+    )
     card = evaluation_card(trainer)
     save_json(out / "eval.json", card)
     if not args.no_publish:

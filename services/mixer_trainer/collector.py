@@ -120,12 +120,15 @@ class Collector:
         obs["state"] = self.sim.global_state()
         return obs
 
-    def step(self, q_fn: QFunction, epsilon: float, rng: np.random.Generator) -> StepOut:
-        """Act in every world, step, observe; transitions of the worlds that were live."""
+    def step(self, q_fn: QFunction, epsilon: float, rng: np.random.Generator, actions_EN: np.ndarray | None = None) -> StepOut:
+        """Act in every world, step, observe; transitions of the worlds that were live.
+
+        `actions_EN` (E, N), when given, is what a demonstrator chose: `q_fn` and ε are not used."""
         obs = self.obs
-        with torch.no_grad():
-            q = q_fn(arrays_to_agent_batch(obs)).numpy()
-        actions_EN = epsilon_greedy(q, epsilon, rng).reshape(self.n_envs, self.n_agents)
+        if actions_EN is None:
+            with torch.no_grad():
+                q = q_fn(arrays_to_agent_batch(obs)).numpy()
+            actions_EN = epsilon_greedy(q, epsilon, rng).reshape(self.n_envs, self.n_agents)
         res = self.sim.step(actions_EN.astype(np.int64))
         nxt = self._observe()
         live = self.live_E.copy()
@@ -199,6 +202,11 @@ def record_from_frames(
     )
 
 
+def is_demo_bundle(bundle: str) -> bool:
+    """A record acted by a classical planner (`baseline:NAME`, in training or a live recording) is a demonstration."""
+    return bundle.startswith("baseline:")
+
+
 def record_to_step(rec: TransitionRecord) -> dict[str, np.ndarray]:
     """A shard record as a one-env step for `NStepAccumulator.push` (leading dim 1)."""
     out = {
@@ -216,5 +224,6 @@ def record_to_step(rec: TransitionRecord) -> dict[str, np.ndarray]:
         "reward": np.float32(rec.reward),
         "done": np.bool_(rec.done),
         "truncated": np.bool_(rec.truncated),
+        "demo": np.bool_(is_demo_bundle(rec.bundle)),
     }
     return {k: np.asarray(v)[None] for k, v in out.items()}

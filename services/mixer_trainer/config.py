@@ -57,6 +57,16 @@ class AlgorithmConfig:
     """QMIX hidden width (pymarl default)."""
     hypernet_embed: int = 64
     """QMIX hypernetwork hidden width (pymarl default)."""
+    demo_weight: float = 1.0
+    """λ of the large-margin imitation loss on demonstration rows (DQfD, Hester et al. 2018); 0 turns it off."""
+    demo_margin: float = 0.8
+    """Margin l(a_E, a) for every action a ≠ the demonstrator's a_E (DQfD's 0.8)."""
+    demo_loss: str = "margin"
+    """Imitation term on demo rows: `margin` (DQfD large-margin) or `ce` (cross-entropy of softmax(Q_i / demo_temperature))."""
+    demo_temperature: float = 1.0
+    """Temperature of the `ce` term: Q_i / T are the logits (T in Q units)."""
+    pretrain_updates: int = 0
+    """Updates on the demonstrations alone (TD + margin) after the demo phase, before ε-greedy collection."""
 
 
 @dataclass
@@ -73,6 +83,10 @@ class TaskConfig:
     """Write the collected transitions as MCAP shards under the run folder."""
     shard_records: int = 2_000
     """Transitions per shard file before rotating to the next."""
+    demo_policy: str = ""
+    """Baseline (`services.policy.baselines`, e.g. `frontier`) that acts for the first `demo_steps`; empty: no demos."""
+    demo_steps: int = 0
+    """Environment steps the demonstrator collects first (whole rounds), flagged `demo` in the replay; part of the budget."""
 
 
 @dataclass
@@ -110,6 +124,23 @@ class ExperimentConfig:
     """First held-out seed for the evaluation card (training seeds are below it)."""
     torch_threads: int = 1
     """torch intra-op threads; the machine's 2 cores are shared."""
+
+
+RECIPES: dict[str, list[str]] = {
+    "plain": [],
+    "dqfd": [
+        "task.demo_policy=frontier",
+        "task.demo_steps=4800",
+        "algorithm.pretrain_updates=1500",
+        'algorithm.demo_loss="ce"',
+        "algorithm.eps_start=0.1",
+        "algorithm.eps_end=0.02",
+    ],
+}
+"""Named override sets (`./fleet train --recipe NAME`). `dqfd`, the shipped @2 recipe: the frontier planner
+acts for the first 4 800 env steps (3 rounds of 4 complex worlds), 1 500 updates on those demonstrations alone,
+then ε-greedy from 0.1 to 0.02 with the imitation term (cross-entropy: it imitates faster than DQfD's margin
+here, docs/training.md) kept on the demo rows."""
 
 
 @dataclass

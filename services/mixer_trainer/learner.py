@@ -9,6 +9,10 @@ One update, top to bottom (`Learner.update`):
    discount column already holds γ^k, or 0 after a terminal step). IQL: per-agent targets.
 4. Loss = mean_b w_b · Huber(Q_tot − y); clip the gradient norm; Adam; τ-soft target update;
    |δ| back to the replay as new priorities.
+5. Demonstrations (DQfD, Hester et al. 2018): on rows flagged `demo` the loss adds
+   λ · mean_i [max_a (Q_i(o_i, a) + l(a_E,i, a)) − Q_i(o_i, a_E,i)], with l = margin for
+   a ≠ a_E and 0 for a_E: the demonstrator's action must beat every other by the margin.
+   It acts per agent on the utilities Q_i, so the greedy decentralised policy imitates.
 """
 
 from __future__ import annotations
@@ -94,13 +98,24 @@ class Learner:
             loss = (weights * per_agent).mean()
             td_abs = (q_taken_BN - target_BN).detach().abs().mean(1)
             q_mean = q_taken_BN.detach().mean()
+        margin_loss = torch.zeros(())
+        demo_B = torch.as_tensor(np.asarray(cols.get("demo", np.zeros(b, bool)), dtype=bool))
+        if cfg.demo_weight > 0 and bool(demo_B.any()):
+            if cfg.demo_loss == "ce":
+                margin_loss = F.cross_entropy(q_BNA[demo_B].flatten(0, 1) / cfg.demo_temperature, actions_BN[demo_B].flatten())
+            else:
+                margin_loss = large_margin_loss(q_BNA[demo_B], actions_BN[demo_B], cfg.demo_margin)
+            loss = loss + cfg.demo_weight * margin_loss * demo_B.float().mean()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = nn.utils.clip_grad_norm_(self._online_params(), cfg.grad_clip_norm)
         self.optimizer.step()
         self._soft_update()
         self.updates += 1
-        return {"td_loss": float(loss.detach()), "q_mean": float(q_mean), "grad_norm": float(grad_norm), "td_abs": td_abs.numpy()}
+        return {
+            "td_loss": float(loss.detach()), "q_mean": float(q_mean), "grad_norm": float(grad_norm), "td_abs": td_abs.numpy(),
+            "margin_loss": float(margin_loss.detach()), "demo_agreement": demo_agreement(q_BNA.detach(), actions_BN, demo_B),
+        }
 
     @torch.no_grad()
     def _soft_update(self) -> None:
@@ -126,6 +141,22 @@ class Learner:
             self.target_mixer.load_state_dict(d["target_mixer"])
         self.optimizer.load_state_dict(d["optimizer"])
         self.updates = int(d["updates"])
+
+
+def large_margin_loss(q_DNA: torch.Tensor, actions_DN: torch.Tensor, margin: float) -> torch.Tensor:
+    """DQfD's supervised term, mean over D demo transitions × N agents: max_a(Q + l) − Q(a_E) ≥ 0."""
+    if q_DNA.shape[0] == 0:
+        return torch.zeros(())
+    bonus = torch.full_like(q_DNA, margin).scatter(-1, actions_DN.unsqueeze(-1), 0.0)
+    q_demo = q_DNA.gather(-1, actions_DN.unsqueeze(-1)).squeeze(-1)
+    return ((q_DNA + bonus).max(-1).values - q_demo).mean()
+
+
+def demo_agreement(q_BNA: torch.Tensor, actions_BN: torch.Tensor, demo_B: torch.Tensor) -> float:
+    """Share of the demo rows' agents whose greedy action is the demonstrator's (NaN without demo rows)."""
+    if not bool(demo_B.any()):
+        return float("nan")
+    return float((q_BNA[demo_B].argmax(-1) == actions_BN[demo_B]).float().mean())
 
 
 def epsilon_at(step: int, budget_steps: int, cfg: AlgorithmConfig) -> float:

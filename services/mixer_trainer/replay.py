@@ -13,7 +13,9 @@
 Columns (N agents, T = 16 tokens, K = 7 kinematics, F features, C crop side, S state):
 `features` (N, F) f32, `kinematics` (N, T, K) f32, `mask` (N, T) bool, `crop` (N, C, C)
 f16 (values -1/0/1 are exact), `state` (S,) f32, the same five again
-as `next_*`, `actions` (N,) u8, `reward` f32 (n-step return), `discount` f32 (γ^k or 0).
+as `next_*`, `actions` (N,) u8, `reward` f32 (n-step return), `discount` f32 (γ^k or 0),
+`demo` bool (the actions came from a demonstrator, e.g. `baseline:frontier`: the learner's
+large-margin imitation term applies to these rows only).
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ import numpy as np
 
 FRAME_COLUMNS = ("features", "kinematics", "mask", "crop", "state")
 """What one step stores per side (obs / next): exactly what a `TransitionRecord` carries."""
+OPTIONAL_COLUMNS = {"demo": False}
+"""Columns a batch may leave out, and the value they then take."""
 
 
 @dataclass(frozen=True)
@@ -53,6 +57,7 @@ class TransitionShape:
         cols["actions"] = ((n,), np.dtype(np.uint8))
         cols["reward"] = ((), np.dtype(np.float32))
         cols["discount"] = ((), np.dtype(np.float32))
+        cols["demo"] = ((), np.dtype(np.bool_))
         return cols
 
     @property
@@ -139,6 +144,7 @@ class ReplayBuffer:
         m = len(batch["reward"]) if batch else 0
         if m == 0:
             return np.zeros(0, dtype=np.int64)
+        batch = {**{k: np.full(m, v) for k, v in OPTIONAL_COLUMNS.items()}, **batch}
         missing = set(self.cols) - set(batch)
         if missing:
             raise ValueError(f"replay batch lacks columns {sorted(missing)}")
@@ -243,4 +249,5 @@ class NStepAccumulator:
         tr["actions"] = first["actions"]
         tr["reward"] = np.float32(ret)
         tr["discount"] = np.float32(disc)
+        tr["demo"] = np.bool_(first.get("demo", False))
         return tr

@@ -4,6 +4,13 @@
 collection step (one step of each of the E worlds) the learner makes
 `updates_per_collect` updates once `learning_starts` environment steps are in the replay.
 
+Demonstrations (optional, `task.demo_policy` / `task.demo_steps`): the first rounds are
+acted by a classical planner (`services.policy.baselines`, the same code `fleet up` runs as
+`baseline:NAME`), written to the shards as `baseline:NAME` and flagged `demo` in the replay;
+the learner adds DQfD's large-margin term on those rows. After the demo rounds the learner
+makes `algorithm.pretrain_updates` updates on the demonstrations alone, then collection
+goes on ε-greedy with ε annealed over the rest of the budget.
+
 Checkpoints are taken at episode-round boundaries (all E worlds reset together, see
 `collector`), where the whole collector state is one seed. A checkpoint holds the learner
 (online + target nets, optimiser), the replay's priorities and ring position, the RNG
@@ -75,7 +82,15 @@ class Trainer:
         self.env_steps = 0
         self.round = 0
         self.in_round = False
+        self.round_is_demo = False
+        self.pretrained = False
+        self.demonstrator = None
+        if cfg.task.demo_policy:
+            from services.policy.baselines import make_policy
+
+            self.demonstrator = make_policy(cfg.task.demo_policy, self.scenario, batch=cfg.task.n_envs, seed=ex.seed)
         self.history: list[float] = []
+        self.agreement: list[float] = []
         self.episodes: list[dict] = []
         self.wall_s = 0.0
         cfg.save(self.out / "config.json")
@@ -86,19 +101,31 @@ class Trainer:
         alg, ex = self.cfg.algorithm, self.cfg.experiment
         t0, last_ckpt = time.perf_counter() - self.wall_s, self.env_steps
         sps_t, sps_steps = time.perf_counter(), self.env_steps
+        demo_steps = self.cfg.task.demo_steps if self.demonstrator is not None else 0
         while self.env_steps < ex.budget_steps:
             if not self.in_round:
+                if self.env_steps >= demo_steps and not self.pretrained:
+                    self._pretrain(progress)
+                self.round_is_demo = self.env_steps < demo_steps
+                self.collector.bundle_tag = f"baseline:{self.cfg.task.demo_policy}" if self.round_is_demo else f"training:{self.out.name}"
                 self.collector.begin(round_seed(ex.seed, self.round))
+                if self.round_is_demo:
+                    self.demonstrator.reset()
                 self.in_round = True
-            eps = epsilon_at(self.env_steps, ex.budget_steps, alg)
-            out = self.collector.step(self.learner.act_q, eps, self.rng)
+            if self.round_is_demo:
+                eps = float("nan")
+                out = self.collector.step(None, 0.0, self.rng, actions_EN=self.demonstrator.act_sim(self.collector.sim))
+            else:
+                eps = epsilon_at(self.env_steps - demo_steps, ex.budget_steps - demo_steps, alg)
+                out = self.collector.step(self.learner.act_q, eps, self.rng)
+            out.transitions["demo"] = np.full(len(out.live_E), self.round_is_demo)
             n_new = int(out.live_E.sum())
             self.replay.add(self.nstep.push(out.transitions, out.live_E))
             self.env_steps += n_new
             if progress is not None:
                 progress.update(n_new)
             for ep in out.finished:
-                ep = {**ep, "env_steps": self.env_steps, "wall_s": round(time.perf_counter() - t0, 2)}
+                ep = {**ep, "env_steps": self.env_steps, "wall_s": round(time.perf_counter() - t0, 2), "demo": self.round_is_demo}
                 self.episodes.append(ep)
                 self._log_episode(ep)
                 if progress is not None:
@@ -107,7 +134,7 @@ class Trainer:
                         cov=f"{np.mean([e['coverage_rate'] for e in recent]):.3f}",
                         col=f"{np.mean([e['collisions'] for e in recent]):.1f}",
                         td=f"{np.mean(self.history[-50:]):.3g}" if self.history else "-",
-                        eps=f"{eps:.2f}",
+                        eps="demo" if self.round_is_demo else f"{eps:.2f}",
                     )
             if self.env_steps >= alg.learning_starts:
                 for _ in range(alg.updates_per_collect):
@@ -115,7 +142,8 @@ class Trainer:
             if self.logger is not None and self.env_steps // ex.log_every != (self.env_steps - n_new) // ex.log_every:
                 now = time.perf_counter()
                 self.logger.scalar("charts/SPS", (self.env_steps - sps_steps) / max(now - sps_t, 1e-9), self.env_steps)
-                self.logger.scalar("charts/epsilon", eps, self.env_steps)
+                if not self.round_is_demo:
+                    self.logger.scalar("charts/epsilon", eps, self.env_steps)
                 if self.history:
                     self.logger.scalar("losses/td_loss", float(np.mean(self.history[-50:])), self.env_steps)
                 sps_t, sps_steps = now, self.env_steps
@@ -131,6 +159,15 @@ class Trainer:
         self.wall_s = time.perf_counter() - t0
         self.collector.close()
 
+    def _pretrain(self, progress=None) -> None:
+        """`pretrain_updates` updates on the demonstrations alone (all the replay holds now), once."""
+        n = self.cfg.algorithm.pretrain_updates if len(self.replay) else 0
+        for k in range(n):
+            self._update()
+            if progress is not None and k % 50 == 0:
+                progress.set_postfix(pretrain=f"{k}/{n}", td=f"{np.mean(self.history[-50:]):.3g}", agree=f"{self.recent_agreement():.2f}")
+        self.pretrained = True
+
     def _update(self) -> None:
         alg = self.cfg.algorithm
         beta = beta_at(self.env_steps, self.cfg.experiment.budget_steps, alg)
@@ -138,9 +175,20 @@ class Trainer:
         out = self.learner.update(cols, weights)
         self.replay.update_priorities(idx, out["td_abs"])
         self.history.append(out["td_loss"])
+        self.agreement.append(out["demo_agreement"])
         if self.logger is not None and self.learner.updates % 50 == 0:
             self.logger.scalar("losses/q_values", out["q_mean"], self.env_steps)
             self.logger.scalar("losses/grad_norm", out["grad_norm"], self.env_steps)
+            if self.demonstrator is not None:
+                self.logger.scalar("losses/margin_loss", out["margin_loss"], self.env_steps)
+                if np.isfinite(self.recent_agreement()):
+                    self.logger.scalar("charts/demo_agreement", self.recent_agreement(), self.env_steps)
+
+    def recent_agreement(self, n: int = 50) -> float:
+        """Greedy-vs-demonstrator action agreement over the last n updates' demo rows (NaN if none)."""
+        recent = np.asarray(self.agreement[-n:], dtype=float)
+        recent = recent[np.isfinite(recent)]
+        return float(recent.mean()) if len(recent) else float("nan")
 
     def _log_episode(self, ep: dict) -> None:
         if self.logger is None:
@@ -166,6 +214,8 @@ class Trainer:
             "env_steps": self.env_steps,
             "round": self.round,
             "history": list(self.history),
+            "agreement": list(self.agreement),
+            "pretrained": self.pretrained,
             "episodes": list(self.episodes),
             "wall_s": self.wall_s,
             "shard_index": self.collector._shard_index,
@@ -194,6 +244,7 @@ class Trainer:
         torch.set_rng_state(state["torch_rng"])
         self.env_steps, self.round, self.wall_s = state["env_steps"], state["round"], state["wall_s"]
         self.history, self.episodes = list(state["history"]), list(state["episodes"])
+        self.agreement, self.pretrained = list(state.get("agreement", [])), bool(state.get("pretrained", False))
         self.collector._shard_index, self.collector.episode_id = state["shard_index"], state["episode_id"]
         self._rebuild_replay(state)
         self.replay.load_state_dict(state["replay"])

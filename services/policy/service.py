@@ -142,7 +142,8 @@ class PolicyService:
                 frame = decode(payload, expect=EntityFrame)
             except ProtocolError as exc:
                 self.counters["bad_frames"] += 1
-                log.warning("policy %d: dropped entity frame: %s", self.cfg.usv, exc)
+                if _decade(self.counters["bad_frames"]):  # a flood of bad input logs 1, 10, 100, ... times; the counter has all
+                    log.warning("policy %d: dropped entity frame #%d: %s", self.cfg.usv, self.counters["bad_frames"], exc)
                 continue
             if frame.usv != self.cfg.usv:
                 self.counters["foreign_frames"] += 1
@@ -172,7 +173,8 @@ class PolicyService:
                 self.decider.command(cmd.command, self.cfg.usv)
             except (ProtocolError, ValueError) as exc:
                 self.counters["bad_commands"] += 1
-                log.warning("policy %d: dropped shore command: %s", self.cfg.usv, exc)
+                if _decade(self.counters["bad_commands"]):
+                    log.warning("policy %d: dropped shore command #%d: %s", self.cfg.usv, self.counters["bad_commands"], exc)
 
     def _report(self, frame: EntityFrame, action) -> None:
         from services.shore_station.onboard import mode_from_action_flags, stamp_attachment
