@@ -174,7 +174,10 @@ def time_to_coverage_from_run(run_dir: Path) -> dict:
             if name == "charts/coverage" and int(step) > demo_steps:
                 rows.append((float(wall), int(step), float(value)))
     cov = np.array([r[2] for r in rows])
-    out = {"run": str(run_dir), "episodes": len(rows), "demo_steps": demo_steps, "wall_s_to_80pct": None, "wall_s_to_90pct": None}
+    out = {
+        "run": str(run_dir), "scenario": cfg["task"]["scenario"], "agent": cfg["model"]["agent"], "episodes": len(rows),
+        "demo_steps": demo_steps, "wall_s_to_80pct": None, "wall_s_to_90pct": None,
+    }
     for k, key in ((0.8, "wall_s_to_80pct"), (0.9, "wall_s_to_90pct")):
         for i in range(4, len(cov)):
             if cov[i - 4 : i + 1].mean() >= k:
@@ -191,8 +194,22 @@ def main() -> int:
     ap.add_argument("--encoders", default=None)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--from-run", default=None, help="also read time-to-coverage from a finished run folder (e.g. runs/simple-ggt-qmix-s0)")
+    ap.add_argument("--only-from-run", action="store_true", help="with --from-run: measure nothing else, update that entry of training.json")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    out = ROOT / "benchmarks" / "results" / "training.json"
+    if args.only_from_run:
+        if not args.from_run:
+            ap.error("--only-from-run needs --from-run RUN")
+        results = json.loads(out.read_text()) if out.exists() else {}
+        entries = [e for e in results.get("time_to_coverage_runs", []) if e["run"] != args.from_run]
+        r = time_to_coverage_from_run(Path(args.from_run))
+        results["time_to_coverage_runs"] = entries + [r]
+        print(f"from {r['run']}: {r['episodes']} learned-policy episodes (after {r['demo_steps']} demo steps); "
+              f"80 %: {r['wall_s_to_80pct']} s, 90 %: {r['wall_s_to_90pct']} s (None = not reached); best 5-episode mean {r['best_mean5_coverage']}")
+        out.write_text(json.dumps(results, indent=2) + "\n")
+        print(f"wrote {out}")
+        return 0
     from services.mixer_trainer.config import ModelConfig
 
     recipe_overrides = ModelConfig().agent_overrides
@@ -236,7 +253,6 @@ def main() -> int:
     if "time_to_coverage_from_run" in results:
         r = results["time_to_coverage_from_run"]
         print(f"\nfrom {r['run']}: {r['episodes']} episodes; 80 %: {r['wall_s_to_80pct']} s, 90 %: {r['wall_s_to_90pct']} s (None = not reached); best 5-episode mean {r['best_mean5_coverage']}")
-    out = ROOT / "benchmarks" / "results" / "training.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2) + "\n")
     print(f"\nwrote {out}")

@@ -77,7 +77,8 @@ def test_missing_actions_hit_the_deadline_and_failsafe(zenoh_router, run_name, t
     svc, th, stop, results = _start(zenoh_router, run_name, deadline_s=0.05, record=str(tmp_path / "run.mcap"))
     try:
         th.start()
-        th.join(timeout=20)
+        th.join(timeout=90)  # generous: the machine may be loaded (nothing here waits on wall time but the deadline)
+        assert not th.is_alive(), "the sim service did not finish its steps"
         assert results[0]["actions_missing"] == N * STEPS
         assert results[0]["failsafe_holds"] == N * (STEPS - 1)  # first miss keeps the last command
     finally:

@@ -115,7 +115,7 @@ class SimService:
 
     def close(self) -> None:
         if self._session is not None:
-            self._drain_recording()
+            self._settle_recording()
             for ent in self._entities:
                 ent.undeclare()
             self._session.close()
@@ -255,6 +255,22 @@ class SimService:
     def _record_time(self, t_s: float) -> float:
         """Recording time: sim time, episodes laid end to end so the log never runs backwards."""
         return self.episode * (self.scenario.episode_steps + 1) * self.scenario.dt + t_s
+
+    def _settle_recording(self, quiet_s: float = 0.25, max_s: float = 3.0) -> None:
+        """Drain the recording until nothing has arrived for `quiet_s` (at most `max_s`).
+
+        The recorder hears the sim's own publications back through the router; on a loaded
+        machine the last step's samples can still be in flight when the run ends."""
+        if self.recorder is None:
+            return
+        t_end = time.monotonic() + max_s
+        quiet_until = time.monotonic() + quiet_s
+        while time.monotonic() < min(t_end, quiet_until):
+            if not self._rec_q.empty():
+                self._drain_recording()
+                quiet_until = time.monotonic() + quiet_s
+            time.sleep(0.02)
+        self._drain_recording()
 
     def _drain_recording(self) -> None:
         if self.recorder is None:
