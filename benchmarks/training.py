@@ -194,6 +194,8 @@ def main() -> int:
     ap.add_argument("--encoders", default=None)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--from-run", default=None, help="also read time-to-coverage from a finished run folder (e.g. runs/simple-ggt-qmix-s0)")
+    ap.add_argument("--recipe", default="dqfd", help="recipe of the simple-scenario time-to-coverage run (services.mixer_trainer.config.RECIPES)")
+    ap.add_argument("--only-time-to-coverage", action="store_true", help="run only the time-to-coverage measurement; keep the rest of training.json")
     ap.add_argument("--only-from-run", action="store_true", help="with --from-run: measure nothing else, update that entry of training.json")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -212,8 +214,27 @@ def main() -> int:
         return 0
     from services.mixer_trainer.config import ModelConfig
 
+    from services.mixer_trainer.config import RECIPES
+
     recipe_overrides = ModelConfig().agent_overrides
     encoders, enc_note = load_encoders(args.encoders)
+    # simple: 4 worlds × 300 steps a round; the demo phase is 2 rounds and 500 pretraining updates, so it fits the wall budget
+    ttc_recipe = RECIPES[args.recipe] + (["task.demo_steps=2400", "algorithm.pretrain_updates=500"] if args.recipe == "dqfd" else [])
+    if args.only_time_to_coverage:
+        results = json.loads(out.read_text()) if out.exists() else {}
+        tmp = Path(tempfile.mkdtemp(prefix="bench-training-"))
+        results["time_to_coverage_simple"] = t = bench_time_to_coverage(args.wall_budget_s, encoders, ttc_recipe, tmp / "run")
+        t["recipe"] = args.recipe
+        t["overrides"] = ttc_recipe
+        shutil.rmtree(tmp, ignore_errors=True)
+        print(
+            f"simple GGT-QMIX ({args.recipe}), {t['wall_budget_s']:.0f} s wall: {t['env_steps']} env steps, {t['updates']} updates, "
+            f"{t['episodes']} learned-policy episodes; 80 %: {t['wall_s_to_80pct']}, 90 %: {t['wall_s_to_90pct']} (s; None = not reached); "
+            f"best 5-episode mean {t['best_mean5_coverage']:.3f}; boustrophedon baseline {t['baseline_boustrophedon_coverage']:.3f}"
+        )
+        out.write_text(json.dumps(results, indent=2) + "\n")
+        print(f"wrote {out}")
+        return 0
     tmp = Path(tempfile.mkdtemp(prefix="bench-training-"))
     steps = 3 if args.quick else 15
     results: dict = {"machine": {"cpus": __import__("os").cpu_count(), "torch_threads": args.threads, "python": platform.python_version()}, "encoders": enc_note}
@@ -229,7 +250,7 @@ def main() -> int:
         bench_learner(a, n, n_up, recipe_overrides, feature_dims, state_dims[n]) for a in ("mlp", "ggt", "transformer") for n in (4, 8)
     ]
     if args.wall_budget_s > 0:
-        results["time_to_coverage_simple"] = bench_time_to_coverage(args.wall_budget_s, encoders, [], tmp / "run")
+        results["time_to_coverage_simple"] = bench_time_to_coverage(args.wall_budget_s, encoders, ttc_recipe, tmp / "run")
     if args.from_run:
         results["time_to_coverage_from_run"] = time_to_coverage_from_run(Path(args.from_run))
     shutil.rmtree(tmp, ignore_errors=True)
