@@ -1,4 +1,7 @@
-"""Slow: a short real training run learns to cover better than random actions on held-out seeds."""
+"""Slow: a short real training run of the shipped recipe learns to cover better than random actions on held-out seeds.
+
+(The same budget without demonstrations, `--recipe plain`, does not: 0.089 against random's
+0.068 on these seeds, measured; see docs/training.md, recipe v1.)"""
 
 from __future__ import annotations
 
@@ -14,8 +17,12 @@ from services.perception.encoders import random_bundle
 @pytest.mark.slow
 def test_short_qmix_run_beats_random_actions_on_held_out_seeds(tmp_path):
     enc = random_bundle(0)
+    from services.mixer_trainer.config import RECIPES
+
     cfg = TrainConfig().with_overrides(
-        ['model.agent="mlp"', 'task.overrides={"episode_steps": 60}', "experiment.budget_steps=6000", "algorithm.learning_starts=500", "experiment.eval_episodes=0", "task.shards=false"]
+        RECIPES["dqfd"]
+        + ['model.agent="mlp"', 'task.overrides={"episode_steps": 60}', "experiment.budget_steps=3600", "algorithm.learning_starts=500",
+           "experiment.eval_episodes=0", "task.shards=false", "task.demo_steps=1200", "algorithm.pretrain_updates=300"]
     )
     trainer = Trainer(cfg, tmp_path, encoders=enc)
     trainer.train()
