@@ -212,9 +212,7 @@ def main() -> int:
         out.write_text(json.dumps(results, indent=2) + "\n")
         print(f"wrote {out}")
         return 0
-    from services.mixer_trainer.config import ModelConfig
-
-    from services.mixer_trainer.config import RECIPES
+    from services.mixer_trainer.config import RECIPES, ModelConfig
 
     recipe_overrides = ModelConfig().agent_overrides
     encoders, enc_note = load_encoders(args.encoders)
