@@ -33,8 +33,8 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from services.fleet.zenoh_session import free_tcp_port  # noqa: E402
 from tests.e2e import read_recording  # noqa: E402
+from tests.net import free_tcp_port  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 REALTIME_TICK_MS = 200.0  # 5 steps per wall second

@@ -26,11 +26,15 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from services.mixer_trainer.collector import record_to_step  # noqa: E402
 from services.mixer_trainer.config import AlgorithmConfig, ModelConfig  # noqa: E402
 from services.mixer_trainer.learner import Learner, agent_batch  # noqa: E402
-from services.mixer_trainer.replay import NStepAccumulator, ReplayBuffer, TransitionShape  # noqa: E402
-from services.mixer_trainer.shards import ShardReport, read_shards  # noqa: E402
+from services.mixer_trainer.replay import NStepAccumulator, ReplayBuffer  # noqa: E402
+from services.mixer_trainer.shards import read_shards  # noqa: E402
+from services.mixer_trainer.transitions import (  # noqa: E402
+    ShardReport,
+    TransitionShape,
+    record_to_step,  # noqa: E402
+)
 from services.policy.model import AgentConfig  # noqa: E402
 
 

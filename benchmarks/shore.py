@@ -38,21 +38,26 @@ sys.path.insert(0, str(ROOT))
 
 import zenoh  # noqa: E402
 
-from protocol.beacon import BEACON_BYTES, STATUS_BYTES, Mode  # noqa: E402
+from protocol.beacon import (  # noqa: E402
+    BEACON_BYTES,
+    STATUS_BYTES,
+    Mode,
+    stamp_attachment,  # noqa: E402
+)
 from protocol.keys import Keys  # noqa: E402
-from services.fleet.zenoh_session import (  # noqa: E402
+from services.policy.onboard import OnboardReporter  # noqa: E402
+from services.shore_station.fake import entity_frame as make_frame  # noqa: E402
+from services.shore_station.link import LinkParams  # noqa: E402
+from services.shore_station.service import ServiceOptions, ShoreService  # noqa: E402
+from services.shore_station.station import StationConfig  # noqa: E402
+from services.transport import (  # noqa: E402
     LEASE_MS,
     ZenohSettings,
     client_settings,
-    free_tcp_port,
     open_session,
     router_settings,
 )
-from services.shore_station.fake import entity_frame as make_frame  # noqa: E402
-from services.shore_station.link import LinkParams  # noqa: E402
-from services.shore_station.onboard import OnboardReporter, stamp_attachment  # noqa: E402
-from services.shore_station.service import ServiceOptions, ShoreService  # noqa: E402
-from services.shore_station.station import StationConfig  # noqa: E402
+from tests.net import free_tcp_port  # noqa: E402
 
 CAP_BPS = 5000.0
 TCP_IP_HEADER_B = 52  # IPv4 20 + TCP 20 + timestamps option 12

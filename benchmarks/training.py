@@ -37,8 +37,9 @@ from protocol.messages import TransitionRecord  # noqa: E402
 from services.mixer_trainer.collector import Collector  # noqa: E402
 from services.mixer_trainer.config import AlgorithmConfig, TrainConfig  # noqa: E402
 from services.mixer_trainer.learner import Learner  # noqa: E402
-from services.mixer_trainer.replay import ReplayBuffer, TransitionShape  # noqa: E402
-from services.mixer_trainer.shards import ShardReport, read_shards  # noqa: E402
+from services.mixer_trainer.replay import ReplayBuffer  # noqa: E402
+from services.mixer_trainer.shards import read_shards  # noqa: E402
+from services.mixer_trainer.transitions import ShardReport, TransitionShape  # noqa: E402
 from services.policy.model import AgentConfig, build_agent  # noqa: E402
 from services.sim.config import make_config  # noqa: E402
 from services.sim.core import BatchedSim  # noqa: E402

@@ -1,4 +1,4 @@
-"""Bit layouts of the two frames a vessel sends over the thin shore link (DESIGN §7).
+"""Bit layouts of the two frames a vessel sends over the thin shore link (docs/architecture.md §7).
 
 - **beacon** v1: 10 bytes, 1 Hz — where the vessel believes it is and where it is going.
 - **status** v1: 42 bytes, 0.1 Hz — mode, energy, coverage, policy bundle, vetoes, alarms.
@@ -12,6 +12,7 @@ short, long, corrupt or wrong-version frame and on any field outside its declare
 from __future__ import annotations
 
 import math
+import struct
 import zlib
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
@@ -341,3 +342,24 @@ def fix_time_s(seq: int, receive_time_s: float) -> float:
     """
     now = math.floor(receive_time_s)
     return float(now - ((now - int(seq)) % SEQ_MOD))
+
+
+_STAMP = struct.Struct("<d")
+
+
+def stamp_attachment(stamp_s: float) -> bytes:
+    """Zenoh attachment carrying the sim time a frame goes on air (f64 LE).
+
+    Emulation metadata, not radio payload: the link emulator sits at the shore, so it needs to
+    know when the vessel would have keyed the radio. Publish with
+    `session.put(keys.beacon(i), out.frame, attachment=stamp_attachment(out.stamp_s))`.
+    """
+    return _STAMP.pack(float(stamp_s))
+
+
+def parse_stamp_attachment(raw: bytes | None) -> float | None:
+    """Inverse of `stamp_attachment`; None when absent or malformed (the shore then uses its clock)."""
+    if raw is None or len(raw) != _STAMP.size:
+        return None
+    (v,) = _STAMP.unpack(raw)
+    return v if math.isfinite(v) else None

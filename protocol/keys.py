@@ -1,4 +1,4 @@
-"""Every Zenoh key expression of the fleet, built in one place (DESIGN §2).
+"""Every Zenoh key expression of the fleet, built in one place (docs/architecture.md §2).
 
 No service spells a key by hand: it asks `Keys(run)` for it, so renaming a key is one edit
 and a test can list every key a process may touch.

@@ -1,4 +1,4 @@
-"""Typed wire messages of the fleet (DESIGN §2). Binary via `protocol.codec`, JSON for MCAP.
+"""Typed wire messages of the fleet (docs/architecture.md §2). Binary via `protocol.codec`, JSON for MCAP.
 
 Frames: the mission's local ENU frame, metres, x east, y north, headings in radians
 counter-clockwise from east (math convention), times in sim seconds. Each message carries a
@@ -15,10 +15,6 @@ import numpy as np
 from protocol.codec import Array, message, wire
 
 # ----------------------------------------------------------------------------- constants
-
-N_ACTIONS = 9
-"""Hold, then waypoints one step ahead on E, NE, N, NW, W, SW, S, SE at cruise speed."""
-ACTION_NAMES: tuple[str, ...] = ("hold", "E", "NE", "N", "NW", "W", "SW", "S", "SE")
 
 N_TOKENS = 16
 """Entity tokens per frame: Self + up to 5 teammates + up to 10 obstacles, padded."""

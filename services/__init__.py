@@ -1,1 +1,1 @@
-"""The fleet's services: sim, perception, policy, mixer_trainer, shore_station, and the fleet CLI."""
+"""The fleet's services, floor by floor: transport, sim, perception, policy, shore_station, mixer_trainer, fleet (docs/architecture.md §10)."""

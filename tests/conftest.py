@@ -7,7 +7,8 @@ import uuid
 import pytest
 from hypothesis import settings
 
-from services.fleet.zenoh_session import client_settings, free_tcp_port, open_session, router_settings
+from services.transport import client_settings, open_session, router_settings
+from tests.net import free_tcp_port
 
 # Timing deadlines measure the machine, not the code: this suite runs on 2 shared cores.
 settings.register_profile("fleet", deadline=None)

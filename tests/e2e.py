@@ -15,7 +15,7 @@ from pathlib import Path
 
 from mcap.reader import make_reader
 
-from services.fleet.zenoh_session import free_tcp_port
+from tests.net import free_tcp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -25,6 +25,7 @@ from protocol.beacon import (
     BeaconFlag,
     Mode,
     Status,
+    crc10,
     decode_any,
     decode_beacon,
     decode_status,
@@ -114,21 +115,63 @@ def test_every_double_and_triple_bit_flip_of_a_beacon_is_rejected():
                 decode_beacon(bad.to_bytes(10, "big"))
 
 
-def test_random_beacon_corruption_detection_rate_matches_crc10():
+CRC10_ATM_CHECK = 0x199
+"""CRC-10/ATM of ASCII "123456789", from the CRC catalogue (width 10, poly 0x233, init 0, unreflected, xorout 0)."""
+
+
+def _crc10_by_division(payload: int, nbits: int) -> int:
+    """Remainder of payload(x) * x^10 divided by x^10+x^9+x^5+x^4+x+1 over GF(2): long division, not a register."""
+    rem = payload << 10
+    for i in range(nbits + 9, 9, -1):
+        if rem >> i & 1:
+            rem ^= 0x633 << (i - 10)
+    return rem
+
+
+def _accepted(frame: bytes) -> bool:
+    try:
+        decode_beacon(frame)
+    except ProtocolError:
+        return False
+    return True
+
+
+def test_crc10_gives_the_catalogue_check_value_of_crc10_atm():
+    check = int.from_bytes(b"123456789", "big")
+    assert _crc10_by_division(check, 72) == CRC10_ATM_CHECK
+    assert crc10(check, 72) == CRC10_ATM_CHECK
+
+
+@given(st.integers(0, (1 << 70) - 1))
+def test_crc10_equals_polynomial_long_division(payload):
+    assert crc10(payload, 70) == _crc10_by_division(payload, 70)
+
+
+@given(beacons)
+def test_a_beacon_is_version_1_and_ends_in_the_crc10_of_its_first_70_bits(b):
+    value = int.from_bytes(encode_beacon(b), "big")
+    assert value >> 78 == 1
+    assert value & 0x3FF == _crc10_by_division(value >> 10, 70)
+
+
+def test_of_all_1024_check_fields_only_the_crc10_is_accepted():
+    payload = int.from_bytes(encode_beacon(Beacon(3, 17, 120.5, 88.0, 1.0, 2.4, 1.1, BeaconFlag.NAV_OK)), "big") >> 10
+    accepted = [c for c in range(1 << 10) if _accepted(((payload << 10) | c).to_bytes(BEACON_BYTES, "big"))]
+    assert accepted == [_crc10_by_division(payload, 70)]
+
+
+def test_a_random_frame_is_accepted_exactly_when_its_version_and_crc10_hold():
     rng = random.Random(0)
-    good = encode_beacon(Beacon(3, 17, 120.5, 88.0, 1.0, 2.4, 1.1, BeaconFlag.NAV_OK))
-    n, accepted = 20000, 0
-    for _ in range(n):
-        bad = bytes(rng.getrandbits(8) for _ in range(10))
-        if bad == good:
-            continue
-        try:
-            decode_beacon(bad)
-            accepted += 1
-        except ProtocolError:
-            pass
-    # A random 10-byte frame passes only with version 1 (1/4) and a matching CRC (1/1024): ~1/4096.
-    assert accepted / n < 3 / 4096
+    accepted = 0
+    for i in range(4000):
+        value = rng.getrandbits(80)
+        if i % 2:  # half get version 1 and a correct check field, so both answers are exercised
+            payload = (1 << 68) | rng.getrandbits(68)
+            value = (payload << 10) | _crc10_by_division(payload, 70)
+        want = value >> 78 == 1 and value & 0x3FF == _crc10_by_division(value >> 10, 70)
+        assert _accepted(value.to_bytes(BEACON_BYTES, "big")) == want, f"frame {value:#022x}"
+        accepted += want
+    assert 2000 <= accepted < 2000 + 8  # the random half pass only by a 1-in-4096 chance
 
 
 @settings(max_examples=30)

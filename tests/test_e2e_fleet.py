@@ -17,7 +17,7 @@ from protocol.codec import HEADER
 from protocol.keys import SENSOR_STREAMS, Keys
 from protocol.messages import Action, Nav
 from services.fleet.isolation import isolation_violations, router_declarations
-from services.fleet.zenoh_session import ZenohSettings, open_session
+from services.transport import ZenohSettings, open_session
 from tests.e2e import ROOT, FleetRun, read_recording, wait_for
 
 N_USV, STEPS = 2, 150  # real time at 5 steps/s: 30 s of wall time

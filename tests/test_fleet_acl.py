@@ -10,7 +10,7 @@ import zenoh
 
 from protocol.keys import Keys
 from services.fleet.acl import credentials, write_deploy_files
-from services.fleet.zenoh_session import free_tcp_port
+from tests.net import free_tcp_port
 
 SECRET = "test-secret"
 
@@ -75,7 +75,7 @@ def test_unauthenticated_and_wrong_password_clients_get_nothing(acl_router):
 
 def test_health_check_sees_own_token_under_acl(acl_router):
     from services.fleet.health import alive
-    from services.fleet.zenoh_session import ZenohSettings
+    from services.transport import ZenohSettings
 
     keys, creds = Keys("acl"), credentials(8, SECRET)
     usv3 = _client(acl_router, "usv3", creds["usv3"])

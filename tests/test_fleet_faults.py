@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from services.fleet.faults import FaultFileError, load_faults, parse_faults
+from protocol.faults import FaultFileError, load_faults, parse_faults
 
 GOOD = {
     "faults": [

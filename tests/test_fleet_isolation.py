@@ -9,7 +9,7 @@ import zenoh
 
 from protocol.keys import Keys
 from services.fleet.isolation import isolation_violations, router_declarations
-from services.fleet.zenoh_session import ZenohSettings, client_settings, open_session, process_zid
+from services.transport import ZenohSettings, client_settings, open_session, process_zid
 
 
 def _as(endpoint: str, name: str) -> zenoh.Session:

@@ -7,10 +7,10 @@ import numpy as np
 from protocol import decode, encode
 from protocol.keys import Keys
 from protocol.messages import Camera, Clock, EntityFrame, Nav, Radar, Sonar
-from services.fleet.zenoh_session import client_settings
 from services.perception.encoders import EncoderConfig, random_bundle
 from services.perception.pipeline import PerceptionPipeline
 from services.perception.service import PerceptionService, PerceptionServiceConfig
+from services.transport import client_settings
 
 SMALL = EncoderConfig(resnet_width=8, vision_dim=16, sonar_dim=8, state_dim=8, pointnet_widths=(16, 32), state_hidden=16)
 

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from protocol.messages import ACTION_NAMES, ActionFlag, Command, StreamFlag, TokenType
+from protocol.actions import ACTION_NAMES
+from protocol.messages import ActionFlag, Command, StreamFlag, TokenType
 from services.policy.decide import (
     COUNTERS,
     BaselinePolicy,

@@ -19,11 +19,11 @@ from protocol import decode, encode
 from protocol.beacon import decode_status
 from protocol.keys import Keys
 from protocol.messages import Action, ActionFlag, Command, ShoreCommand
-from services.fleet.zenoh_session import client_settings
 from services.policy.bundle import Registry
 from services.policy.cli import control
 from services.policy.model import AgentConfig, build_agent
 from services.policy.service import PolicyService, PolicyServiceConfig
+from services.transport import client_settings
 from tests.policy_frames import DIMS, SPEC, make_frame
 
 REPO = Path(__file__).resolve().parents[1]

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import math
 import struct
 
+import jsonschema
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -23,10 +27,9 @@ def _scalar(kind: str):
         return st.integers(lo, hi)
     if kind == "bool":
         return st.booleans()
-    if kind == "f32":
-        return st.floats(width=32, allow_nan=True)
-    if kind == "f64":
-        return st.floats(allow_nan=True)
+    if kind in ("f32", "f64"):
+        # Plain floats turn up NaN or infinity in few messages; JSON maps those, so draw them often.
+        return st.floats(width=32 if kind == "f32" else 64) | st.sampled_from([math.nan, math.inf, -math.inf, -0.0])
     if kind == "str":
         return st.text(max_size=40)
     raise AssertionError(kind)
@@ -61,14 +64,27 @@ def test_every_message_round_trips_binary(msg):
 @settings(max_examples=150, suppress_health_check=[HealthCheck.too_slow])
 @given(ANY_MESSAGE)
 def test_every_message_round_trips_json_and_matches_its_schema(msg):
-    jsonschema = pytest.importorskip("jsonschema")
-    obj = to_json(msg)
+    obj = json.loads(json.dumps(to_json(msg), allow_nan=False))
     jsonschema.validate(obj, json_schema(type(msg)))
     back = from_json(type(msg), obj)
-    # JSON carries non-finite floats as null; everything else is exact.
-    assert encode(back) == encode(msg) or any(
-        isinstance(getattr(msg, n), float) and not np.isfinite(getattr(msg, n)) for n, _ in msg.SPEC.fields
-    )
+    # JSON has no NaN or Infinity: a non-finite scalar travels as null and comes back as NaN.
+    # Everything else, arrays' NaNs included (raw bytes), comes back bit for bit.
+    floats = [n for n, k in msg.SPEC.fields if k in ("f32", "f64")]
+    non_finite = {n: math.nan for n in floats if not math.isfinite(getattr(msg, n))}
+    assert all(obj[n] is None for n in non_finite)
+    want = dataclasses.replace(msg, **non_finite)
+    assert back == want
+    assert encode(back) == encode(want)
+
+
+def test_json_carries_non_finite_scalars_as_null_and_reads_them_back_as_nan():
+    nav = Nav(usv=1, seq=1, stamp_s=-0.0, x=math.nan, y=math.inf, heading=-math.inf, speed=0, vx=0, vy=0, energy=1,
+              gps_valid=True)  # fmt: skip
+    obj = to_json(nav)
+    assert (obj["x"], obj["y"], obj["heading"]) == (None, None, None)
+    back = from_json(Nav, json.loads(json.dumps(obj, allow_nan=False)))
+    assert math.isnan(back.x) and math.isnan(back.y) and math.isnan(back.heading)
+    assert math.copysign(1.0, back.stamp_s) == -1.0 and (back.speed, back.energy) == (0.0, 1.0)
 
 
 @settings(max_examples=400)

@@ -11,10 +11,10 @@ from schemathesis.specs.openapi.checks import positive_data_acceptance
 from protocol.beacon import Mode
 from protocol.codec import decode
 from protocol.messages import Command, ShoreCommand
+from services.policy.onboard import OnboardReporter
 from services.shore_station.api import create_app
 from services.shore_station.fake import entity_frame as make_frame
 from services.shore_station.fake import fed_station
-from services.shore_station.onboard import OnboardReporter
 
 
 @pytest.fixture

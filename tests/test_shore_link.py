@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from services.shore_station.link import FaultEvent, Link, LinkBank, LinkParams, parse_faults
+from protocol.faults import FaultFileError, load_faults, parse_faults
+from services.shore_station.link import FaultEvent, Link, LinkBank, LinkParams, link_events
 
+ROOT = Path(__file__).resolve().parents[1]
 FAST = dict(bandwidth_bps=1e6, overhead_bytes=0, queue_bytes=10_000, latency_s=0.0, jitter_s=0.0)
 
 
@@ -71,7 +75,11 @@ def test_seeded_replay_is_identical_and_seeds_differ():
 
     def trace(seed):
         bank = LinkBank(n_usv=2, params=params, seed=seed)
-        for ev in parse_faults("events:\n - {at: 50, usv: 1, cut_s: 30}\n - {at: 100, usv: all, set: {loss: 0.3}}\n"):
+        scenario = {"faults": [
+            {"at_s": 50, "kind": "link_cut", "usv": 1, "duration_s": 30},
+            *({"at_s": 100, "kind": "link_degrade", "usv": u, "duration_s": 200, "loss": 0.3} for u in (0, 1)),
+        ]}  # fmt: skip
+        for ev in link_events(parse_faults(scenario)):
             bank.apply(ev)
         out = []
         for k in range(300):
@@ -111,13 +119,25 @@ def test_scheduled_change_and_restore_apply_at_their_sim_time():
 
 
 def test_bad_fault_files_say_what_is_wrong():
-    with pytest.raises(ValueError, match="unknown link parameter"):
-        parse_faults("- {at: 1, usv: 0, set: {lossy: 0.1}}")
-    with pytest.raises(ValueError, match="probability"):
-        parse_faults("- {at: 1, usv: 0, set: {loss: 1.5}}")
-    with pytest.raises(ValueError, match="needs 'at'"):
-        parse_faults("- {usv: 0, cut_s: 3}")
-    with pytest.raises(ValueError, match="does nothing"):
-        parse_faults("- {at: 3, usv: 0}")
+    def degrade(**link):
+        return link_events(parse_faults({"faults": [{"at_s": 1, "kind": "link_degrade", "usv": 0, "duration_s": 5, **link}]}))
+
+    with pytest.raises(FaultFileError, match="unknown field"):
+        degrade(lossy=0.1)
+    with pytest.raises(FaultFileError, match="link_degrade usv 0 for 5 s at t=1 s: .*probability"):
+        degrade(loss=1.5)
+    with pytest.raises(FaultFileError, match="lacks at_s"):
+        link_events(parse_faults({"faults": [{"kind": "link_cut", "usv": 0, "duration_s": 3}]}))
+    with pytest.raises(FaultFileError, match="sets none of"):
+        degrade()
     with pytest.raises(ValueError, match="direction"):
         LinkBank(1).apply(FaultEvent(at_s=0, usv=0, direction="sideways", cut_s=1))
+
+
+def test_the_shore_reads_the_fleets_fault_files():
+    faults = link_events(load_faults(ROOT / "examples" / "faults.yaml"))
+    assert [(ev.at_s, ev.usv, ev.cut_s, ev.set, ev.restore) for ev in faults] == [
+        (60.0, 2, 30.0, {}, False),
+        (90.0, 1, None, {"loss": 0.3, "bandwidth_bps": 1200.0}, False),
+        (150.0, 1, None, {}, True),
+    ]

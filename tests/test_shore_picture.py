@@ -7,10 +7,11 @@ import math
 import numpy as np
 
 from protocol.beacon import Mode, decode_beacon, decode_status
+from protocol.faults import parse_faults
 from protocol.messages import StreamFlag, Truth
+from services.policy.onboard import OnboardReporter
 from services.shore_station.fake import entity_frame as make_frame
-from services.shore_station.link import LinkBank, LinkParams, parse_faults
-from services.shore_station.onboard import OnboardReporter
+from services.shore_station.link import LinkBank, LinkParams, link_events
 from services.shore_station.picture import FleetPicture, PictureConfig
 
 
@@ -60,7 +61,7 @@ def _drive(bank: LinkBank, picture: FleetPicture, n_usv: int, t_end: float, prob
 
 def test_link_cut_for_30_s_turns_a_vessel_stale_then_lost_then_live_again():
     bank = LinkBank(n_usv=2, params=LinkParams(), seed=0)
-    for ev in parse_faults("- {at: 40, usv: 1, cut_s: 30}"):
+    for ev in link_events(parse_faults({"faults": [{"at_s": 40, "kind": "link_cut", "usv": 1, "duration_s": 30}]})):
         bank.apply(ev)
     picture = FleetPicture(PictureConfig(), n_usv=2)
     states = {}
@@ -77,7 +78,7 @@ def test_link_cut_for_30_s_turns_a_vessel_stale_then_lost_then_live_again():
 
 def test_uncertainty_circle_grows_while_stale_and_contains_the_truth():
     bank = LinkBank(n_usv=1, params=LinkParams(), seed=1)
-    bank.apply(parse_faults("- {at: 20, usv: 0, cut_s: 30}")[0])
+    bank.apply(link_events(parse_faults({"faults": [{"at_s": 20, "kind": "link_cut", "usv": 0, "duration_s": 30}]}))[0])
     picture = FleetPicture(PictureConfig(), n_usv=1)
     radii = []
 

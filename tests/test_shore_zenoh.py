@@ -9,16 +9,16 @@ import urllib.request
 
 import zenoh
 
-from protocol.beacon import Mode
+from protocol.beacon import Mode, stamp_attachment
 from protocol.codec import decode, encode
 from protocol.keys import Keys
 from protocol.messages import Clock, Command, ShoreCommand
-from services.fleet.zenoh_session import client_settings
+from services.policy.onboard import OnboardReporter
 from services.shore_station.fake import entity_frame as make_frame
 from services.shore_station.link import LinkParams
-from services.shore_station.onboard import OnboardReporter, stamp_attachment
 from services.shore_station.service import ServiceOptions, ShoreService
 from services.shore_station.station import StationConfig
+from services.transport import client_settings
 
 
 def test_fake_vessel_beacons_over_a_router_reach_the_picture_and_commands_come_back(zenoh_router, zenoh_client, run_name):

@@ -14,10 +14,10 @@ from mcap.reader import make_reader
 from protocol import decode, encode
 from protocol.keys import Keys
 from protocol.messages import Action, Clock, Nav, Truth
-from services.fleet.zenoh_session import client_settings
 from services.sim.config import make_config
 from services.sim.lockstep import ActionBook, SensorFaults
 from services.sim.service import SimService, SimServiceConfig
+from services.transport import client_settings
 
 N = 2
 STEPS = 6

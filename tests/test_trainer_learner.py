@@ -8,7 +8,7 @@ import torch
 
 from services.mixer_trainer.config import AlgorithmConfig, TrainConfig
 from services.mixer_trainer.learner import Learner, agent_batch, beta_at, epsilon_at
-from services.mixer_trainer.replay import TransitionShape
+from services.mixer_trainer.transitions import TransitionShape
 from services.policy.model import AgentConfig
 
 N, S = 3, 6

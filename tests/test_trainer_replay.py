@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from services.mixer_trainer.replay import FRAME_COLUMNS, NStepAccumulator, ReplayBuffer, SumTree, TransitionShape
+from services.mixer_trainer.replay import NStepAccumulator, ReplayBuffer, SumTree
+from services.mixer_trainer.transitions import FRAME_COLUMNS, TransitionShape
 
 SHAPE = TransitionShape(n_agents=2, feature_dim=3, state_dim=4, crop_size=2)
 

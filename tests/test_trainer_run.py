@@ -137,8 +137,8 @@ def test_preloading_a_runs_shards_rebuilds_its_replay(reference_run, tmp_path, e
 
 
 def test_live_recorder_records_are_training_input(tmp_path, encoders):
-    from services.mixer_trainer.collector import record_from_frames
     from services.mixer_trainer.shards import ShardWriter
+    from services.mixer_trainer.transitions import record_from_frames
     from services.perception.pipeline import BatchedPerception
     from services.sim.config import make_config
     from services.sim.core import BatchedSim

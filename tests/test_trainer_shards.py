@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ast
+import dataclasses
 import json
 import logging
 import subprocess
@@ -14,6 +16,7 @@ from mcap.writer import CompressionType, Writer
 
 from protocol.codec import encode, json_schema, to_json
 from protocol.messages import N_KIN, N_TOKENS, TransitionRecord
+from services.mixer_trainer.replay import NStepAccumulator, ReplayBuffer
 from services.mixer_trainer.shards import (
     MESSAGE_ENCODING,
     SCHEMA_NAME,
@@ -22,6 +25,7 @@ from services.mixer_trainer.shards import (
     read_shard,
     read_shards,
 )
+from services.mixer_trainer.transitions import FRAME, NEXT, TransitionShape, is_demo_bundle, record_to_step
 
 
 def make_record(i: int, n: int = 3, f: int = 8, s: int = 5) -> TransitionRecord:
@@ -196,3 +200,46 @@ def test_foreign_channel_is_skipped_and_json_channel_is_read(tmp_path):
     got = list(read_shards([tmp_path], report))
     assert got == [make_record(i) for i in range(3)]
     assert report.foreign == 2 and report.files == 1
+
+
+def test_a_shard_record_fills_exactly_the_replays_columns(tmp_path):
+    write_shard(tmp_path / "a.mcap", n=10)
+    shape = TransitionShape(n_agents=3, feature_dim=8, state_dim=5, crop_size=4)
+    buf, acc = ReplayBuffer(shape, capacity=10), NStepAccumulator(n_envs=1, n_step=3, gamma=0.9)
+    for rec in read_shard(tmp_path / "a.mcap"):
+        rows = acc.push(record_to_step(rec))
+        if rows:
+            assert set(rows) == set(shape.columns())
+            assert {k: v.shape[1:] for k, v in rows.items()} == {k: s for k, (s, _) in shape.columns().items()}
+            buf.add(rows)
+    assert len(buf) == 10  # the last record is terminal: every start of the episode became a row
+    record_frame_fields = {col.record for col in FRAME.values()} | {NEXT + name for name in FRAME}
+    assert record_frame_fields <= {f.name for f in dataclasses.fields(TransitionRecord)}
+
+
+def test_a_record_is_a_demonstration_iff_its_policy_tag_starts_with_baseline():
+    for tag, demo in [("baseline:frontier", True), ("training:run", False), ("live", False), ("ggt-qmix@baseline:x", False)]:
+        rec = dataclasses.replace(make_record(0), bundle=tag)
+        assert is_demo_bundle(tag) == demo and record_to_step(rec)["demo"].tolist() == [demo]
+
+
+def test_trainer_modules_import_each_other_without_a_cycle():
+    package = Path(__file__).resolve().parents[1] / "services" / "mixer_trainer"
+    graph = {}
+    for path in package.glob("*.py"):
+        deps = set()
+        for node in ast.walk(ast.parse(path.read_text())):  # lazy imports inside functions count too
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("services.mixer_trainer."):
+                deps.add(node.module.split(".")[2])
+        graph[path.stem] = deps - {path.stem}
+    done: set[str] = set()
+
+    def visit(mod: str, chain: tuple[str, ...]) -> None:
+        assert mod not in chain, f"import cycle: {' -> '.join((*chain, mod))}"
+        if mod not in done:
+            for dep in graph.get(mod, ()):
+                visit(dep, (*chain, mod))
+            done.add(mod)
+
+    for mod in graph:
+        visit(mod, ())

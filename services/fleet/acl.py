@@ -1,4 +1,4 @@
-"""Access control of the fleet router: per-vessel credentials and an ACL (DESIGN §2).
+"""Access control of the fleet router: per-vessel credentials and an ACL (docs/architecture.md §2).
 
 Vessel i's processes (perception-i, policy-i) log in as `usv<i>` and may only:
 subscribe to their own sensor streams, entity frames, shore commands, policy control and

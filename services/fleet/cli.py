@@ -15,7 +15,7 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "up": ("services.fleet.up", "start the whole twin on this machine (router, sim, per-vessel processes, shore station)"),
     "test": ("services.fleet.testcmd", "run the test suite (default: everything not marked slow)"),
-    "sim": ("services.sim.cli", "run episodes of the batched simulator with a policy; print metrics, save plots"),
+    "sim": ("services.policy.sim_cli", "run episodes of the batched simulator with a policy; print metrics, save plots"),
     "perception": ("services.perception.cli", "perception tools: pretrain the encoders, inspect frames"),
     "policy": ("services.policy.cli", "policy bundles: list, inspect, live swap and rollback on a running fleet"),
     "train": ("services.mixer_trainer.cli", "train a policy with centralised QMIX/VDN/IQL"),
@@ -42,12 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as exc:
-            if exc.name and module.startswith(exc.name):
-                continue  # that part of the twin is not built yet
-            raise
+        mod = importlib.import_module(module)
         p = sub.add_parser(name, help=help_text, description=help_text, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
         mod.add_arguments(p)
         p.set_defaults(_module=mod)

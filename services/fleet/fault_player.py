@@ -17,9 +17,9 @@ from dataclasses import dataclass, field
 import zenoh
 
 from protocol import ProtocolError, decode
+from protocol.faults import Fault
 from protocol.keys import Keys
 from protocol.messages import Clock
-from services.fleet.faults import Fault
 from services.fleet.supervisor import Supervisor
 
 

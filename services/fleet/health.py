@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 
 from protocol.keys import Keys
-from services.fleet.zenoh_session import ZenohSettings, open_session
+from services.transport import ZenohSettings, open_session
 
 
 def alive(settings: ZenohSettings, key: str, timeout_s: float = 2.0) -> bool:

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import zenoh
 
 from protocol.keys import Keys
-from services.fleet.zenoh_session import parse_process_zid
+from services.transport import parse_process_zid
 
 
 @dataclass(frozen=True)

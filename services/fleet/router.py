@@ -13,7 +13,7 @@ import threading
 
 import zenoh
 
-from services.fleet.zenoh_session import make_config, router_settings
+from services.transport import make_config, router_settings
 
 
 def main(argv: list[str] | None = None) -> int:

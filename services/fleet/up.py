@@ -16,11 +16,13 @@ from dataclasses import replace
 from pathlib import Path
 
 from services.fleet.topology import FleetOptions, default_bundle, fleet_topology
+from services.sim.config import SCENARIOS, add_scenario_arguments, scenario_from_args
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", default="complex", choices=("simple", "complex"), help="scenario (DESIGN §4)")
-    p.add_argument("--n-usv", type=int, default=None, help="vessels (default: the scenario's: simple 4, complex 8)")
+    add_scenario_arguments(p)
+    default_n = ", ".join(f"{name} {cfg.n_usv}" for name, cfg in sorted(SCENARIOS.items()))
+    p.add_argument("--n-usv", type=int, default=None, help=f"vessels (default: the scenario's: {default_n})")
     p.add_argument("--bundle", default=None,
                    help="policy bundle NAME@VERSION for every vessel, or baseline:frontier (default: ggt-qmix-<scenario>@latest)")
     p.add_argument("--mode", default="realtime", choices=("realtime", "lockstep"), help="sim clock")
@@ -37,14 +39,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--faults", default=None, metavar="FILE", help="fault scenario file (YAML) to play during the run")
     p.add_argument("--no-shore", action="store_true", help="do not start the shore station")
     p.add_argument("--vessel-routers", action="store_true", help="a Zenoh router per vessel (on by default when --faults cuts a vessel)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="K=V", help="scenario override, e.g. current_speed=0.8")
     p.add_argument("--dry-run", action="store_true", help="print the topology as JSON and exit")
 
 
 def options_from_args(args: argparse.Namespace) -> FleetOptions:
-    n_usv = args.n_usv
-    if n_usv is None:
-        n_usv = {"simple": 4, "complex": 8}[args.scenario]
+    n_usv = args.n_usv if args.n_usv is not None else scenario_from_args(args).n_usv
     overrides = list(args.overrides)
     if args.n_usv is not None:
         overrides.append(f"n_usv={n_usv}")
@@ -52,7 +51,7 @@ def options_from_args(args: argparse.Namespace) -> FleetOptions:
     faults = str(Path(args.faults).resolve()) if args.faults else None
     vessel_routers = bool(args.vessel_routers)
     if faults:
-        from services.fleet.faults import load_faults
+        from protocol.faults import load_faults
 
         vessel_routers |= any(f.kind == "vessel_cut" for f in load_faults(faults, n_usv))
     return FleetOptions(
@@ -80,11 +79,9 @@ def check_bundle(ref: str) -> str | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from services.fleet.faults import FaultFileError
-
     try:
         opts = replace(options_from_args(args), python=sys.executable)
-    except FaultFileError as exc:
+    except ValueError as exc:  # a bad --set override or fault file (FaultFileError)
         print(f"fleet up: {exc}", file=sys.stderr)
         return 2
     problem = check_bundle(opts.bundle)
@@ -99,11 +96,11 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps([{"name": s.name, "argv": s.argv("python")} for s in specs], indent=2))
         return 0
 
+    from protocol.faults import load_faults
     from protocol.keys import Keys
     from services.fleet.fault_player import FaultPlayer
-    from services.fleet.faults import load_faults
     from services.fleet.supervisor import Supervisor
-    from services.fleet.zenoh_session import ZenohSettings, open_session, router_settings
+    from services.transport import ZenohSettings, open_session, router_settings
 
     log_dir = Path("runs") / opts.run / "logs"
     router = open_session(router_settings(opts.router))

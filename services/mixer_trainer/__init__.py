@@ -1,5 +1,8 @@
 """Centralised, offline training of the fleet's policy: shards, replay, mixers, learner, CLI.
 
-The trainer never sits in the live loop (DESIGN §3): it reads transition shards, learns
-with a QMIX/VDN/IQL mixer over per-agent Q-values and publishes policy bundles.
+One job: learn per-vessel Q-networks with a QMIX/VDN/IQL mixer from transition shards and
+publish policy bundles. The trainer never sits in the live loop (docs/architecture.md §3).
+Public seam: `./fleet train` / `./fleet eval` (`cli.py`, `eval_cli.py`), the shard format
+(`transitions.py` owns the columns; `shards.py` reads and writes them) and
+`evaluation.run_episodes`, the held-out evaluation through the real perception path.
 """

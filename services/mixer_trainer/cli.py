@@ -16,9 +16,11 @@ import sys
 import time
 from pathlib import Path
 
+from services.sim.config import add_scenario_arguments
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", default="simple", help="scenario name (services.sim.config)")
+    add_scenario_arguments(p, default="simple", overrides=False)
     p.add_argument("--agent", default="ggt", help="agent variant (services.policy.model.VARIANTS)")
     p.add_argument("--mixer", default="qmix", choices=("qmix", "vdn", "iql"))
     p.add_argument("--seed", type=int, default=0)
@@ -123,7 +125,8 @@ def run(args: argparse.Namespace) -> int:
 
 def evaluation_card(trainer) -> dict:
     """Greedy held-out episodes of the trained agent, as stored in the bundle."""
-    from services.mixer_trainer.evaluation import greedy_actions, run_episodes, summarize
+    from services.mixer_trainer.evaluation import METRICS, greedy_actions, run_episodes
+    from services.sim.metrics import summarise
 
     ex = trainer.cfg.experiment
     seeds = list(range(ex.eval_seed, ex.eval_seed + ex.eval_episodes))
@@ -134,7 +137,7 @@ def evaluation_card(trainer) -> dict:
         "scenario": trainer.cfg.task.scenario,
         "seeds": seeds,
         "policy": "greedy (argmax Q), no shield",
-        "summary": summarize(rows),
+        "summary": summarise(rows, METRICS),
         "episodes": rows,
         "eval_wall_s": round(time.perf_counter() - t0, 1),
         "train_env_steps": trainer.env_steps,

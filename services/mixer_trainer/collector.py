@@ -1,4 +1,4 @@
-"""Batched ε-greedy collection with the services' own library code, in-process (DESIGN §3).
+"""Batched ε-greedy collection with the services' own library code, in-process (docs/architecture.md §3).
 
 `BatchedSim` (E worlds) → sensor messages → `BatchedPerception` (frozen encoders, one call
 for all E·N vessels) → entity frames → the policy agent (one call) → ε-greedy actions →
@@ -20,39 +20,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from protocol.messages import N_ACTIONS, EntityFrame, TransitionRecord
+from protocol.actions import N_ACTIONS
+from services.mixer_trainer.learner import agent_batch
 from services.mixer_trainer.shards import ShardWriter
+from services.mixer_trainer.transitions import frames_to_arrays, is_demo_bundle, stacked_record, step_columns
 from services.perception.pipeline import BatchedPerception
-from services.policy.model import batch_from_arrays
 
 QFunction = Callable[[dict[str, torch.Tensor]], torch.Tensor]
 """Agent input dict of M frames → Q-values (M, 9)."""
-
-
-def frames_to_arrays(frames: list[EntityFrame], n_envs: int, n_agents: int) -> dict[str, np.ndarray]:
-    """Stack E·N entity frames (k = e·N + i) into (E, N, ...) columns: features, kinematics, mask, crop, flags."""
-    def stack(get):
-        a = np.stack([get(f) for f in frames])
-        return a.reshape(n_envs, n_agents, *a.shape[1:])
-
-    return {
-        "features": stack(lambda f: f.features).astype(np.float32),
-        "kinematics": stack(lambda f: f.kinematics).astype(np.float32),
-        "mask": stack(lambda f: f.mask).astype(bool),
-        "crop": stack(lambda f: f.coverage_crop).astype(np.float32),
-        "flags": stack(lambda f: np.uint16(f.flags)),
-    }
-
-
-def arrays_to_agent_batch(obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-    """(E, N, ...) frame columns → the agent's input dict over E·N frames."""
-    e, n = obs["features"].shape[:2]
-    return batch_from_arrays(
-        obs["features"].reshape(e * n, -1),
-        obs["kinematics"].reshape(e * n, *obs["kinematics"].shape[2:]),
-        obs["mask"].reshape(e * n, -1),
-        obs["crop"].reshape(e * n, *obs["crop"].shape[2:]),
-    )
 
 
 def epsilon_greedy(q_MA: np.ndarray, epsilon: float, rng: np.random.Generator) -> np.ndarray:
@@ -65,7 +40,7 @@ def epsilon_greedy(q_MA: np.ndarray, epsilon: float, rng: np.random.Generator) -
 
 @dataclass
 class StepOut:
-    """One collection step: 1-step transitions of every world (use `live_E`), finished episodes."""
+    """One collection step: 1-step transitions of every world (`transitions.step_columns`; use `live_E`), finished episodes."""
 
     transitions: dict[str, np.ndarray]
     live_E: np.ndarray
@@ -98,8 +73,10 @@ class Collector:
         self.shard_records = shard_records
         self.bundle_tag = bundle_tag
         self._writer: ShardWriter | None = None
-        self._shard_index = 0
+        self.shard_index = 0
+        """Index of the next shard file this collector opens (`shard_path`); a checkpoint saves it, resume restores it."""
         self.episode_id = 0
+        """Id of the next episode to begin; a checkpoint saves it, resume restores it."""
         self.obs: dict[str, np.ndarray] = {}
 
     # ------------------------------------------------------------------ episodes
@@ -116,9 +93,7 @@ class Collector:
     def _observe(self) -> dict[str, np.ndarray]:
         msgs = [m for b in range(self.n_envs) for m in self.sim.sensor_messages_batch(b)]
         frames = self.perception.step(float(self.sim.time_s), msgs)
-        obs = frames_to_arrays(frames, self.n_envs, self.n_agents)
-        obs["state"] = self.sim.global_state()
-        return obs
+        return frames_to_arrays(frames, self.sim.global_state(), self.n_envs, self.n_agents)
 
     def step(self, q_fn: QFunction, epsilon: float, rng: np.random.Generator, actions_EN: np.ndarray | None = None) -> StepOut:
         """Act in every world, step, observe; transitions of the worlds that were live.
@@ -127,17 +102,13 @@ class Collector:
         obs = self.obs
         if actions_EN is None:
             with torch.no_grad():
-                q = q_fn(arrays_to_agent_batch(obs)).numpy()
+                q = q_fn(agent_batch(obs)).numpy()
             actions_EN = epsilon_greedy(q, epsilon, rng).reshape(self.n_envs, self.n_agents)
         res = self.sim.step(actions_EN.astype(np.int64))
         nxt = self._observe()
         live = self.live_E.copy()
-        tr = {k: obs[k] for k in ("features", "kinematics", "mask", "crop", "state")}
-        tr.update({f"next_{k}": nxt[k] for k in ("features", "kinematics", "mask", "crop", "state")})
-        tr["actions"] = actions_EN.astype(np.uint8)
-        tr["reward"] = res.reward_B.astype(np.float32)
-        tr["done"] = res.done_B.astype(bool)
-        tr["truncated"] = res.truncated_B.astype(bool)
+        demo_E = np.full(self.n_envs, is_demo_bundle(self.bundle_tag))
+        tr = step_columns(obs, nxt, actions_EN, res.reward_B, res.done_B, res.truncated_B, demo_E)
         self.returns_E += np.where(live, res.reward_B, 0.0)
         if self.shard_dir is not None:
             self._write_shards(obs, nxt, tr, live)
@@ -155,10 +126,10 @@ class Collector:
             if self._writer is None or self._writer.count >= self.shard_records:
                 self.close()
                 self._writer = ShardWriter(
-                    self.shard_dir / f"shard-{self._shard_index:05d}.mcap",
+                    self.shard_path(self.shard_index),
                     metadata={"scenario": self.cfg.name, "n_usv": str(self.n_agents), "feature_spec": self.feature_spec.id},
                 )
-                self._shard_index += 1
+                self.shard_index += 1
             self._writer.write(
                 stacked_record(
                     obs, nxt, int(e), episode=int(self.episode_ids[e]), step=int(self.sim.step_index - 1), bundle=self.bundle_tag,
@@ -167,63 +138,11 @@ class Collector:
                 )
             )
 
+    def shard_path(self, index: int) -> Path:
+        """The file of this run's shard number `index`."""
+        return self.shard_dir / f"shard-{index:05d}.mcap"
+
     def close(self) -> None:
         if self._writer is not None:
             self._writer.close()
             self._writer = None
-
-
-def stacked_record(
-    obs: dict[str, np.ndarray], nxt: dict[str, np.ndarray], e: int, *, episode: int, step: int, bundle: str,
-    feature_spec: str, actions_N: np.ndarray, reward: float, done: bool, truncated: bool,
-) -> TransitionRecord:
-    """World e's transition from (E, N, ...) frame columns (`frames_to_arrays` + `state`)."""
-    return TransitionRecord(
-        episode=episode, step=step, bundle=bundle, feature_spec=feature_spec, reward=reward, done=done, truncated=truncated,
-        actions=np.asarray(actions_N, np.uint8),
-        obs_features=obs["features"][e], obs_kinematics=obs["kinematics"][e], obs_mask=obs["mask"][e],
-        obs_flags=obs["flags"][e], obs_crop=obs["crop"][e], state=obs["state"][e],
-        next_features=nxt["features"][e], next_kinematics=nxt["kinematics"][e], next_mask=nxt["mask"][e],
-        next_flags=nxt["flags"][e], next_crop=nxt["crop"][e], next_state=nxt["state"][e],
-    )
-
-
-def record_from_frames(
-    frames: list[EntityFrame], next_frames: list[EntityFrame], state_S: np.ndarray, next_state_S: np.ndarray, actions_N: np.ndarray,
-    reward: float, done: bool, truncated: bool, episode: int, step: int, bundle: str,
-) -> TransitionRecord:
-    """A live recorder's transition (`./fleet up --record`): the N vessels' frames of one step and the next."""
-    n = len(frames)
-    obs, nxt = frames_to_arrays(frames, 1, n), frames_to_arrays(next_frames, 1, n)
-    obs["state"], nxt["state"] = np.asarray(state_S, np.float32)[None], np.asarray(next_state_S, np.float32)[None]
-    return stacked_record(
-        obs, nxt, 0, episode=episode, step=step, bundle=bundle, feature_spec=frames[0].feature_spec, actions_N=actions_N,
-        reward=reward, done=done, truncated=truncated,
-    )
-
-
-def is_demo_bundle(bundle: str) -> bool:
-    """A record acted by a classical planner (`baseline:NAME`, in training or a live recording) is a demonstration."""
-    return bundle.startswith("baseline:")
-
-
-def record_to_step(rec: TransitionRecord) -> dict[str, np.ndarray]:
-    """A shard record as a one-env step for `NStepAccumulator.push` (leading dim 1)."""
-    out = {
-        "features": rec.obs_features,
-        "kinematics": rec.obs_kinematics,
-        "mask": rec.obs_mask,
-        "crop": rec.obs_crop,
-        "state": rec.state,
-        "next_features": rec.next_features,
-        "next_kinematics": rec.next_kinematics,
-        "next_mask": rec.next_mask,
-        "next_crop": rec.next_crop,
-        "next_state": rec.next_state,
-        "actions": rec.actions,
-        "reward": np.float32(rec.reward),
-        "done": np.bool_(rec.done),
-        "truncated": np.bool_(rec.truncated),
-        "demo": np.bool_(is_demo_bundle(rec.bundle)),
-    }
-    return {k: np.asarray(v)[None] for k, v in out.items()}

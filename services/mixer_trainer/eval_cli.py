@@ -17,11 +17,12 @@ import sys
 import time
 from pathlib import Path
 
+from services.sim.config import add_scenario_arguments
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bundle", required=True, help="NAME@VERSION in the registry, a bundle file, or baseline:NAME")
-    p.add_argument("--scenario", default="complex")
-    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="scenario override (services.sim.config)")
+    add_scenario_arguments(p)
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--seeds", default="1000-1019", help="held-out seeds: a range 1000-1019 or a list 1,2,3 (training seeds differ)")
     p.add_argument("--registry", default="models", help="policy registry folder")
@@ -34,16 +35,17 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from services.mixer_trainer.evaluation import (
+        METRICS,
         baseline_actions,
         deployed_actions,
         greedy_actions,
         markdown_table,
         parse_seeds,
         run_episodes,
-        summarize,
     )
     from services.perception.pipeline import load_encoder_bundle
     from services.sim.config import make_config, parse_overrides
+    from services.sim.metrics import summarise
 
     torch.set_num_threads(1)
     seeds = parse_seeds(args.seeds)
@@ -51,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"eval: --episodes {args.episodes} but only {len(seeds)} seeds in {args.seeds!r}; give more seeds", file=sys.stderr)
         return 2
     seeds = seeds[: args.episodes]
-    cfg = make_config(args.scenario, **parse_overrides(args.set))
+    cfg = make_config(args.scenario, **parse_overrides(args.overrides))
     encoders = load_encoder_bundle(args.encoders)
     reset = None
     if args.bundle.startswith("baseline:"):
@@ -85,9 +87,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"eval: seed {row['seed']}: coverage {row['coverage_rate']:.3f}, collisions {row['collisions']}", file=sys.stderr)
 
     rows = run_episodes(act, cfg, seeds, encoders, on_episode=show, reset_hook=reset)
-    summary = summarize(rows)
+    summary = summarise(rows, METRICS)
     mode = "deployed (Decider: failsafe + shield)" if args.deployed else "greedy, no shield"
-    report = {"policy": name, "mode": mode, "scenario": args.scenario, "overrides": args.set, "seeds": seeds, "summary": summary, "episodes": rows, "wall_s": round(time.perf_counter() - t0, 1)}
+    report = {"policy": name, "mode": mode, "scenario": args.scenario, "overrides": args.overrides, "seeds": seeds, "summary": summary, "episodes": rows, "wall_s": round(time.perf_counter() - t0, 1)}
     md = markdown_table(f"{name} on {args.scenario}, {mode}", summary, len(rows))
     print(md)
     print(json.dumps({"policy": name, "mode": mode, "scenario": args.scenario, "summary": {k: {"mean": v["mean"], "std": v["std"]} for k, v in summary.items()}}, indent=2))

@@ -14,8 +14,9 @@ import torch
 
 from protocol.messages import EntityFrame
 from services.policy.model import frames_to_batch
+from services.sim.metrics import EPISODE_METRICS
 
-METRICS = ("coverage_rate", "collisions", "synergy", "path_efficiency", "energy", "return", "steps")
+METRICS = (*EPISODE_METRICS, "return", "steps")
 """Columns of the evaluation table (docs/metrics.md defines the first five)."""
 
 ActFn = Callable[[list[EntityFrame]], np.ndarray]
@@ -91,16 +92,6 @@ def run_episodes(
         if on_episode is not None:
             on_episode(row)
     return rows
-
-
-def summarize(rows: list[dict]) -> dict[str, dict[str, float]]:
-    """{metric: {mean, std, min, max}} over episodes (population std, ddof 0)."""
-    out = {}
-    for m in METRICS:
-        v = np.array([r[m] for r in rows if m in r], dtype=np.float64)
-        if len(v):
-            out[m] = {"mean": float(v.mean()), "std": float(v.std()), "min": float(v.min()), "max": float(v.max())}
-    return out
 
 
 def markdown_table(name: str, summary: dict[str, dict[str, float]], n_episodes: int) -> str:

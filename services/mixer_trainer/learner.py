@@ -26,11 +26,12 @@ from torch.nn import functional as F
 
 from services.mixer_trainer.config import AlgorithmConfig
 from services.mixer_trainer.mixers import build_mixer
+from services.mixer_trainer.transitions import NEXT, OPTIONAL_COLUMNS
 from services.policy.model import AgentConfig, batch_from_arrays, build_agent
 
 
 def agent_batch(cols: dict[str, np.ndarray], prefix: str = "") -> dict[str, torch.Tensor]:
-    """The agent's input dict for every agent of every transition: leading dim B·N."""
+    """The agent's input dict for every agent of B transitions (or E worlds): leading dim B·N; `prefix=NEXT`: next frames."""
     feats = cols[prefix + "features"]
     b, n = feats.shape[:2]
     return batch_from_arrays(
@@ -72,7 +73,7 @@ class Learner:
         cfg = self.cfg
         self.agent.train()
         b, n = cols["actions"].shape
-        obs, nxt = agent_batch(cols), agent_batch(cols, "next_")
+        obs, nxt = agent_batch(cols), agent_batch(cols, NEXT)
         q_BNA = self.agent(obs).view(b, n, -1)
         actions_BN = torch.as_tensor(cols["actions"].astype(np.int64))
         q_taken_BN = q_BNA.gather(-1, actions_BN.unsqueeze(-1)).squeeze(-1)
@@ -99,7 +100,7 @@ class Learner:
             td_abs = (q_taken_BN - target_BN).detach().abs().mean(1)
             q_mean = q_taken_BN.detach().mean()
         margin_loss = torch.zeros(())
-        demo_B = torch.as_tensor(np.asarray(cols.get("demo", np.zeros(b, bool)), dtype=bool))
+        demo_B = torch.as_tensor(np.asarray(cols.get("demo", np.full(b, OPTIONAL_COLUMNS["demo"])), dtype=bool))
         if cfg.demo_weight > 0 and bool(demo_B.any()):
             if cfg.demo_loss == "ce":
                 margin_loss = F.cross_entropy(q_BNA[demo_B].flatten(0, 1) / cfg.demo_temperature, actions_BN[demo_B].flatten())

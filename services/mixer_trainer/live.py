@@ -23,8 +23,7 @@ from mcap.reader import make_reader
 
 from protocol import ProtocolError, from_json
 from protocol.messages import EntityFrame, TransitionRecord
-from services.mixer_trainer.collector import record_from_frames
-from services.mixer_trainer.shards import ShardReport
+from services.mixer_trainer.transitions import ShardReport, record_from_frames
 
 log = logging.getLogger("trainer")
 APPLIED_TOPIC = "sim/applied"

@@ -10,60 +10,19 @@
   ones (discounted reward sum, bootstrap from the frame n steps on, discount 0 after a
   terminal step; a truncated episode bootstraps from its last next-frame).
 
-Columns (N agents, T = 16 tokens, K = 7 kinematics, F features, C crop side, S state):
-`features` (N, F) f32, `kinematics` (N, T, K) f32, `mask` (N, T) bool, `crop` (N, C, C)
-f16 (values -1/0/1 are exact), `state` (S,) f32, the same five again
-as `next_*`, `actions` (N,) u8, `reward` f32 (n-step return), `discount` f32 (γ^k or 0),
-`demo` bool (the actions came from a demonstrator, e.g. `baseline:frontier`: the learner's
-large-margin imitation term applies to these rows only).
+The columns, their shapes and dtypes are `transitions.TransitionShape.columns`: the frame
+pair (obs and `next_*`), `actions`, `reward` (n-step return), `discount` (γ^k or 0) and
+`demo` (a demonstrator acted: the learner's large-margin imitation term applies to these rows only).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-FRAME_COLUMNS = ("features", "kinematics", "mask", "crop", "state")
-"""What one step stores per side (obs / next): exactly what a `TransitionRecord` carries."""
-OPTIONAL_COLUMNS = {"demo": False}
-"""Columns a batch may leave out, and the value they then take."""
-
-
-@dataclass(frozen=True)
-class TransitionShape:
-    """Sizes that fix the replay's column shapes."""
-
-    n_agents: int
-    feature_dim: int
-    state_dim: int
-    crop_size: int = 16
-    n_tokens: int = 16
-    n_kin: int = 7
-
-    def columns(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
-        n = self.n_agents
-        frame = {
-            "features": ((n, self.feature_dim), np.dtype(np.float32)),
-            "kinematics": ((n, self.n_tokens, self.n_kin), np.dtype(np.float32)),
-            "mask": ((n, self.n_tokens), np.dtype(np.bool_)),
-            "crop": ((n, self.crop_size, self.crop_size), np.dtype(np.float16)),
-            "state": ((self.state_dim,), np.dtype(np.float32)),
-        }
-        cols = dict(frame)
-        cols.update({f"next_{k}": v for k, v in frame.items()})
-        cols["actions"] = ((n,), np.dtype(np.uint8))
-        cols["reward"] = ((), np.dtype(np.float32))
-        cols["discount"] = ((), np.dtype(np.float32))
-        cols["demo"] = ((), np.dtype(np.bool_))
-        return cols
-
-    @property
-    def bytes_per_transition(self) -> int:
-        """Stored bytes of one transition (sum-tree: 16 more)."""
-        return sum(int(np.prod(s, dtype=np.int64)) * d.itemsize for s, d in self.columns().values())
+from services.mixer_trainer.transitions import OPTIONAL_COLUMNS, TransitionShape, next_side, pair
 
 
 class SumTree:
@@ -200,9 +159,9 @@ class ReplayBuffer:
 class NStepAccumulator:
     """Per-environment n-step return builder; feed 1-step transitions, get n-step ones out.
 
-    `push` takes, for E environments at once, a dict of frame columns (`obs` side and
-    `next_` side, as in `TransitionShape.columns`), `actions`, `reward`, `done` (terminal)
-    and `truncated`. It returns the finished n-step transitions (possibly none).
+    `push` takes, for E environments at once, a step (`transitions.step_columns`: the frame
+    pair, `actions`, `reward`, `done` (terminal), `truncated`, optionally `demo`). It returns
+    the finished n-step transitions (possibly none).
     """
 
     def __init__(self, n_envs: int, n_step: int, gamma: float) -> None:
@@ -244,10 +203,9 @@ class NStepAccumulator:
                 last = t
                 break
         first = q[0]
-        tr = {k: first[k] for k in FRAME_COLUMNS}
-        tr.update({f"next_{k}": last[f"next_{k}"] for k in FRAME_COLUMNS})
+        tr = pair(first, next_side(last))
         tr["actions"] = first["actions"]
         tr["reward"] = np.float32(ret)
         tr["discount"] = np.float32(disc)
-        tr["demo"] = np.bool_(first.get("demo", False))
+        tr["demo"] = np.bool_(first.get("demo", OPTIONAL_COLUMNS["demo"]))
         return tr

@@ -20,12 +20,11 @@ re-synchronises on the next intact message record), a foreign channel.
 from __future__ import annotations
 
 import json
-import logging
 import mmap
 import struct
 import time
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -37,8 +36,8 @@ from mcap.writer import CompressionType, Writer
 from protocol.codec import HEADER, MAGIC, decode, encode, from_json, json_schema, peek
 from protocol.errors import ProtocolError
 from protocol.messages import TransitionRecord
-
-log = logging.getLogger(__name__)
+from services.mixer_trainer.live import is_live_recording, transitions_from_recording
+from services.mixer_trainer.transitions import ShardReport
 
 TOPIC = "/transitions"
 SCHEMA_NAME = "usv_fleet.transition"
@@ -97,30 +96,6 @@ class ShardWriter:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
-
-
-@dataclass
-class ShardReport:
-    """What reading one or more shards kept and skipped (counts of records)."""
-
-    records: int = 0
-    corrupt: int = 0
-    unknown_version: int = 0
-    foreign: int = 0
-    truncated_files: int = 0
-    files: int = 0
-    incomplete: int = 0
-    """Live-recording steps without every vessel's entity frame (a blind vessel): not a transition."""
-    _warned: set[str] = field(default_factory=set, repr=False)
-
-    @property
-    def skipped(self) -> int:
-        return self.corrupt + self.unknown_version + self.foreign + self.incomplete
-
-    def warn(self, kind: str, text: str) -> None:
-        if kind not in self._warned:  # one warning per kind, the counts carry the rest
-            self._warned.add(kind)
-            log.warning(text)
 
 
 @dataclass
@@ -245,8 +220,6 @@ def _next_message_record(path: Path, start: int, channels: dict[int, _ChannelInf
 
 def read_shards(paths: Iterable[str | Path], report: ShardReport | None = None) -> Iterator[TransitionRecord]:
     """Yield the good records of several shards (files, or folders searched for `*.mcap`) in order."""
-    from services.mixer_trainer.live import is_live_recording, transitions_from_recording
-
     report = ShardReport() if report is None else report
     for p in shard_paths(paths):
         # A live `fleet up --record` recording is a valid training input too.

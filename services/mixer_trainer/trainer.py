@@ -6,7 +6,8 @@ collection step (one step of each of the E worlds) the learner makes
 
 Demonstrations (optional, `task.demo_policy` / `task.demo_steps`): the first rounds are
 acted by a classical planner (`services.policy.baselines`, the same code `fleet up` runs as
-`baseline:NAME`), written to the shards as `baseline:NAME` and flagged `demo` in the replay;
+`baseline:NAME`), written to the shards as `baseline:NAME`, a demonstration's tag
+(`transitions.is_demo_bundle`), so flagged `demo` in the replay;
 the learner adds DQfD's large-margin term on those rows. After the demo rounds the learner
 makes `algorithm.pretrain_updates` updates on the demonstrations alone, then collection
 goes on ε-greedy with ε annealed over the rest of the budget.
@@ -28,11 +29,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from services.mixer_trainer.collector import Collector, record_to_step
+from services.mixer_trainer.collector import Collector
 from services.mixer_trainer.config import TrainConfig
 from services.mixer_trainer.learner import Learner, beta_at, epsilon_at
-from services.mixer_trainer.replay import NStepAccumulator, ReplayBuffer, TransitionShape
-from services.mixer_trainer.shards import ShardReport, read_shard, read_shards
+from services.mixer_trainer.replay import NStepAccumulator, ReplayBuffer
+from services.mixer_trainer.shards import read_shard, read_shards
+from services.mixer_trainer.transitions import DEMO_BUNDLE_PREFIX, ShardReport, TransitionShape, record_to_step
 from services.policy.model import AgentConfig
 
 CHECKPOINT = "checkpoint.pt"
@@ -107,7 +109,7 @@ class Trainer:
                 if self.env_steps >= demo_steps and not self.pretrained:
                     self._pretrain(progress)
                 self.round_is_demo = self.env_steps < demo_steps
-                self.collector.bundle_tag = f"baseline:{self.cfg.task.demo_policy}" if self.round_is_demo else f"training:{self.out.name}"
+                self.collector.bundle_tag = f"{DEMO_BUNDLE_PREFIX}{self.cfg.task.demo_policy}" if self.round_is_demo else f"training:{self.out.name}"
                 self.collector.begin(round_seed(ex.seed, self.round))
                 if self.round_is_demo:
                     self.demonstrator.reset()
@@ -118,7 +120,6 @@ class Trainer:
             else:
                 eps = epsilon_at(self.env_steps - demo_steps, ex.budget_steps - demo_steps, alg)
                 out = self.collector.step(self.learner.act_q, eps, self.rng)
-            out.transitions["demo"] = np.full(len(out.live_E), self.round_is_demo)
             n_new = int(out.live_E.sum())
             self.replay.add(self.nstep.push(out.transitions, out.live_E))
             self.env_steps += n_new
@@ -218,7 +219,7 @@ class Trainer:
             "pretrained": self.pretrained,
             "episodes": list(self.episodes),
             "wall_s": self.wall_s,
-            "shard_index": self.collector._shard_index,
+            "shard_index": self.collector.shard_index,
             "episode_id": self.collector.episode_id,
             "shards": self.cfg.task.shards,
         }
@@ -245,7 +246,7 @@ class Trainer:
         self.env_steps, self.round, self.wall_s = state["env_steps"], state["round"], state["wall_s"]
         self.history, self.episodes = list(state["history"]), list(state["episodes"])
         self.agreement, self.pretrained = list(state.get("agreement", [])), bool(state.get("pretrained", False))
-        self.collector._shard_index, self.collector.episode_id = state["shard_index"], state["episode_id"]
+        self.collector.shard_index, self.collector.episode_id = state["shard_index"], state["episode_id"]
         self._rebuild_replay(state)
         self.replay.load_state_dict(state["replay"])
         return True
@@ -254,9 +255,8 @@ class Trainer:
         if not state["shards"]:
             self.replay.load_columns(self.out / "replay_columns.npz")
             return
-        shard_dir = self.out / "shards"
-        keep = [shard_dir / f"shard-{i:05d}.mcap" for i in range(state["shard_index"])]
-        for stale in shard_dir.glob("shard-*.mcap"):
+        keep = [self.collector.shard_path(i) for i in range(state["shard_index"])]
+        for stale in self.collector.shard_dir.glob("shard-*.mcap"):
             if stale not in keep:
                 stale.unlink()  # written after the checkpoint by the run that died: not part of this history
         report = ShardReport()

@@ -13,7 +13,7 @@ from services.sim.config import add_scenario_arguments, scenario_from_args
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from services.fleet.zenoh_session import add_zenoh_arguments
+    from services.transport import add_zenoh_arguments
 
     p = argparse.ArgumentParser(prog="python -m services.perception", description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--usv", type=int, required=True, help="vessel index")
@@ -29,10 +29,10 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     import torch
 
-    from services.fleet.zenoh_session import client_settings
     from services.perception.encoders import EncoderBundleError, load_encoder_bundle
     from services.perception.pipeline import PerceptionPipeline
     from services.perception.service import PerceptionService, PerceptionServiceConfig
+    from services.transport import client_settings
 
     torch.set_num_threads(1)
     try:

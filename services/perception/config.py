@@ -5,13 +5,15 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+from protocol.coverage import CELL_M, SWATH_RADIUS_M
+
 DEFAULT_BUNDLE = Path(__file__).resolve().parents[2] / "models" / "encoders" / "encoders.safetensors"
 """The shipped encoder bundle (committed; `./fleet perception pretrain` rewrites it)."""
 
 
 @dataclass(frozen=True)
 class SyncConfig:
-    """Per-stream buffering and nearest-sample selection (DESIGN §2, PAPER "Sync")."""
+    """Per-stream buffering and nearest-sample selection (docs/architecture.md §2, the paper's "Sync")."""
 
     period_s: float = 2.0
     """Decision period: one sim step (2 s default)."""
@@ -45,7 +47,7 @@ class CameraConfig:
 
 @dataclass(frozen=True)
 class SonarConfig:
-    """Sonar point-cloud filter chain (DESIGN §5)."""
+    """Sonar point-cloud filter chain (docs/architecture.md §5)."""
 
     sor_neighbors: int = 8
     """Statistical outlier removal: neighbours per point."""
@@ -123,9 +125,9 @@ class PerceptionConfig:
     use_tracker: bool = True
     """False (ablation): entities straight from this decision's contacts, no tracks kept."""
     # The rest describes the vessel and its sensors; `from_scenario` copies it from the sim's config.
-    cell_m: float = 5.0
-    swath_m: float = 7.5
-    """A cell is covered when its centre lies within this radius of a vessel (DESIGN §4)."""
+    cell_m: float = CELL_M
+    swath_m: float = SWATH_RADIUS_M
+    """A cell is covered when its centre lies within this radius of a vessel (`protocol.coverage`)."""
     map_w: float = 300.0
     map_h: float = 300.0
     usv_radius: float = 2.0

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from protocol.coverage import CELL_M, SWATH_RADIUS_M, CoverageGrid
 from protocol.messages import ENTITY_RANGE_M, MAX_OBSTACLES, MAX_TEAMMATES, N_KIN, N_TOKENS, TokenType
 
 
@@ -43,15 +44,11 @@ def build_entities(
 class CoverageBelief:
     """One vessel's belief of covered cells, from its own track and the teammates it observes."""
 
-    def __init__(self, map_w: float, map_h: float, cell_m: float = 5.0, swath_m: float = 7.5, crop: int = 16) -> None:
+    def __init__(self, map_w: float, map_h: float, cell_m: float = CELL_M, swath_m: float = SWATH_RADIUS_M, crop: int = 16) -> None:
         self.cell_m, self.swath_m, self.crop = cell_m, swath_m, crop
-        self.rows, self.cols = int(round(map_h / cell_m)), int(round(map_w / cell_m))
+        self._cov = CoverageGrid(map_w, map_h, cell_m, swath_m)
+        self.rows, self.cols = self._cov.shape
         self.grid = np.zeros((self.rows, self.cols), np.float32)
-        yc = (np.arange(self.rows) + 0.5) * cell_m
-        xc = (np.arange(self.cols) + 0.5) * cell_m
-        self._yc, self._xc = yc, xc
-        r = int(np.ceil(swath_m / cell_m)) + 1
-        self._reach = r
 
     def reset(self) -> None:
         self.grid[:] = 0.0
@@ -61,12 +58,8 @@ class CoverageBelief:
         for x, y in np.asarray(xy_K2, float).reshape(-1, 2):
             if not (np.isfinite(x) and np.isfinite(y)):
                 continue
-            r0, c0 = int(np.floor(y / self.cell_m)), int(np.floor(x / self.cell_m))
-            rs = slice(max(0, r0 - self._reach), max(0, min(self.rows, r0 + self._reach + 1)))
-            cs = slice(max(0, c0 - self._reach), max(0, min(self.cols, c0 + self._reach + 1)))
-            dy = self._yc[rs, None] - y
-            dx = self._xc[None, cs] - x
-            self.grid[rs, cs] = np.maximum(self.grid[rs, cs], (dx * dx + dy * dy <= self.swath_m**2).astype(np.float32))
+            rs, cs, covered = self._cov.disc(float(x), float(y))
+            self.grid[rs, cs] = np.maximum(self.grid[rs, cs], covered.astype(np.float32))
 
     def crop_at(self, x: float, y: float) -> np.ndarray:
         """C×C egocentric crop, north-up, Self at (C//2, C//2); -1 outside the harbour."""

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from protocol import ProtocolError, decode, encode
 from protocol.keys import SENSOR_STREAMS, Keys
 from protocol.messages import Camera, Clock, Nav, Radar, Sonar
-from services.fleet.zenoh_session import DECISION_QOS, ZenohSettings, open_session
+from services.transport import DECISION_QOS, ZenohSettings, open_session
 
 log = logging.getLogger("perception")
 STREAM_TYPES = {"nav": Nav, "camera": Camera, "sonar": Sonar, "radar": Radar}

@@ -14,7 +14,7 @@ from services.sim.config import add_scenario_arguments, scenario_from_args
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from services.fleet.zenoh_session import add_zenoh_arguments
+    from services.transport import add_zenoh_arguments
 
     p = argparse.ArgumentParser(prog="python -m services.policy", description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--usv", type=int, required=True, help="vessel index")
@@ -34,10 +34,10 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     import torch
 
-    from services.fleet.zenoh_session import client_settings
     from services.policy.bundle import DEFAULT_ROOT, BundleError
     from services.policy.decide import DeciderConfig, ShieldConfig
     from services.policy.service import PolicyService, PolicyServiceConfig
+    from services.transport import client_settings
 
     torch.set_num_threads(1)
     try:

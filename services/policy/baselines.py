@@ -28,11 +28,11 @@ from dataclasses import replace
 
 import numpy as np
 
-from protocol.messages import N_ACTIONS, N_KIN, N_TOKENS, EntityFrame, TokenType
+from protocol.actions import ACTION_DIRS, HEADINGS_RAD, N_ACTIONS
+from protocol.messages import N_KIN, N_TOKENS, EntityFrame, TokenType
 from services.sim.config import ScenarioConfig
 from services.sim.world import CoverageStencil
 
-HEADINGS = np.arange(8) * (np.pi / 4)
 """Heading of action k+1, radians counter-clockwise from east."""
 LOOKAHEAD_M = 20.0
 """How far ahead a heading is checked for contacts: 8 s at cruise, time to turn past a drifting one."""
@@ -60,7 +60,7 @@ def avoid(desired_A: np.ndarray, nav_A7: np.ndarray, kin_AK7: np.ndarray, mask_A
     rel_v = -own velocity) must leave the clearance between hull and contact edge, and the
     vessel must stay inside the harbour; if every heading is blocked, take the one with most room.
     """
-    u = np.stack([np.cos(HEADINGS), np.sin(HEADINGS)], axis=1)  # (8, 2)
+    u = ACTION_DIRS[1:]  # (8, 2)
     horizon = LOOKAHEAD_M / cfg.cruise_speed
     rel = kin_AK7[:, None, :, 0:2].astype(np.float64)  # (A, 1, K, 2)
     v_contact = kin_AK7[:, None, :, 2:4] + nav_A7[:, None, None, 4:6]  # absolute contact velocity
@@ -74,7 +74,7 @@ def avoid(desired_A: np.ndarray, nav_A7: np.ndarray, kin_AK7: np.ndarray, mask_A
     inside = (
         (ahead[..., 0] > EDGE_M) & (ahead[..., 0] < cfg.map_w - EDGE_M) & (ahead[..., 1] > EDGE_M) & (ahead[..., 1] < cfg.map_h - EDGE_M)
     )
-    turn = np.abs((HEADINGS[None, :] - desired_A[:, None] + np.pi) % (2 * np.pi) - np.pi)  # (A, 8)
+    turn = np.abs((HEADINGS_RAD[None, :] - desired_A[:, None] + np.pi) % (2 * np.pi) - np.pi)  # (A, 8)
     blocked = (gap < CLEARANCE_M) | ~inside
     cost = turn + np.where(blocked, 10.0 + np.clip(CLEARANCE_M - gap, 0, 20), 0.0)
     return cost.argmin(axis=1) + 1

@@ -1,4 +1,4 @@
-"""Policy bundles (DESIGN §6): one safetensors file per version, and the `models/` registry.
+"""Policy bundles (docs/architecture.md §6): one safetensors file per version, and the `models/` registry.
 
 A bundle file is plain safetensors: the weights, plus one JSON document under the
 `__metadata__` key `usv_fleet_policy` holding the agent variant, its `AgentConfig`, the

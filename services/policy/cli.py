@@ -14,7 +14,7 @@ from pathlib import Path
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from services.fleet.zenoh_session import add_zenoh_arguments
+    from services.transport import add_zenoh_arguments
 
     p.add_argument("--models", type=Path, default=None, help="bundle registry folder (default: the repository's models/)")
     sub = p.add_subparsers(dest="policy_cmd", metavar="ACTION", required=True)
@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
 def control(router: str, run_name: str, vessels: list[int], req: dict, timeout_s: float) -> dict[int, dict]:
     """Send one control request to each vessel's policy process; {usv: JSON answer}."""
     from protocol.keys import Keys
-    from services.fleet.zenoh_session import client_settings, open_session
+    from services.transport import client_settings, open_session
 
     keys = Keys(run_name)
     out: dict[int, dict] = {}

@@ -1,6 +1,7 @@
 """Entity frame → Action: greedy policy, failsafe, shore commands, safety shield, live swap.
 
-Pure library code (no Zenoh): the policy service and in-process collectors share it.
+Pure library code (no Zenoh): the policy service decides with it, and held-out evaluation runs it
+(`./fleet eval --deployed`); training collectors act greedily on the agent and build none.
 Order of rules per frame, first match wins:
 1. failsafe hold (FAILSAFE) — feature spec of the frame ≠ the policy's, nav missing, or
    camera, sonar and radar all missing (the vessel cannot see), or non-finite features;
@@ -26,7 +27,8 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from protocol.messages import N_ACTIONS, Action, ActionFlag, Command, EntityFrame, StreamFlag
+from protocol.actions import HEADINGS_RAD, N_ACTIONS
+from protocol.messages import Action, ActionFlag, Command, EntityFrame, StreamFlag
 from services.policy.bundle import LoadedBundle
 from services.policy.model import frames_to_batch
 from services.policy.trg import COL, ground_velocity
@@ -56,7 +58,7 @@ class ShieldConfig:
     """Runtime assurance: predicted closest approach of every tracked contact under each candidate action."""
 
     enabled: bool = True
-    """On when deployed; collectors in training pass enabled=False."""
+    """On when deployed; off is the ablation that shows what the shield changes (the failsafe stays on)."""
     safety_distance_m: float = 4.0
     """Predicted surface-to-surface CPA below this is unsafe: the sim's 1 m collision margin plus 3 m for noise and current."""
     horizon_s: float = 10.0
@@ -124,8 +126,8 @@ class BaselinePolicy:
 
 def baseline_scores(actions_B: np.ndarray) -> np.ndarray:
     """(B, 9) scores ranking every action by closeness to the chosen one (chosen = 2)."""
-    ang = np.arange(N_ACTIONS - 1) * (math.pi / 4)
-    chosen_ang = (np.maximum(actions_B, 1) - 1) * (math.pi / 4)
+    ang = HEADINGS_RAD
+    chosen_ang = HEADINGS_RAD[np.maximum(actions_B, 1) - 1]
     scores = np.zeros((len(actions_B), N_ACTIONS), np.float32)
     scores[:, 1:] = np.cos(ang[None, :] - chosen_ang[:, None])
     scores[:, 0] = -0.5
@@ -137,7 +139,7 @@ def baseline_scores(actions_B: np.ndarray) -> np.ndarray:
 @functools.lru_cache(maxsize=8)
 def action_velocities(speed_m_s: float) -> torch.Tensor:
     """(9, 2) commanded ground velocity per action: hold = 0, action k ≥ 1 heads (k-1)·45°."""
-    ang = np.arange(N_ACTIONS - 1) * (math.pi / 4)
+    ang = HEADINGS_RAD
     v = np.zeros((N_ACTIONS, 2), np.float32)
     v[1:, 0], v[1:, 1] = np.cos(ang) * speed_m_s, np.sin(ang) * speed_m_s
     return torch.from_numpy(v)
@@ -356,5 +358,5 @@ class Decider:
             s[0] = 0.0
             return s, False
         bearing = math.atan2(dy, dx)
-        s[1:] = np.cos(bearing - np.arange(N_ACTIONS - 1) * (math.pi / 4))
+        s[1:] = np.cos(bearing - HEADINGS_RAD)
         return s, True

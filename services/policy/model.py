@@ -1,4 +1,4 @@
-"""Agent networks (DESIGN §6): the Graph-Gated Transformer and the variants it is compared with.
+"""Agent networks (docs/architecture.md §6): the Graph-Gated Transformer and the variants it is compared with.
 
 `build_agent(name, AgentConfig)` gives an `nn.Module` whose forward takes the batch dict of
 `frames_to_batch` / `batch_from_arrays` and returns Q-values (B, 9). Variants:
@@ -20,7 +20,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from protocol.messages import ENTITY_RANGE_M, N_ACTIONS, N_KIN, N_TOKENS, EntityFrame, TokenType
+from protocol.actions import N_ACTIONS
+from protocol.messages import ENTITY_RANGE_M, N_KIN, N_TOKENS, EntityFrame, TokenType
 from services.policy.trg import COL, TRGConfig, attention_mask, build_trg, padding_adjacency
 
 MODALITIES: tuple[str, ...] = ("vision", "sonar", "state")

@@ -25,11 +25,13 @@ from pathlib import Path
 import zenoh
 
 from protocol import ProtocolError, decode, encode
+from protocol.beacon import stamp_attachment
 from protocol.keys import Keys
 from protocol.messages import ActionFlag, EntityFrame, ShoreCommand
-from services.fleet.zenoh_session import DECISION_QOS, ZenohSettings, open_session
 from services.policy.bundle import DEFAULT_ROOT, BundleError, Registry
 from services.policy.decide import BaselinePolicy, Decider, DeciderConfig, LearnedPolicy, Policy
+from services.policy.onboard import OnboardReporter, mode_from_action_flags
+from services.transport import DECISION_QOS, ZenohSettings, open_session
 
 log = logging.getLogger("policy")
 BASELINE_PREFIX = "baseline:"
@@ -81,7 +83,7 @@ class PolicyServiceConfig:
     runtime: str = "torch"
     """How learned bundles run: "torch" (eager) or "onnx" (ONNX Runtime, exported at load)."""
     beacons: bool = True
-    """Publish beacon/status frames through `services.shore_station.onboard.OnboardReporter`."""
+    """Publish beacon/status frames through `services.policy.onboard.OnboardReporter`."""
 
 
 class PolicyService:
@@ -93,7 +95,7 @@ class PolicyService:
         self.registry = Registry(cfg.models)
         policy = load_policy(cfg.bundle, self.registry, cfg.feature_spec, cfg.scenario, cfg.runtime)
         self.decider = Decider(policy, cfg.decider)
-        self.reporter = _make_reporter(cfg.usv) if cfg.beacons else None
+        self.reporter = OnboardReporter(cfg.usv) if cfg.beacons else None
         self.counters = self.decider.counters
         self.counters.update(dict.fromkeys(("bad_frames", "foreign_frames", "bad_commands", "swap_requests", "report_errors"), 0))
         self._settings = zenoh_settings
@@ -177,8 +179,6 @@ class PolicyService:
                     log.warning("policy %d: dropped shore command #%d: %s", self.cfg.usv, self.counters["bad_commands"], exc)
 
     def _report(self, frame: EntityFrame, action) -> None:
-        from services.shore_station.onboard import mode_from_action_flags, stamp_attachment
-
         vetoes = 1 if action.flags & ActionFlag.SHIELD_VETO else 0
         for out in self.reporter.step(frame, mode=mode_from_action_flags(action.flags), coverage=None, bundle=action.bundle, vetoes=vetoes):
             # The sim time rides in the attachment: the shore's link emulator is clocked by it.
@@ -234,12 +234,3 @@ class PolicyService:
 def _decade(n: int) -> bool:
     """1, 10, 100, ...: log a recurring condition without flooding."""
     return n > 0 and str(n).rstrip("0") == "1"
-
-
-def _make_reporter(usv: int):
-    try:
-        from services.shore_station.onboard import OnboardReporter
-    except ImportError:
-        log.warning("services.shore_station.onboard not available: no beacon/status frames")
-        return None
-    return OnboardReporter(usv)

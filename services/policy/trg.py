@@ -1,4 +1,4 @@
-"""Tactical Relational Graph (DESIGN §6): which entity tokens may attend to which, per step.
+"""Tactical Relational Graph (docs/architecture.md §6): which entity tokens may attend to which, per step.
 
 Pure, batched torch. Tokens are the 16 entity tokens of an entity frame (perception's
 convention): token 0 is Self at the origin carrying its own ground velocity; the others
@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import torch
 
+from protocol.coverage import CELL_M
 from protocol.messages import KINEMATICS_COLUMNS, TokenType
 
 COL = {name: i for i, name in enumerate(KINEMATICS_COLUMNS)}
@@ -39,7 +40,7 @@ class TRGConfig:
     """Tokens closer than this (surface to surface) always see each other."""
     min_rel_speed_m_s: float = 0.05
     """Below this relative speed the pair keeps its range: no CPA is defined (no risk edge)."""
-    crop_cell_m: float = 5.0
+    crop_cell_m: float = CELL_M
     """Cell size of `EntityFrame.coverage_crop` (docs/contracts.md)."""
     region_cells: int = 4
     """Cooperative intent reasons over regions of region_cells × region_cells crop cells (20 m)."""

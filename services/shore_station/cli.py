@@ -7,18 +7,19 @@ from pathlib import Path
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from services.fleet.zenoh_session import add_zenoh_arguments
+    from services.sim.config import SCENARIOS
+    from services.transport import add_zenoh_arguments
 
     add_zenoh_arguments(p)
     p.add_argument("--n-usv", type=int, default=4, help="vessels in the fleet (beacon v1 carries up to 128)")
-    p.add_argument("--scenario", default=None, help="take the harbour size from this sim scenario (simple, complex)")
+    p.add_argument("--scenario", default=None, choices=sorted(SCENARIOS), help="take the harbour size from this sim scenario (simple, complex)")
     p.add_argument("--harbour", type=float, nargs=2, default=(300.0, 300.0), metavar=("W", "H"),
                    help="harbour size in metres (local ENU) when no --scenario is given")  # fmt: skip
     p.add_argument("--map-host", default="127.0.0.1", help="address the viser map binds (0.0.0.0 to share it)")
     p.add_argument("--map-port", type=int, default=8080, help="map port (0 = any free port; -1 = no map)")
     p.add_argument("--api-host", default="127.0.0.1", help="address the API binds")
     p.add_argument("--api-port", type=int, default=8000, help="API port (0 = any free port; -1 = no API)")
-    p.add_argument("--faults", type=Path, default=None, help="YAML fault scenario (see services/shore_station/link.py)")
+    p.add_argument("--faults", type=Path, default=None, help="fault scenario file, the same format as ./fleet up --faults (protocol/faults.py); its link faults are played")
     p.add_argument("--seed", type=int, default=0, help="seed of the link emulators")
     p.add_argument("--bandwidth-bps", type=float, default=5000.0, help="per-vessel link cap, bit/s")
     p.add_argument("--latency-s", type=float, default=0.15, help="one-way link latency, sim seconds")
@@ -26,11 +27,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from services.fleet.zenoh_session import client_settings
-    from services.shore_station.link import LinkParams, parse_faults
+    from protocol.faults import FaultFileError, load_faults
+    from services.shore_station.link import LinkParams, link_events
     from services.shore_station.picture import PictureConfig
     from services.shore_station.service import ServiceOptions, serve
     from services.shore_station.station import StationConfig
+    from services.transport import client_settings
 
     if not 1 <= args.n_usv <= 128:
         raise SystemExit(f"--n-usv {args.n_usv}: the beacon v1 layout carries vessels 0..127")
@@ -44,8 +46,8 @@ def run(args: argparse.Namespace) -> int:
                                 swath_radius_m=cfg.swath_radius)  # fmt: skip
     try:
         link = LinkParams(bandwidth_bps=args.bandwidth_bps, latency_s=args.latency_s, loss=args.loss).validate()
-        faults = tuple(parse_faults(args.faults)) if args.faults else ()
-    except (ValueError, OSError) as exc:
+        faults = tuple(link_events(load_faults(args.faults, args.n_usv))) if args.faults else ()
+    except (FaultFileError, ValueError, OSError) as exc:
         raise SystemExit(f"shore: {exc}") from exc
     opts = ServiceOptions(
         zenoh=client_settings(args.router),

@@ -8,8 +8,8 @@ import numpy as np
 
 from protocol.beacon import Mode
 from protocol.messages import N_KIN, N_TOKENS, EntityFrame
+from services.policy.onboard import OnboardReporter
 from services.shore_station.link import LinkParams
-from services.shore_station.onboard import OnboardReporter
 from services.shore_station.station import Station, StationConfig
 
 

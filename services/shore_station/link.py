@@ -1,4 +1,4 @@
-"""Emulated radio link between each vessel and the shore (DESIGN §7). Pure, seeded, sim-clocked.
+"""Emulated radio link between each vessel and the shore (docs/architecture.md §7). Pure, seeded, sim-clocked.
 
 One `Link` is one direction. A frame handed in at sim time t waits in a byte-bounded queue,
 is serialised at the bandwidth cap, then meets the channel — scheduled outages, a
@@ -19,12 +19,13 @@ import dataclasses
 import heapq
 import math
 from collections import deque
+from collections.abc import Iterable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
+
+from protocol.faults import Fault, FaultFileError
 
 
 @dataclass(frozen=True)
@@ -32,7 +33,7 @@ class LinkParams:
     """Settings of one link direction. Rates are probabilities per frame."""
 
     bandwidth_bps: float = 5000.0
-    """5 kbit/s: the PAPER's per-vessel budget (LTE primary, VHF/satellite backup)."""
+    """5 kbit/s: the paper's per-vessel budget (LTE primary, VHF/satellite backup)."""
     overhead_bytes: int = 28
     """Per-frame bytes on air beyond the payload: IPv4 (20) + UDP (8), the least an IP bearer adds."""
     queue_bytes: int = 1250
@@ -321,53 +322,25 @@ def _apply(vl: VesselLink, ev: FaultEvent) -> None:
             link.cut(ev.at_s, ev.cut_s)
 
 
-def parse_faults(source: str | Path | dict | list) -> list[FaultEvent]:
-    """Fault events from a YAML file, YAML text or the parsed object; ValueError says which line is bad.
+def link_events(faults: Iterable[Fault]) -> list[FaultEvent]:
+    """The link emulator's events for the link faults of a fault scenario (`protocol.faults`).
 
-    ```yaml
-    events:
-      - {at: 60, usv: 2, cut_s: 30}                # cut usv 2 for 30 s (both directions)
-      - {at: 90, usv: all, set: {loss: 0.2}}       # 20 % loss on every link
-      - {at: 200, usv: all, restore: true}         # back to the defaults
-    ```
+    `link_cut` is one outage the emulator ends itself; `link_degrade` sets its parameters at
+    `at_s` and restores the defaults at its end. Other kinds are not the link's and are skipped.
+    A parameter the emulator refuses raises `FaultFileError` naming the fault.
     """
-    if isinstance(source, Path) or (isinstance(source, str) and "\n" not in source and source.endswith((".yaml", ".yml"))):
-        data = yaml.safe_load(Path(source).read_text())
-    elif isinstance(source, str):
-        data = yaml.safe_load(source)
-    else:
-        data = source
-    if isinstance(data, dict):
-        data = data.get("events", [])
-    if not isinstance(data, list):
-        raise ValueError("a fault scenario is a list of events (or a mapping with an 'events' list)")
-    events = []
-    for i, raw in enumerate(data):
-        where = f"fault event {i}"
-        if not isinstance(raw, dict):
-            raise ValueError(f"{where} must be a mapping, got {raw!r}")
-        unknown = set(raw) - {"at", "usv", "direction", "set", "cut_s", "restore"}
-        if unknown:
-            raise ValueError(f"{where} has unknown keys {sorted(unknown)}")
-        if "at" not in raw:
-            raise ValueError(f"{where} needs 'at' (sim seconds)")
-        usv = raw.get("usv", "all")
-        if usv != "all" and not (isinstance(usv, int) and 0 <= usv < 1024):
-            raise ValueError(f"{where}: usv must be an index in [0, 1024) or 'all', got {usv!r}")
-        ev = FaultEvent(
-            at_s=float(raw["at"]),
-            usv=None if usv == "all" else usv,
-            direction=str(raw.get("direction", "both")),
-            set=dict(raw.get("set") or {}),
-            cut_s=None if raw.get("cut_s") is None else float(raw["cut_s"]),
-            restore=bool(raw.get("restore", False)),
-        )
-        if not (ev.set or ev.cut_s or ev.restore):
-            raise ValueError(f"{where} does nothing: give 'set', 'cut_s' or 'restore'")
+    events: list[FaultEvent] = []
+    for f in faults:
+        if f.kind == "link_cut":
+            new = [FaultEvent(at_s=f.at_s, usv=f.usv, cut_s=f.duration_s)]
+        elif f.kind == "link_degrade":
+            new = [FaultEvent(at_s=f.at_s, usv=f.usv, set=dict(f.link)), FaultEvent(at_s=f.end_s, usv=f.usv, restore=True)]
+        else:
+            continue
         try:
-            probe = VesselLink(0)
-            _apply(probe, ev)
+            for ev in new:
+                _apply(VesselLink(0), ev)
         except ValueError as exc:
-            raise ValueError(f"{where}: {exc}") from exc
-        events.append(ev)
-    return events
+            raise FaultFileError(f"{f.describe()}: {exc}") from exc
+        events += new
+    return sorted(events, key=lambda ev: ev.at_s)

@@ -26,6 +26,7 @@ from protocol.beacon import (
     decode_status,
     fix_time_s,
 )
+from protocol.coverage import CELL_M, SWATH_RADIUS_M, CoverageGrid
 from protocol.errors import ProtocolError
 from protocol.messages import Truth
 
@@ -38,10 +39,10 @@ class PictureConfig:
     """Harbour width (x): the complex scenario's 300 m."""
     harbour_h_m: float = 300.0
     """Harbour height (y)."""
-    cell_m: float = 5.0
-    """Coverage cell: the sim's 5 m grid, so shore and truth grids compare cell for cell."""
-    swath_radius_m: float = 7.5
-    """A cell is covered when its centre lies within this of the vessel (DESIGN §4)."""
+    cell_m: float = CELL_M
+    """Coverage cell: the sim's grid (`protocol.coverage`), so shore and truth grids compare cell for cell."""
+    swath_radius_m: float = SWATH_RADIUS_M
+    """A cell is covered when its centre lies within this of the vessel (`protocol.coverage`)."""
     stale_after_missed: int = 3
     """Missed beacons before a vessel is marked stale: 1-2 losses are routine on a lossy link."""
     lost_after_missed: int = 20
@@ -143,18 +144,14 @@ class FleetPicture:
 
     def __init__(self, config: PictureConfig | None = None, n_usv: int = 0) -> None:
         self.config = c = config or PictureConfig()
-        self.rows = max(1, int(math.ceil(c.harbour_h_m / c.cell_m)))
-        self.cols = max(1, int(math.ceil(c.harbour_w_m / c.cell_m)))
+        self._cov = CoverageGrid(c.harbour_w_m, c.harbour_h_m, c.cell_m, c.swath_radius_m)
+        self.rows, self.cols = self._cov.shape
         self.grid = np.zeros((self.rows, self.cols), dtype=bool)
         self.tracks: dict[int, _Track] = {}
         self.truth: Truth | None = None
         self.last_error: str | None = None
         for i in range(n_usv):
             self.track(i)
-        r = c.swath_radius_m
-        span = int(math.ceil(r / c.cell_m)) + 1
-        d = np.arange(-span, span + 1)
-        self._disc = (d, span)
 
     def track(self, usv: int) -> _Track:
         if usv not in self.tracks:
@@ -222,18 +219,9 @@ class FleetPicture:
         else:
             n = max(1, int(math.ceil(math.hypot(b[0] - a[0], b[1] - a[1]) / (c.cell_m / 2))))
             points = [(a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n) for k in range(n + 1)]
-        d, _ = self._disc
         for px, py in points:
-            col0, row0 = int(math.floor(px / c.cell_m)), int(math.floor(py / c.cell_m))
-            cols, rows = col0 + d, row0 + d
-            cols = cols[(cols >= 0) & (cols < self.cols)]
-            rows = rows[(rows >= 0) & (rows < self.rows)]
-            if not len(cols) or not len(rows):
-                continue
-            cx = (cols + 0.5) * c.cell_m - px
-            cy = (rows + 0.5) * c.cell_m - py
-            inside = cy[:, None] ** 2 + cx[None, :] ** 2 <= c.swath_radius_m**2
-            self.grid[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1] |= inside
+            rows, cols, covered = self._cov.disc(px, py)
+            self.grid[rows, cols] |= covered
 
     # ---------------------------------------------------------------- output
     def vessel(self, usv: int, t_s: float, with_trail: bool = False) -> VesselView:

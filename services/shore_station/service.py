@@ -18,14 +18,14 @@ from dataclasses import dataclass, field
 
 import zenoh
 
+from protocol.beacon import parse_stamp_attachment
 from protocol.codec import decode
 from protocol.errors import ProtocolError
 from protocol.keys import Keys, parse_usv
 from protocol.messages import Clock, Truth
-from services.fleet.zenoh_session import DECISION_QOS, ZenohSettings, open_session
 from services.shore_station.link import FaultEvent
-from services.shore_station.onboard import parse_stamp_attachment
 from services.shore_station.station import Station, StationConfig
+from services.transport import DECISION_QOS, ZenohSettings, open_session
 
 
 @dataclass(frozen=True)

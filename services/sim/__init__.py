@@ -1,4 +1,10 @@
-"""The maritime simulator (DESIGN §4).
+"""The maritime simulator (docs/architecture.md §4).
+
+One job: the world's truth — physics, sensors, rewards and episode metrics of B harbours at once.
+Public seam: `core.BatchedSim` (reset / step / sensor messages / truth / metrics), `config`
+(`ScenarioConfig`, `SCENARIOS`, `add_scenario_arguments`), `env` (PettingZoo), and the service
+(`python -m services.sim`): it puts every vessel's sensor streams, the clock and truth, and hears
+`usv/*/action`.
 
 config.py     ScenarioConfig, the `simple` and `complex` scenarios, overrides
 world.py      world state and physics of B worlds (kinematics, currents, obstacles, contacts, coverage)
@@ -8,5 +14,5 @@ core.py       BatchedSim: the batched core every other part uses
 env.py        PettingZoo ParallelEnv over one world
 lockstep.py   the service's tick logic: action book and failsafe, injected sensor faults
 recording.py  MCAP recording with JSON schemas and Foxglove views
-service.py    Zenoh wiring (`python -m services.sim`); cli.py: `./fleet sim`
+service.py    Zenoh wiring (`python -m services.sim`); `./fleet sim` is services/policy/sim_cli.py
 """

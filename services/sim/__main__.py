@@ -12,8 +12,8 @@ import signal
 import sys
 import threading
 
-from services.fleet.zenoh_session import add_zenoh_arguments, client_settings
 from services.sim.config import add_scenario_arguments, scenario_from_args
+from services.transport import add_zenoh_arguments, client_settings
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,4 +1,4 @@
-"""Scenario parameters of the simulator (DESIGN §4): one typed dataclass, two named scenarios.
+"""Scenario parameters of the simulator (docs/architecture.md §4): one typed dataclass, two named scenarios.
 
 Every number that shapes the world, the sensors or the reward lives here with a default and
 a one-line reason. `make_config("complex", current_speed=0.8)` builds a scenario with
@@ -10,6 +10,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, fields, replace
 from typing import Any
+
+from protocol.coverage import CELL_M, SWATH_RADIUS_M, grid_shape
 
 
 @dataclass(frozen=True)
@@ -24,10 +26,10 @@ class ScenarioConfig:
     """Harbour width (x, east), metres."""
     map_h: float = 200.0
     """Harbour height (y, north), metres."""
-    cell_m: float = 5.0
-    """Coverage grid cell size: the DESIGN's 5 m cells."""
+    cell_m: float = CELL_M
+    """Coverage grid cell size (`protocol.coverage`: 5 m)."""
     dt: float = 2.0
-    """Sim seconds per decision step (DESIGN §2)."""
+    """Sim seconds per decision step (docs/architecture.md §2)."""
     substeps: int = 4
     """Integration sub-steps per decision step: 0.5 s keeps turns smooth and contacts unmissed."""
     episode_steps: int = 300
@@ -39,9 +41,9 @@ class ScenarioConfig:
     n_usv: int = 4
     """Vessels in the fleet."""
     usv_radius: float = 2.0
-    """Hull radius: a 3-5 m USV (PAPER operations context) as a 4 m disc."""
+    """Hull radius: a 3-5 m USV (the paper's operations context) as a 4 m disc."""
     max_speed: float = 3.0
-    """Top speed through water (DESIGN §4)."""
+    """Top speed through water (docs/architecture.md §4)."""
     cruise_speed: float = 2.5
     """Speed of a motion primitive: leaves 0.5 m/s of authority to fight the current."""
     max_accel: float = 0.5
@@ -59,11 +61,11 @@ class ScenarioConfig:
 
     # --- obstacles ------------------------------------------------------------------------
     n_obstacles: int = 15
-    """Obstacles per world (DESIGN §4)."""
+    """Obstacles per world (docs/architecture.md §4)."""
     obstacle_radius_min: float = 3.0
-    """Smallest obstacle radius, metres (DESIGN §4)."""
+    """Smallest obstacle radius, metres (docs/architecture.md §4)."""
     obstacle_radius_max: float = 8.0
-    """Largest obstacle radius, metres (DESIGN §4)."""
+    """Largest obstacle radius, metres (docs/architecture.md §4)."""
     obstacle_drift_max: float = 0.0
     """Largest obstacle drift speed, m/s: 0 = static obstacles."""
     obstacle_walk_sigma: float = 0.05
@@ -73,7 +75,7 @@ class ScenarioConfig:
     start_clearance: float = 25.0
     """No obstacle centre closer than this to a launch slot, metres: no collision at t=0."""
     safety_margin: float = 1.0
-    """Added to the sum of radii for a contact (DESIGN §4 collision rule), metres."""
+    """Added to the sum of radii for a contact (docs/architecture.md §4 collision rule), metres."""
 
     # --- current field --------------------------------------------------------------------
     current_speed: float = 0.0
@@ -84,8 +86,8 @@ class ScenarioConfig:
     """Radius of the vortex core where the tangential speed peaks, metres."""
 
     # --- coverage and reward --------------------------------------------------------------
-    swath_radius: float = 7.5
-    """A cell is covered when its centre lies within this distance of a vessel (DESIGN §4)."""
+    swath_radius: float = SWATH_RADIUS_M
+    """A cell is covered when its centre lies within this distance of a vessel (`protocol.coverage`: 7.5 m)."""
     w_cov: float = 100.0
     """Reward per unit of coverage-rate increase: +1 per percentage point covered."""
     w_col: float = 5.0
@@ -95,13 +97,13 @@ class ScenarioConfig:
 
     # --- synergy metric -------------------------------------------------------------------
     synergy_horizon_s: float = 10.0
-    """Look-ahead for proactive teammate avoidance (PAPER: 'a short horizon'), seconds."""
+    """Look-ahead for proactive teammate avoidance (the paper: 'a short horizon'), seconds."""
     synergy_sensing_radius: float = 30.0
     """Sensing radius within which newly covered cells count as efficient coverage, metres."""
 
     # --- nav / GPS ------------------------------------------------------------------------
     gps_sigma: float = 1.0
-    """GPS position noise std, metres (DESIGN §4)."""
+    """GPS position noise std, metres (docs/architecture.md §4)."""
     velocity_sigma: float = 0.05
     """Velocity noise std, m/s (GNSS Doppler)."""
     heading_sigma: float = 0.02
@@ -115,13 +117,13 @@ class ScenarioConfig:
 
     # --- sensor rates, timestamps, dropouts -----------------------------------------------
     nav_period: int = 1
-    """Nav sample every this many decision steps (DESIGN §2)."""
+    """Nav sample every this many decision steps (docs/architecture.md §2)."""
     camera_period: int = 1
-    """Camera frame every this many decision steps (DESIGN §2)."""
+    """Camera frame every this many decision steps (docs/architecture.md §2)."""
     sonar_period: int = 2
-    """Sonar ping every this many decision steps (DESIGN §2: every second step)."""
+    """Sonar ping every this many decision steps (docs/architecture.md §2: every second step)."""
     radar_period: int = 1
-    """Radar sweep every this many decision steps (DESIGN §2)."""
+    """Radar sweep every this many decision steps (docs/architecture.md §2)."""
     stamp_jitter_s: float = 0.1
     """Std of a sample's timestamp around the step time, s: well inside the ±25 % sync window."""
     nav_dropout: float = 0.0
@@ -135,7 +137,7 @@ class ScenarioConfig:
 
     # --- camera ---------------------------------------------------------------------------
     camera_fov: float = 1.5707963267948966
-    """Horizontal field of view, rad (90 deg, DESIGN §5)."""
+    """Horizontal field of view, rad (90 deg, docs/architecture.md §5)."""
     camera_range: float = 120.0
     """Farthest object drawn, metres: beyond this it is under a pixel."""
     camera_height: float = 1.5
@@ -151,11 +153,11 @@ class ScenarioConfig:
 
     # --- sonar ----------------------------------------------------------------------------
     sonar_fov: float = 2.2689280275926285
-    """Forward field of view, rad (130 deg, DESIGN §5)."""
+    """Forward field of view, rad (130 deg, docs/architecture.md §5)."""
     sonar_range: float = 60.0
-    """Maximum range, metres (DESIGN §5)."""
+    """Maximum range, metres (docs/architecture.md §5)."""
     sonar_points_per_target: int = 96
-    """Echo points per obstacle in view: above the DBSCAN min_points of 50 (PAPER)."""
+    """Echo points per obstacle in view: above the DBSCAN min_points of 50 (the paper's)."""
     sonar_range_sigma: float = 0.3
     """Range noise std, metres."""
     sonar_bearing_sigma: float = 0.01
@@ -173,7 +175,7 @@ class ScenarioConfig:
 
     # --- radar ----------------------------------------------------------------------------
     radar_range: float = 30.0
-    """Radar range, metres (DESIGN §5)."""
+    """Radar range, metres (docs/architecture.md §5)."""
     radar_range_sigma: float = 0.5
     """Radar range noise std, metres."""
     radar_bearing_sigma: float = 0.02
@@ -208,7 +210,7 @@ class ScenarioConfig:
     @property
     def grid_shape(self) -> tuple[int, int]:
         """(rows, cols) of the coverage grid: rows along y, cols along x."""
-        return int(round(self.map_h / self.cell_m)), int(round(self.map_w / self.cell_m))
+        return grid_shape(self.map_w, self.map_h, self.cell_m)
 
 
 SCENARIOS: dict[str, ScenarioConfig] = {
@@ -292,11 +294,12 @@ def parse_overrides(items: list[str] | tuple[str, ...] | None) -> dict[str, Any]
     return out
 
 
-def add_scenario_arguments(parser, scenario_help: str = "scenario (DESIGN §4)") -> None:
-    """`--scenario NAME` and repeatable `--set K=V`, shared by every service's command line."""
-    parser.add_argument("--scenario", default="complex", choices=sorted(SCENARIOS), help=scenario_help)
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="K=V",
-                        help="scenario override, e.g. n_usv=4 (repeatable)")  # fmt: skip
+def add_scenario_arguments(parser, scenario_help: str = "scenario (docs/architecture.md §4)", default: str = "complex", overrides: bool = True) -> None:
+    """`--scenario NAME` and (unless `overrides=False`) repeatable `--set K=V`, shared by every command line."""
+    parser.add_argument("--scenario", default=default, choices=sorted(SCENARIOS), help=scenario_help)
+    if overrides:
+        parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="K=V",
+                            help="scenario override, e.g. n_usv=4 (repeatable)")  # fmt: skip
 
 
 def scenario_from_args(args) -> ScenarioConfig:

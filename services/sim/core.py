@@ -16,11 +16,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from protocol.actions import N_ACTIONS
 from protocol.keys import SENSOR_STREAMS
 from protocol.messages import (
     MAX_OBSTACLES,
     MAX_TEAMMATES,
-    N_ACTIONS,
     N_KIN,
     Camera,
     Nav,

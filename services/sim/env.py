@@ -16,9 +16,9 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from protocol.actions import N_ACTIONS
 from protocol.codec import encode
 from protocol.keys import SENSOR_STREAMS
-from protocol.messages import N_ACTIONS
 from services.sim.config import make_config
 from services.sim.core import BatchedSim
 

@@ -1,7 +1,7 @@
 """Pure tick logic of the sim service: which action each vessel gets, and injected sensor faults.
 
 `ActionBook` collects the vessels' `Action`s for the current tick and resolves them by the
-failsafe rule of DESIGN §2: a late or missing action means the vessel keeps its last command
+failsafe rule of docs/architecture.md §2: a late or missing action means the vessel keeps its last command
 for one tick, then holds station. `SensorFaults` applies the fault injector's sensor-stream
 faults (drop, delay) to what the sim publishes.
 """
@@ -13,10 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from protocol.actions import HOLD, N_ACTIONS
 from protocol.keys import SENSOR_STREAMS
-from protocol.messages import N_ACTIONS
-
-HOLD = 0
 
 
 @dataclass

@@ -7,6 +7,19 @@ import numpy as np
 from services.sim.config import ScenarioConfig
 from services.sim.world import CoverageStencil
 
+EPISODE_METRICS: tuple[str, ...] = ("coverage_rate", "collisions", "synergy", "path_efficiency", "energy")
+"""The five episode metrics, in table order (docs/metrics.md gives the formulas)."""
+
+
+def summarise(rows: list[dict], metrics: tuple[str, ...] = EPISODE_METRICS) -> dict[str, dict[str, float]]:
+    """{metric: {mean, std, min, max}} over episodes (population std, ddof 0); absent metrics are left out."""
+    out = {}
+    for m in metrics:
+        v = np.array([r[m] for r in rows if m in r], dtype=np.float64)
+        if len(v):
+            out[m] = {"mean": float(v.mean()), "std": float(v.std()), "min": float(v.min()), "max": float(v.max())}
+    return out
+
 
 def cpa_distance(rel_p: np.ndarray, rel_v: np.ndarray, horizon_s: float) -> np.ndarray:
     """Closest distance over t in [0, horizon] of a relative track p + v·t; shapes (..., 2) -> (...)."""

@@ -27,7 +27,6 @@ import zenoh
 from protocol import ProtocolError, decode, encode
 from protocol.keys import SENSOR_STREAMS, Keys
 from protocol.messages import Action, Clock
-from services.fleet.zenoh_session import DECISION_QOS, ZenohSettings, open_session
 from services.sim.config import ScenarioConfig
 from services.sim.core import BatchedSim
 from services.sim.lockstep import ActionBook, SensorFaults
@@ -44,6 +43,7 @@ from services.sim.recording import (
     coverage_grid,
     scene_update,
 )
+from services.transport import DECISION_QOS, ZenohSettings, open_session
 
 log = logging.getLogger("sim")
 POLL_S = 0.002
@@ -57,11 +57,11 @@ class SimServiceConfig:
     mode: str = "lockstep"
     """lockstep: advance when every vessel has acted or `deadline_s` passed; realtime: `rate` steps per second."""
     rate: float = 5.0
-    """Realtime decision steps per wall second (DESIGN §2: 5, i.e. 10x real time at 2 s steps)."""
+    """Realtime decision steps per wall second (docs/architecture.md §2: 5, i.e. 10x real time at 2 s steps)."""
     fleet_wait_s: float = 0.0
     """Wall seconds to wait for every vessel's perception and policy before the first tick (0 = start at once)."""
     wait_for_lost: bool = False
-    """Lockstep: also wait `deadline_s` for vessels whose policy is down (DESIGN §2's rule as written:
+    """Lockstep: also wait `deadline_s` for vessels whose policy is down (the rule of docs/architecture.md §2 as written:
     a dead process costs wall time, not sim time, so a fault scenario plays out the same way)."""
     deadline_s: float = 1.0
     """Lockstep: wall seconds to wait for a tick's actions before the failsafe takes the missing ones."""

@@ -10,11 +10,8 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from protocol.actions import ACTION_DIRS, HOLD
 from services.sim.config import ScenarioConfig
-
-# Action k >= 1 steers towards heading (k-1)·45°; row 0 (hold) is unused.
-ACTION_DIRS = np.array([[0.0, 0.0]] + [[np.cos(k * np.pi / 4), np.sin(k * np.pi / 4)] for k in range(8)])
-HOLD = 0
 
 
 def wrap_angle(a: np.ndarray) -> np.ndarray:

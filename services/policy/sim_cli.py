@@ -1,4 +1,7 @@
-"""`./fleet sim`: run episodes of the batched simulator under a baseline policy.
+"""`./fleet sim`: run episodes of the batched simulator under a classical planner.
+
+It lives with the policies because it drives the sim with the planners of `baselines.py`
+(the sim itself never imports a policy: docs/architecture.md §10).
 
     ./fleet sim --scenario complex --policy boustrophedon --episodes 5 [--seed S] [--set k=v ...] [--out DIR]
 
@@ -16,22 +19,22 @@ from pathlib import Path
 
 import numpy as np
 
-METRICS = ("coverage_rate", "collisions", "synergy", "path_efficiency", "energy")
 POLICY_NAMES = ("boustrophedon", "frontier", "random", "hold")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", default="complex", choices=("simple", "complex"), help="scenario (DESIGN §4)")
+    from services.sim.config import add_scenario_arguments
+
+    add_scenario_arguments(p)
     p.add_argument("--policy", default="boustrophedon", choices=POLICY_NAMES, help="baseline that drives the vessels")
     p.add_argument("--episodes", type=int, default=5, help="episodes, run side by side as a batch")
     p.add_argument("--seed", type=int, default=0, help="seed of the batch (same seed, same episodes)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="K=V", help="override a scenario parameter, e.g. --set current_speed=0.8")
     p.add_argument("--out", default="runs/sim", help="folder for metrics.json and episodes.png")
     p.add_argument("--no-plot", action="store_true", help="skip the PNG")
 
 
-def run_episodes(scenario: str, policy: str, episodes: int, seed: int, overrides: dict, progress: bool = True) -> dict:
-    """Run `episodes` worlds to the end; returns per-episode metrics, trajectories and final truth."""
+def run_planner_episodes(scenario: str, policy: str, episodes: int, seed: int, overrides: dict, progress: bool = True) -> dict:
+    """Run `episodes` worlds to the end under planner `policy`; returns per-episode metrics, trajectories and final truth."""
     from tqdm import tqdm
 
     from services.policy.baselines import make_policy
@@ -66,13 +69,6 @@ def run_episodes(scenario: str, policy: str, episodes: int, seed: int, overrides
         "truth": [sim.truth(b) for b in range(episodes)],
         "wall_s": wall,
         "steps": sim.step_index,
-    }
-
-
-def summarise(per_episode: list[dict]) -> dict[str, dict[str, float]]:
-    return {
-        k: {"mean": float(np.mean([m[k] for m in per_episode])), "std": float(np.std([m[k] for m in per_episode]))}
-        for k in METRICS
     }
 
 
@@ -119,6 +115,7 @@ def plot_episodes(out: dict, path: Path, title: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from services.sim.config import parse_overrides
+    from services.sim.metrics import summarise
 
     try:
         overrides = parse_overrides(args.overrides)
@@ -128,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         print("fleet sim: --episodes must be >= 1")
         return 2
-    out = run_episodes(args.scenario, args.policy, args.episodes, args.seed, overrides)
+    out = run_planner_episodes(args.scenario, args.policy, args.episodes, args.seed, overrides)
     summary = summarise(out["episodes"])
     title = f"{args.scenario} / {args.policy}: {args.episodes} episodes, seed {args.seed}, {out['steps']} steps"
     print(format_table(summary, title))

@@ -8,7 +8,6 @@ back. Pure: no I/O, no clock of its own; everything is driven by the frame's sim
 from __future__ import annotations
 
 import math
-import struct
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,25 +31,6 @@ from protocol.beacon import (
 from protocol.messages import NAV_COLUMNS, ActionFlag, EntityFrame, StreamFlag
 
 _NAV = {name: i for i, name in enumerate(NAV_COLUMNS)}
-_STAMP = struct.Struct("<d")
-
-
-def stamp_attachment(stamp_s: float) -> bytes:
-    """Zenoh attachment carrying the sim time a frame goes on air (f64 LE).
-
-    Emulation metadata, not radio payload: the link emulator sits at the shore, so it needs to
-    know when the vessel would have keyed the radio. Publish with
-    `session.put(keys.beacon(i), out.frame, attachment=stamp_attachment(out.stamp_s))`.
-    """
-    return _STAMP.pack(float(stamp_s))
-
-
-def parse_stamp_attachment(raw: bytes | None) -> float | None:
-    """Inverse of `stamp_attachment`; None when absent or malformed (the shore then uses its clock)."""
-    if raw is None or len(raw) != _STAMP.size:
-        return None
-    (v,) = _STAMP.unpack(raw)
-    return v if math.isfinite(v) else None
 
 
 @dataclass(frozen=True)
@@ -58,7 +38,7 @@ class ReporterConfig:
     """Rates and thresholds of the onboard reporter."""
 
     status_period_s: float = STATUS_PERIOD_S
-    """0.1 Hz: the PAPER's status budget (100 B at 0.1 Hz)."""
+    """0.1 Hz: the paper's status budget (100 B at 0.1 Hz)."""
     max_catch_up: int = 3
     """Beacons sent at most for one call after a gap: older seconds are gone, not worth the air time."""
     energy_capacity: float = 4000.0

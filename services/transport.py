@@ -1,17 +1,22 @@
-"""Zenoh session configuration shared by every service's thin wiring.
+"""The transport floor: how every process of the fleet reaches Zenoh.
 
-Scouting is off and endpoints are explicit (DESIGN §9): a fleet never discovers peers on
-its own. Every service connects as a client to the fleet router; the router listens.
+One job: turn `ZenohSettings` into a Zenoh session (scouting off, explicit endpoints, a short
+lease, the decision-loop QoS, per-process ids and credentials), plus the `--router/--run`
+options every service command line shares. Every service's thin `service.py` and the
+supervisor build on it; it imports nothing of the services (docs/architecture.md §10).
+Scouting is off and endpoints are explicit (docs/architecture.md §9): a fleet never discovers
+peers on its own. Every service connects as a client to the fleet router; the router listens.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import socket
 from dataclasses import dataclass, field
 
 import zenoh
+
+from protocol.keys import SERVICES
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 ENV_PROCESS = "FLEET_PROCESS"
@@ -55,7 +60,7 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
         conf.insert_json5("id", json.dumps(process_zid(process)))
     user, password = os.environ.get(ENV_USER), os.environ.get(ENV_PASSWORD)
     if user and password and settings.mode == "client":
-        # Per-vessel credentials of the access-controlled deployment (deploy/, services.fleet.acl).
+        # Per-vessel credentials of the access-controlled deployment (services.fleet.acl builds the rule set).
         conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
         conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
     for path, value in settings.extra.items():
@@ -63,7 +68,8 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
     return conf
 
 
-_KINDS = ("sim", "perception", "policy", "shore", "planner", "trainer", "recorder", "operator")
+_KINDS = (*SERVICES, "operator")
+"""Process kinds a Zenoh id can name: the fleet's services and the operator (ACL identity)."""
 
 
 def process_zid(name: str) -> str:
@@ -104,10 +110,3 @@ def add_zenoh_arguments(parser) -> None:
     """The `--router` option every service CLI shares."""
     parser.add_argument("--router", default=DEFAULT_ROUTER, help="Zenoh router endpoint to connect to")
     parser.add_argument("--run", default="default", help="run name: keys live under fleet/<run>/")
-
-
-def free_tcp_port() -> int:
-    """A TCP port free on loopback right now (tests give every router its own)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]

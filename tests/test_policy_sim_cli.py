@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from services.sim import cli
+from services.policy import sim_cli as cli
 
 
 def _args(tmp_path, *extra: str) -> argparse.Namespace:

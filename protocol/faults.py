@@ -1,4 +1,8 @@
-"""Fault scenarios: a YAML file of faults at given sim times, and the player that fires them.
+"""The fault-scenario file format, defined once: a YAML list of faults at given sim times.
+
+The fleet's fault player (`services.fleet.fault_player`) fires every kind; the shore station's
+link emulator reads the same files for its link faults (`services.shore_station.link.link_events`).
+It sits in `protocol/` because fault events also travel on the wire (`Keys.fault_events`, as JSON).
 
 ```yaml
 faults:
