@@ -12,7 +12,8 @@ def test_scenarios_follow_design_table():
     assert (s.map_w, s.n_usv, s.n_obstacles, s.current_speed, s.gps_sigma, s.episode_steps) == (200, 4, 15, 0, 1.0, 300)
     assert (c.map_w, c.n_usv, c.n_obstacles, c.gps_sigma, c.episode_steps) == (300, 8, 50, 2.5, 400)
     assert c.current_speed - c.vortex_speed >= 0.3 and c.current_speed + c.vortex_speed <= 0.8
-    assert c.sonar_miss_prob == 0.1 and c.sonar_ghost_prob == 0.05 and c.obstacle_drift_max == 0.5
+    assert c.sonar_miss_prob == 0.1 and c.sonar_ghost_prob == 0.05 and c.obstacle_drift_max == 0.15
+    assert c.submerged_motion == "moored" and c.surface_current_factor == 1.0
     assert s.swath_radius == c.swath_radius == 7.5 and s.cell_m == 5 and s.dt == 2
 
 

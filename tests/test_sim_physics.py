@@ -157,3 +157,64 @@ def test_static_obstacle_cells_are_impassable_in_simple():
     centre = np.stack([(c + 0.5) * 5, (r + 0.5) * 5], -1)
     d = np.linalg.norm(centre[:, None] - w.obs_pos_BM2[0][None], axis=-1) - w.obs_r_BM[0][None]
     assert np.all(d.min(axis=1) < 0)
+
+
+def _drifting(**kw) -> BatchedSim:
+    """One vessel parked in a corner, obstacles in a uniform current and nothing else."""
+    base = dict(n_usv=1, n_obstacles=40, current_speed=0.5, vortex_speed=0.0, obstacle_drift_max=0.0)
+    base.update(kw)
+    return BatchedSim(make_config("complex", **base), batch=2, seed=3, sensors=False)
+
+
+def test_floating_debris_drifts_with_the_current_and_moored_hazards_stay_put():
+    sim = _drifting(submerged_fraction=0.5)
+    w = sim.w
+    sub = w.obs_sub_BM.copy()
+    start = w.obs_pos_BM2.copy()
+    inside = (start > w.obs_r_BM[..., None] + 20) & (start < sim.cfg.map_w - w.obs_r_BM[..., None] - 20)
+    sim.step(np.zeros((2, 1), dtype=int))  # one 2 s step: 1 m of drift, no wrap for obstacles 20 m inside
+    moved = w.obs_pos_BM2 - start
+    drift = w.drift_B2[:, None, :] * sim.cfg.dt
+    keep = inside.all(-1)
+    assert np.allclose(moved[~sub & keep], np.broadcast_to(drift, moved.shape)[~sub & keep])
+    assert np.all(moved[sub] == 0.0)
+    assert np.allclose(w.obs_vel_BM2[~sub], np.broadcast_to(w.drift_B2[:, None, :], w.obs_vel_BM2.shape)[~sub])
+
+
+def test_debris_that_leaves_downstream_reenters_upstream_and_the_density_holds():
+    sim = _drifting(current_speed=0.8, submerged_fraction=0.0)
+    cfg, w = sim.cfg, sim.w
+    counts = []
+    for _ in range(cfg.episode_steps):
+        sim.step(np.zeros((2, 1), dtype=int))
+        p, r = w.obs_pos_BM2, w.obs_r_BM[..., None]
+        assert np.all(p >= -r - 1e-9) and np.all(p < np.array([cfg.map_w, cfg.map_h]) + r + 1e-9)
+        counts.append(((p > 0) & (p < [cfg.map_w, cfg.map_h])).all(-1).sum(axis=1))
+    assert cfg.episode_steps * cfg.dt * 0.8 > 2 * cfg.map_w  # every obstacle crossed the harbour at least once
+    # only those straddling an edge (centre within r of it, ~5 % of the time per axis) are out of the water
+    assert np.mean(counts) >= 0.85 * cfg.n_obstacles and np.min(counts) >= 0.6 * cfg.n_obstacles
+
+
+def test_slow_submerged_hazards_creep_within_their_cap_and_stay_in_the_harbour():
+    sim = _drifting(submerged_fraction=1.0, submerged_motion="slow", submerged_drift_max=0.05, current_speed=0.8)
+    cfg, w = sim.cfg, sim.w
+    for _ in range(100):
+        sim.step(np.zeros((2, 1), dtype=int))
+        assert np.all(np.linalg.norm(w.obs_vel_BM2, axis=-1) <= 0.05 + 1e-9)  # the current does not carry them
+        r = w.obs_r_BM[..., None]
+        assert np.all(w.obs_pos_BM2 >= r - 1e-9) and np.all(w.obs_pos_BM2 <= np.array([cfg.map_w, cfg.map_h]) - r + 1e-9)
+
+
+def test_cells_under_moored_hazards_are_not_water_but_under_debris_they_are():
+    sim = _drifting(submerged_fraction=0.5, n_usv=1)
+    w = sim.w
+    assert not w.passable_BHW.all()  # moored hazards block cells for good
+    moored_only = _drifting(submerged_fraction=0.0)
+    assert moored_only.w.passable_BHW.all()  # drifting debris blocks no cell for good
+
+
+def test_an_unknown_submerged_motion_is_refused():
+    import pytest
+
+    with pytest.raises(ValueError, match="submerged_motion"):
+        make_config("complex", submerged_motion="teleport")

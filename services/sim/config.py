@@ -67,11 +67,17 @@ class ScenarioConfig:
     obstacle_radius_max: float = 8.0
     """Largest obstacle radius, metres (docs/architecture.md §4)."""
     obstacle_drift_max: float = 0.0
-    """Largest obstacle drift speed, m/s: 0 = static obstacles."""
+    """Largest speed of a floating obstacle's own random walk through the water, m/s (complex: 0.15, wind drift of a few % of a breeze)."""
     obstacle_walk_sigma: float = 0.05
-    """Random-walk std of obstacle velocity per step, m/s (only with drift_max > 0)."""
+    """Random-walk std of an obstacle's own velocity per step, m/s (only where its drift cap is > 0)."""
+    surface_current_factor: float = 1.0
+    """Share of the local current a floating obstacle moves with: 1 = debris drifts with the water."""
     submerged_fraction: float = 0.0
     """Share of obstacles below the surface: seen by sonar only."""
+    submerged_motion: str = "moored"
+    """moored: wrecks, piles and rocks stay put (the current does not move them); slow: they creep at submerged_drift_max."""
+    submerged_drift_max: float = 0.05
+    """Largest random-walk speed of a submerged hazard when submerged_motion is slow, m/s (a dragging mooring)."""
     start_clearance: float = 25.0
     """No obstacle centre closer than this to a launch slot, metres: no collision at t=0."""
     safety_margin: float = 1.0
@@ -204,6 +210,10 @@ class ScenarioConfig:
                 problems.append(f"{name}={getattr(self, name)} must be >= 1")
         if self.map_w <= 0 or self.map_h <= 0 or self.cell_m <= 0:
             problems.append("map_w, map_h and cell_m must be > 0")
+        if self.submerged_motion not in SUBMERGED_MOTIONS:
+            problems.append(f"submerged_motion={self.submerged_motion!r} must be one of {SUBMERGED_MOTIONS}")
+        if self.obstacle_drift_max < 0 or self.submerged_drift_max < 0 or self.surface_current_factor < 0:
+            problems.append("obstacle_drift_max, submerged_drift_max and surface_current_factor must be >= 0")
         if problems:
             raise ValueError(f"scenario {self.name!r}: " + "; ".join(problems))
 
@@ -211,6 +221,10 @@ class ScenarioConfig:
     def grid_shape(self) -> tuple[int, int]:
         """(rows, cols) of the coverage grid: rows along y, cols along x."""
         return grid_shape(self.map_w, self.map_h, self.cell_m)
+
+
+SUBMERGED_MOTIONS = ("moored", "slow")
+"""How submerged hazards move (`ScenarioConfig.submerged_motion`)."""
 
 
 SCENARIOS: dict[str, ScenarioConfig] = {
@@ -222,7 +236,7 @@ SCENARIOS: dict[str, ScenarioConfig] = {
         episode_steps=400,
         n_usv=8,
         n_obstacles=50,
-        obstacle_drift_max=0.5,
+        obstacle_drift_max=0.15,
         submerged_fraction=0.3,
         current_speed=0.55,
         vortex_speed=0.25,

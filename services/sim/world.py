@@ -40,7 +40,8 @@ class World:
     energy_used_BN: np.ndarray  # sum |v_water|^2 dt
     path_len_BN: np.ndarray  # distance over ground
     obs_pos_BM2: np.ndarray
-    obs_vel_BM2: np.ndarray
+    obs_vel_BM2: np.ndarray  # velocity over ground (own walk + current for floating obstacles)
+    obs_walk_BM2: np.ndarray  # own random-walk velocity through the water
     obs_r_BM: np.ndarray
     obs_sub_BM: np.ndarray  # bool: submerged
     drift_B2: np.ndarray  # uniform current
@@ -75,8 +76,8 @@ def new_world(cfg: ScenarioConfig, batch: int, rng: np.random.Generator) -> Worl
     obs_pos = np.take_along_axis(cand, order[..., None], axis=1)
     sub = rng.random((B, M)) < cfg.submerged_fraction
     ang = rng.uniform(-np.pi, np.pi, size=(B, M))
-    spd = rng.uniform(0.0, cfg.obstacle_drift_max, size=(B, M))
-    obs_vel = np.stack([np.cos(ang), np.sin(ang)], axis=-1) * spd[..., None]
+    spd = rng.uniform(0.0, 1.0, size=(B, M)) * _walk_cap(cfg, sub)
+    obs_walk = np.stack([np.cos(ang), np.sin(ang)], axis=-1) * spd[..., None]
 
     da = rng.uniform(-np.pi, np.pi, size=B)
     drift = np.stack([np.cos(da), np.sin(da)], axis=-1) * cfg.current_speed
@@ -84,14 +85,15 @@ def new_world(cfg: ScenarioConfig, batch: int, rng: np.random.Generator) -> Worl
     vortex_sign = np.where(rng.random(B) < 0.5, -1.0, 1.0)
 
     H, W = cfg.grid_shape
-    if cfg.obstacle_drift_max > 0:
-        passable = np.ones((B, H, W), dtype=bool)  # drifting obstacles block no cell for good
+    fixed = ~_moves(cfg, sub)  # (B, M): obstacles that never move block the cells under them for good
+    if not fixed.any():
+        passable = np.ones((B, H, W), dtype=bool)
     else:
         cy = (np.arange(H) + 0.5) * cfg.cell_m
         cx = (np.arange(W) + 0.5) * cfg.cell_m
         centres = np.stack(np.meshgrid(cx, cy), axis=-1).reshape(-1, 2)  # (H*W, 2) x, y
         inside = np.linalg.norm(centres[None, :, None, :] - obs_pos[:, None, :, :], axis=-1) < r[:, None, :]
-        passable = (~inside.any(axis=2)).reshape(B, H, W)  # a cell under a static obstacle is not water
+        passable = (~(inside & fixed[:, None, :]).any(axis=2)).reshape(B, H, W)  # a cell under a fixed obstacle is not water
 
     heading = np.full((B, N), np.pi / 2)
     return World(
@@ -104,7 +106,8 @@ def new_world(cfg: ScenarioConfig, batch: int, rng: np.random.Generator) -> Worl
         energy_used_BN=np.zeros((B, N)),
         path_len_BN=np.zeros((B, N)),
         obs_pos_BM2=obs_pos,
-        obs_vel_BM2=obs_vel,
+        obs_vel_BM2=obs_walk.copy(),
+        obs_walk_BM2=obs_walk,
         obs_r_BM=r,
         obs_sub_BM=sub,
         drift_B2=drift,
@@ -206,19 +209,49 @@ def _push_out_of_obstacles(cfg: ScenarioConfig, w: World, p_BN2: np.ndarray, nea
     return out
 
 
+def _walk_cap(cfg: ScenarioConfig, sub_BM: np.ndarray) -> np.ndarray:
+    """(B, M) cap of each obstacle's own random-walk speed: floating debris vs submerged hazards."""
+    sub_cap = cfg.submerged_drift_max if cfg.submerged_motion == "slow" else 0.0
+    return np.where(sub_BM, sub_cap, cfg.obstacle_drift_max)
+
+
+def _moves(cfg: ScenarioConfig, sub_BM: np.ndarray) -> np.ndarray:
+    """(B, M) obstacles that ever move: a walk of their own, or floating in a current."""
+    currents = (cfg.current_speed > 0 or cfg.vortex_speed > 0) and cfg.surface_current_factor > 0
+    return (_walk_cap(cfg, sub_BM) > 0) | (~sub_BM & currents)
+
+
 def move_obstacles(cfg: ScenarioConfig, w: World, h: float, rng: np.random.Generator) -> None:
-    """Drift obstacles for h seconds (random walk on velocity, capped speed, bounce off the quays)."""
-    if cfg.obstacle_drift_max <= 0 or w.obs_r_BM.shape[1] == 0:
+    """Move obstacles for h seconds: floating ones ride the current plus a small walk of their own.
+
+    Floating (surface) debris is advected by the current at its position and random-walks
+    through the water (capped at `obstacle_drift_max`); it leaves the harbour across an edge
+    and re-enters across the opposite one, fully outside first, so the current flows through
+    and the debris density stays constant. Submerged hazards are moored, or creep at
+    `submerged_drift_max` and bounce off the quays (`submerged_motion`).
+    """
+    moving = _moves(cfg, w.obs_sub_BM)
+    if w.obs_r_BM.shape[1] == 0 or not moving.any():
         return
-    w.obs_vel_BM2 = w.obs_vel_BM2 + rng.normal(0.0, cfg.obstacle_walk_sigma, w.obs_vel_BM2.shape)
-    spd = np.linalg.norm(w.obs_vel_BM2, axis=-1, keepdims=True)
-    w.obs_vel_BM2 = w.obs_vel_BM2 * np.minimum(1.0, cfg.obstacle_drift_max / np.maximum(spd, 1e-9))
-    p = w.obs_pos_BM2 + w.obs_vel_BM2 * h
+    cap = _walk_cap(cfg, w.obs_sub_BM)[..., None]
+    if (cap > 0).any():
+        walk = w.obs_walk_BM2 + rng.normal(0.0, cfg.obstacle_walk_sigma, w.obs_walk_BM2.shape)
+        spd = np.linalg.norm(walk, axis=-1, keepdims=True)
+        w.obs_walk_BM2 = walk * np.minimum(1.0, cap / np.maximum(spd, 1e-9))
+    floating = ~w.obs_sub_BM[..., None]
+    vel = w.obs_walk_BM2 + np.where(floating, current_at(cfg, w, w.obs_pos_BM2) * cfg.surface_current_factor, 0.0)
+    p = w.obs_pos_BM2 + vel * h
     lim = np.array([cfg.map_w, cfg.map_h])
     r = w.obs_r_BM[..., None]
+    # Floating debris: through-flow with periodic re-entry, [-r, L + r) in each axis.
+    wrapped = np.mod(p + r, lim + 2 * r) - r
+    # Submerged hazards: bounce their walk off the quays.
     low, high = p < r, p > lim - r
-    w.obs_vel_BM2 = np.where(low | high, -w.obs_vel_BM2, w.obs_vel_BM2)
-    w.obs_pos_BM2 = np.minimum(np.maximum(p, r), lim - r)
+    bounce = ~floating & (low | high)
+    w.obs_walk_BM2 = np.where(bounce, -w.obs_walk_BM2, w.obs_walk_BM2)
+    clamped = np.minimum(np.maximum(p, r), lim - r)
+    w.obs_pos_BM2 = np.where(floating, wrapped, clamped)
+    w.obs_vel_BM2 = vel
 
 
 def contact_events(cfg: ScenarioConfig, w: World, near: NearPairs) -> np.ndarray:
