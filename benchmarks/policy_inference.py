@@ -58,7 +58,8 @@ def shield_effect(policies: list[str], scenario: str, worlds: int, steps: int, s
     from services.perception.encoders import random_bundle
     from services.perception.pipeline import BatchedPerception
     from services.policy.baselines import make_policy
-    from services.policy.decide import BaselinePolicy, DeciderConfig, ShieldConfig
+    from services.policy.decide import BaselinePolicy, DeciderConfig
+    from services.policy.shield import ShieldConfig
     from services.sim.config import make_config
     from services.sim.core import BatchedSim
 
@@ -72,7 +73,7 @@ def shield_effect(policies: list[str], scenario: str, worlds: int, steps: int, s
         for on in (False, True):
             sim = BatchedSim(cfg, batch=worlds, seed=seed, sensors=True)
             per = BatchedPerception(n_usv=sim.n_usv, batch=worlds, cfg=cfg, encoders=enc)
-            shield = ShieldConfig(enabled=on, cruise_speed_m_s=cfg.cruise_speed, max_accel_m_s2=cfg.max_accel)
+            shield = ShieldConfig.from_scenario(cfg, enabled=on)
             deciders = [Decider(BaselinePolicy(name, make_policy(name, cfg, 1, seed + b)), DeciderConfig(shield=shield)) for b in range(worlds)]
             n = sim.n_usv
             for _ in range(steps):
@@ -90,7 +91,7 @@ def shield_effect(policies: list[str], scenario: str, worlds: int, steps: int, s
             r = rows["on" if on else "off"]
             print(f"{name:<14} {'on' if on else 'off':<6} {np.mean(r['collisions_per_episode']):>14.2f} {np.mean(r['coverage_rate']):>9.3f} "
                   f"{np.mean(r['vetoes_per_episode']):>10.1f} {np.mean(r['failsafe_per_episode']):>12.1f}   per world: {r['collisions_per_episode']}")
-        rows["shield_config"] = dataclasses.asdict(ShieldConfig(cruise_speed_m_s=cfg.cruise_speed, max_accel_m_s2=cfg.max_accel))
+        rows["shield_config"] = dataclasses.asdict(ShieldConfig.from_scenario(cfg))
         rows["measured_unix_s"] = time.time()
         out["policies"][name] = rows
     return out

@@ -73,6 +73,9 @@ class ActionFlag(IntFlag):
     HOLD_COMMANDED = 1 << 2  # shore said hold
     RETURNING = 1 << 3  # shore said return-to-start
     SWAPPED = 1 << 4  # first decision after a live bundle swap
+    SHIELD_QUAY = 1 << 5  # the greedy action was clear of contacts but ran at a quay
+    SHIELD_ESCAPE = 1 << 6  # in contact: leaving along the outward normal
+    SHIELD_NO_SAFE = 1 << 7  # no action was safe: the one with most slack (hold when nothing beats it)
 
 
 class Command(IntEnum):
@@ -163,7 +166,7 @@ class Clock:
 # ----------------------------------------------------------------------------- decisions
 
 
-@message(type_id=10, version=1, name="action")
+@message(type_id=10, version=2, name="action")
 class Action:
     """One vessel's decision for step `seq`: a motion primitive and where it came from."""
 
@@ -175,6 +178,8 @@ class Action:
     latency_ms: float = wire("f32")
     bundle: str = wire("str")
     q_values: np.ndarray = wire(Array("float32", (None,)))
+    vetoed: int = wire("u16", 0)
+    """Bit k set: the safety shield found action k unsafe (v2)."""
 
 
 @message(type_id=11, version=1, name="entity_frame")

@@ -8,16 +8,9 @@ import torch
 
 from protocol.actions import ACTION_NAMES
 from protocol.messages import ActionFlag, Command, StreamFlag, TokenType
-from services.policy.decide import (
-    COUNTERS,
-    BaselinePolicy,
-    Decider,
-    DeciderConfig,
-    ShieldConfig,
-    shield_choose,
-    shield_margins,
-)
+from services.policy.decide import COUNTERS, BaselinePolicy, Decider, DeciderConfig
 from services.policy.model import frames_to_batch
+from services.policy.shield import ShieldConfig, shield_choose, shield_margins
 from tests.policy_frames import SPEC, make_frame
 
 OBST = int(TokenType.OBSTACLE_SURFACE)
@@ -95,7 +88,7 @@ def test_shield_margins_match_hand_geometry():
 
 def test_opening_and_matched_speed_contacts_are_never_vetoed():
     frames = [
-        make_frame(own_v=(2.5, 0.0), contacts=[(0.0, 3.0, 2.5, 0.0, 0.5, OBST)]),  # escort alongside, same velocity
+        make_frame(own_v=(2.5, 0.0), contacts=[(0.0, 4.0, 2.5, 0.0, 0.5, OBST)]),  # escort alongside (1.5 m gap: not in contact), same velocity
         make_frame(contacts=[(-6.0, 0.0, -2.0, 0.0, 1.0, OBST)]),  # behind, going away
     ]
     d = Decider(FixedQ(prefer(EAST)))

@@ -28,6 +28,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--registry", default="models", help="policy registry folder")
     p.add_argument("--encoders", default=None, help="encoder bundle file (default: the shipped one)")
     p.add_argument("--deployed", action="store_true", help="act through services.policy.decide.Decider (failsafe + safety shield)")
+    p.add_argument("--perception", default="sensors", choices=("sensors", "truth"),
+                   help="entity frames from the real pipeline (sim sensors -> perception), or from ground truth in the same layout (the bound perfect perception gives)")  # fmt: skip
+    p.add_argument("--anatomy", action="store_true", help="classify every collision event (services/mixer_trainer/anatomy.py): a table in the Markdown and JSON")
     p.add_argument("--out", default=None, help="write <out>.json and <out>.md")
 
 
@@ -63,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
             from services.policy.decide import BaselinePolicy
 
             planner = make_policy(name.removeprefix("baseline:"), cfg)
-            act, reset_decider = deployed_actions(BaselinePolicy(name.removeprefix("baseline:"), planner))
+            act, reset_decider = deployed_actions(BaselinePolicy(name.removeprefix("baseline:"), planner), cfg)
 
             def reset() -> None:
                 planner.reset()
@@ -78,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
         if args.deployed:
             from services.policy.decide import LearnedPolicy
 
-            act, reset = deployed_actions(LearnedPolicy(bundle))
+            act, reset = deployed_actions(LearnedPolicy(bundle), cfg)
         else:
             act = greedy_actions(bundle.agent)
     t0 = time.perf_counter()
@@ -86,11 +89,23 @@ def run(args: argparse.Namespace) -> int:
     def show(row: dict) -> None:
         print(f"eval: seed {row['seed']}: coverage {row['coverage_rate']:.3f}, collisions {row['collisions']}", file=sys.stderr)
 
-    rows = run_episodes(act, cfg, seeds, encoders, on_episode=show, reset_hook=reset)
+    observer = None
+    if args.anatomy:
+        from services.mixer_trainer.anatomy import CollisionAnatomy
+
+        observer = CollisionAnatomy()
+    rows = run_episodes(act, cfg, seeds, encoders, on_episode=show, reset_hook=reset, perception=args.perception, observer=observer)
     summary = summarise(rows, METRICS)
     mode = "deployed (Decider: failsafe + shield)" if args.deployed else "greedy, no shield"
-    report = {"policy": name, "mode": mode, "scenario": args.scenario, "overrides": args.overrides, "seeds": seeds, "summary": summary, "episodes": rows, "wall_s": round(time.perf_counter() - t0, 1)}
+    if args.perception == "truth":
+        mode += ", ground-truth entity frames"
+    report = {"policy": name, "mode": mode, "perception": args.perception, "scenario": args.scenario, "overrides": args.overrides, "seeds": seeds, "summary": summary, "episodes": rows, "wall_s": round(time.perf_counter() - t0, 1)}
     md = markdown_table(f"{name} on {args.scenario}, {mode}", summary, len(rows))
+    if observer is not None:
+        from services.mixer_trainer.anatomy import markdown
+
+        report["anatomy"] = observer.table(len(rows))
+        md += "\n\n" + markdown(report["anatomy"])
     print(md)
     print(json.dumps({"policy": name, "mode": mode, "scenario": args.scenario, "summary": {k: {"mean": v["mean"], "std": v["std"]} for k, v in summary.items()}}, indent=2))
     if args.out:

@@ -40,20 +40,23 @@ def baseline_actions(name: str, scenario_cfg, seed: int = 0) -> tuple[ActFn, Cal
     return (lambda frames: np.asarray(planner.decide(list(frames)), dtype=np.int64)), planner.reset
 
 
-def deployed_actions(policy) -> tuple[ActFn, Callable[[], None]]:
+def deployed_actions(policy, scenario_cfg, **shield_changes) -> tuple[ActFn, Callable[[], None]]:
     """(act, reset) through `services.policy.decide.Decider`: failsafe and safety shield, as a deployed vessel acts.
 
-    `policy` is a `LearnedPolicy` or `BaselinePolicy`; reset gives a fresh Decider per episode.
+    `policy` is a `LearnedPolicy` or `BaselinePolicy`; the shield is the scenario's (its speeds
+    and harbour chart), as `python -m services.policy` builds it; reset gives a fresh Decider per episode.
     """
-    from services.policy.decide import Decider
+    from services.policy.decide import Decider, DeciderConfig
+    from services.policy.shield import ShieldConfig
 
-    holder = {"decider": Decider(policy)}
+    cfg = DeciderConfig(shield=ShieldConfig.from_scenario(scenario_cfg, **shield_changes))
+    holder = {"decider": Decider(policy, cfg)}
 
     def act(frames: list[EntityFrame]) -> np.ndarray:
         return np.array([a.action for a in holder["decider"].decide_batch(frames)], dtype=np.int64)
 
     def reset() -> None:
-        holder["decider"] = Decider(policy)
+        holder["decider"] = Decider(policy, cfg)
 
     return act, reset
 
@@ -66,24 +69,44 @@ def run_episodes(
     perception_settings=None,
     on_episode: Callable[[dict], None] | None = None,
     reset_hook: Callable[[], None] | None = None,
+    perception: str = "sensors",
+    observer=None,
 ) -> list[dict]:
-    """One greedy episode per seed; returns the per-episode metrics (with `seed` and `return`)."""
+    """One greedy episode per seed; returns the per-episode metrics (with `seed` and `return`).
+
+    `perception="sensors"` is the real pipeline (sim sensors → perception); `"truth"` builds the
+    same entity frames from ground truth (`services.perception.truth_frames`), the bound that
+    perfect perception would give. `observer` (e.g. `anatomy.CollisionAnatomy`) sees every step.
+    """
     from services.perception.pipeline import BatchedPerception
+    from services.perception.truth_frames import TruthPerception
     from services.sim.core import BatchedSim
 
-    sim = BatchedSim(scenario_cfg, batch=1, seed=int(seeds[0]) if len(seeds) else 0, sensors=True)
-    perception = BatchedPerception(sim.n_usv, 1, scenario_cfg, encoders, perception_settings)
+    if perception not in ("sensors", "truth"):
+        raise ValueError(f"perception must be 'sensors' or 'truth', got {perception!r}")
+    truth = perception == "truth"
+    sim = BatchedSim(scenario_cfg, batch=1, seed=int(seeds[0]) if len(seeds) else 0, sensors=not truth)
+    if truth:
+        frames_of = TruthPerception(scenario_cfg, feature_width=encoders.spec.total if encoders is not None else 0)
+    else:
+        frames_of = BatchedPerception(sim.n_usv, 1, scenario_cfg, encoders, perception_settings)
     rows = []
     for seed in seeds:
         sim.reset(seed=int(seed))
-        perception.reset()
+        frames_of.reset()
         if reset_hook is not None:
             reset_hook()
+        if observer is not None:
+            observer.episode_start(int(seed), sim)
         ret = 0.0
         while True:
-            frames = perception.step(float(sim.time_s), sim.sensor_messages_batch(0))
+            frames = frames_of.step_truth(sim, 0) if truth else frames_of.step(float(sim.time_s), sim.sensor_messages_batch(0))
             actions = np.asarray(act(frames), dtype=np.int64).reshape(1, sim.n_usv)
+            if observer is not None:
+                observer.before_step(sim, frames)
             res = sim.step(actions)
+            if observer is not None:
+                observer.after_step(sim)
             ret += float(res.reward_B[0])
             if res.done_B[0] or res.truncated_B[0]:
                 break

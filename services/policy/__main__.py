@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import signal
 import sys
@@ -35,14 +34,15 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from services.policy.bundle import DEFAULT_ROOT, BundleError
-    from services.policy.decide import DeciderConfig, ShieldConfig
+    from services.policy.decide import DeciderConfig
     from services.policy.service import PolicyService, PolicyServiceConfig
+    from services.policy.shield import ShieldConfig
     from services.transport import client_settings
 
     torch.set_num_threads(1)
     try:
         scenario = scenario_from_args(args)
-        shield = dataclasses.replace(ShieldConfig(), enabled=not args.no_shield, cruise_speed_m_s=scenario.cruise_speed, max_accel_m_s2=scenario.max_accel)
+        shield = ShieldConfig.from_scenario(scenario, enabled=not args.no_shield)
         cfg = PolicyServiceConfig(
             usv=args.usv,
             bundle=args.bundle,

@@ -10,18 +10,18 @@ Order of rules per frame, first match wins:
 3. shore RETURN_TO_START (RETURNING): steer the primitive nearest the bearing to the
    first nav fix this vessel had, hold within `arrival_radius_m` of it;
 4. the policy's greedy action (argmax Q).
-Rules 3 and 4 then pass the runtime safety shield (SHIELD_VETO when it changes the action).
+Rules 3 and 4 then pass the runtime safety shield (`services.policy.shield`: quays, contacts, escape;
+SHIELD_VETO when it changes the action, `Action.vetoed` the unsafe actions).
 """
 
 from __future__ import annotations
 
-import functools
 import math
 import threading
 import time
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
@@ -31,7 +31,7 @@ from protocol.actions import HEADINGS_RAD, N_ACTIONS
 from protocol.messages import Action, ActionFlag, Command, EntityFrame, StreamFlag
 from services.policy.bundle import LoadedBundle
 from services.policy.model import frames_to_batch
-from services.policy.trg import COL, ground_velocity
+from services.policy.shield import ShieldConfig, in_contact, quay_margins, shield_decide, shield_margins
 
 EXTEROCEPTION_MISSING = StreamFlag.CAMERA_MISSING | StreamFlag.SONAR_MISSING | StreamFlag.RADAR_MISSING
 FAILSAFE_REASONS: tuple[str, ...] = (
@@ -47,28 +47,13 @@ COUNTERS: tuple[str, ...] = (
     "failsafe",
     *(f"failsafe_{r}" for r in FAILSAFE_REASONS),
     "shield_vetoes",
+    "shield_quay",
+    "shield_escapes",
+    "shield_no_safe_action",
     "swaps",
     *(f"command_{c.name.lower()}" for c in Command),
 )
 """Every counter a Decider keeps, present from the start (other threads may copy them at any time)."""
-
-
-@dataclass(frozen=True)
-class ShieldConfig:
-    """Runtime assurance: predicted closest approach of every tracked contact under each candidate action."""
-
-    enabled: bool = True
-    """On when deployed; off is the ablation that shows what the shield changes (the failsafe stays on)."""
-    safety_distance_m: float = 4.0
-    """Predicted surface-to-surface CPA below this is unsafe: the sim's 1 m collision margin plus 3 m for noise and current."""
-    horizon_s: float = 10.0
-    """Look-ahead: five 2 s decision steps, time to turn away at cruise speed."""
-    cruise_speed_m_s: float = 2.5
-    """Speed of the heading primitives (the sim's cruise speed); hold is taken as zero ground speed."""
-    max_accel_m_s2: float = 0.5
-    """How fast the hull reaches the commanded velocity (the sim's max_accel): turning takes seconds."""
-    sample_s: float = 0.5
-    """Time step of the predicted tracks within the horizon."""
 
 
 @dataclass(frozen=True)
@@ -134,54 +119,6 @@ def baseline_scores(actions_B: np.ndarray) -> np.ndarray:
     scores[actions_B == 0, 1:] = 0.0
     scores[np.arange(len(actions_B)), actions_B] = 2.0
     return scores
-
-
-@functools.lru_cache(maxsize=8)
-def action_velocities(speed_m_s: float) -> torch.Tensor:
-    """(9, 2) commanded ground velocity per action: hold = 0, action k ≥ 1 heads (k-1)·45°."""
-    ang = HEADINGS_RAD
-    v = np.zeros((N_ACTIONS, 2), np.float32)
-    v[1:, 0], v[1:, 1] = np.cos(ang) * speed_m_s, np.sin(ang) * speed_m_s
-    return torch.from_numpy(v)
-
-
-def shield_margins(kin_BTK: torch.Tensor, valid_BT: torch.Tensor, cfg: ShieldConfig) -> np.ndarray:
-    """(B, 9) worst predicted surface distance to any tracked contact under each action (+inf: no threat).
-
-    Contacts keep their ground velocity; Self ramps from its current velocity to the action's
-    at `max_accel_m_s2` (the hull cannot turn on the spot). Distances are sampled every
-    `sample_s` up to the horizon. A contact only counts when it would come closer than it
-    is now, so an opening contact already inside the safety distance never blocks escape.
-    """
-    v_a = action_velocities(cfg.cruise_speed_m_s)  # (A, 2)
-    v0 = kin_BTK[:, 0, 2:4]  # (B, 2) own ground velocity
-    t = torch.arange(1, int(round(cfg.horizon_s / cfg.sample_s)) + 1, dtype=torch.float32) * cfg.sample_s  # (S,)
-    dv = v_a[None] - v0[:, None]  # (B, A, 2)
-    ramp = (torch.linalg.vector_norm(dv, dim=-1) / cfg.max_accel_m_s2).clamp_min(1e-6)  # (B, A) seconds to reach v_a
-    tt, rr = t.view(1, 1, -1), ramp.unsqueeze(-1)
-    g = torch.where(tt <= rr, tt * tt / (2 * rr), tt - rr / 2)  # (B, A, S): ∫ ramp fraction
-    own = v0[:, None, None] * tt.unsqueeze(-1) + dv.unsqueeze(2) * g.unsqueeze(-1)  # (B, A, S, 2)
-    pos = kin_BTK[:, 1:, 0:2]  # (B, K, 2)
-    vel = ground_velocity(kin_BTK)[:, 1:]
-    contact = pos[:, None, :, None] + vel[:, None, :, None] * tt.view(1, 1, 1, -1, 1)  # (B, 1, K, S, 2)
-    radii = (kin_BTK[:, 1:, COL["radius"]] + kin_BTK[:, :1, COL["radius"]])[:, None, :]  # (B, 1, K)
-    dist = torch.linalg.vector_norm(contact - own[:, :, None], dim=-1).amin(-1) - radii  # (B, A, K)
-    now = torch.linalg.vector_norm(pos, dim=-1)[:, None] - radii  # (B, 1, K)
-    threat = valid_BT[:, None, 1:] & (dist < now - 1e-3)
-    return torch.where(threat, dist, torch.full_like(dist, math.inf)).amin(-1).numpy()
-
-
-def shield_choose(scores_BA: np.ndarray, margins_BA: np.ndarray, cfg: ShieldConfig) -> tuple[np.ndarray, np.ndarray]:
-    """(actions, vetoed): best-scored safe action; when none is safe, the one keeping the widest margin."""
-    greedy = scores_BA.argmax(-1)
-    safe = margins_BA >= cfg.safety_distance_m
-    masked = np.where(safe, scores_BA, -np.inf)
-    best_safe = masked.argmax(-1)
-    # no safe action: widest margin, then best score among equals
-    widest = np.lexsort((-scores_BA, -margins_BA), axis=-1)[:, 0] if scores_BA.size else greedy
-    any_safe = safe.any(-1)
-    chosen = np.where(safe[np.arange(len(greedy)), greedy], greedy, np.where(any_safe, best_safe, widest))
-    return chosen, chosen != greedy
 
 
 def failsafe_reason(frame: EntityFrame, feature_spec: str | None, feature_width: int | None) -> str | None:
@@ -316,15 +253,23 @@ class Decider:
                 if q is not None:
                     for k, i in enumerate(learned):
                         q_out[i] = q[k].astype(np.float32)
+        vetoed_bits = np.zeros(n, np.int64)
         idx = np.flatnonzero(steer)
         if idx.size:
             sel = scores[idx]
             if self.cfg.shield.enabled:
+                cfg = self.cfg.shield
                 sb = frames_to_batch([frames[i] for i in idx])
-                margins = shield_margins(sb["kinematics"], sb["mask"], self.cfg.shield)
-                chosen, vetoed = shield_choose(sel, margins, self.cfg.shield)
-                flags[idx[vetoed]] |= ActionFlag.SHIELD_VETO
-                self.counters["shield_vetoes"] += int(vetoed.sum())
+                own_xy = np.array([frames[i].nav[:2] for i in idx], np.float64)
+                contact, normal = in_contact(sb["kinematics"], sb["mask"], cfg)
+                quay = quay_margins(sb["kinematics"], own_xy, cfg)
+                escape_quay = quay_margins(sb["kinematics"], own_xy, replace(cfg, horizon_s=cfg.escape_horizon_s)) if contact.any() else None
+                d = shield_decide(sel, shield_margins(sb["kinematics"], sb["mask"], cfg), quay, contact, normal, cfg, escape_quay)
+                chosen = d.actions_B
+                flags[idx] |= d.flags_B
+                vetoed_bits[idx] = d.vetoed_B
+                for flag, counter in ((ActionFlag.SHIELD_VETO, "shield_vetoes"), (ActionFlag.SHIELD_QUAY, "shield_quay"), (ActionFlag.SHIELD_ESCAPE, "shield_escapes"), (ActionFlag.SHIELD_NO_SAFE, "shield_no_safe_action")):
+                    self.counters[counter] += int(((d.flags_B & flag) != 0).sum())
             else:
                 chosen = sel.argmax(-1)
             actions[idx] = chosen
@@ -343,6 +288,7 @@ class Decider:
                 latency_ms=float(latency_ms),
                 bundle=policy.name,
                 q_values=q_out[i],
+                vetoed=int(vetoed_bits[i]),
             )
             for i, f in enumerate(frames)
         ]
