@@ -9,6 +9,8 @@ COPY services ./services
 COPY models ./models
 COPY deploy ./deploy
 # torch==2.13.0 from PyPI; point pip at a CPU-only index of your own to keep the image small.
-RUN pip install --no-cache-dir -e .
+RUN pip install --no-cache-dir -e . && chmod 755 /app/deploy/entrypoint.sh
 ENV OMP_NUM_THREADS=1 PYTHONUNBUFFERED=1
+# Credentials are never in the image: compose's init service writes them into a volume (docs/security.md).
+ENTRYPOINT ["/app/deploy/entrypoint.sh"]
 CMD ["python", "-m", "services.fleet", "--help"]

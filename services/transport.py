@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import zenoh
 
@@ -21,8 +22,13 @@ from protocol.keys import SERVICES
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 ENV_PROCESS = "FLEET_PROCESS"
 """Set by the supervisor to the process name (`policy-3`); becomes a recognisable Zenoh id."""
+ENV_CREDENTIALS = "FLEET_ZENOH_CREDENTIALS"
+"""Path of a 0600 file holding this process's `user:password` (set by `fleet up` and compose; docs/security.md)."""
 ENV_USER = "FLEET_ZENOH_USER"
 ENV_PASSWORD = "FLEET_ZENOH_PASSWORD"
+"""The older way (a password in the environment); `FLEET_ZENOH_CREDENTIALS` wins when both are set."""
+RUNS_DIR = Path("runs")
+"""`fleet up` keeps a run's logs and secrets under runs/<run>/ (relative to where it was started)."""
 DECISION_QOS = {"priority": zenoh.Priority.INTERACTIVE_HIGH, "express": True, "congestion_control": zenoh.CongestionControl.BLOCK}
 """Publisher options of the decision loop (sensor streams, clock, entity frames, actions, shore
 commands): a higher Zenoh priority than bulk data (truth, beacons, recordings), so a flood of
@@ -41,7 +47,9 @@ class ZenohSettings:
     mode: str = "client"
     lease_ms: int = LEASE_MS
     extra: dict = field(default_factory=dict)
-    """Extra `config path -> JSON5 value` entries (e.g. credentials for access control)."""
+    """Extra `config path -> JSON5 value` entries."""
+    auth: tuple[str, str] | None = None
+    """(user, password) to log in with; None = from the environment (`ENV_CREDENTIALS`), if set."""
 
 
 def make_config(settings: ZenohSettings) -> zenoh.Config:
@@ -58,14 +66,51 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
     process = os.environ.get(ENV_PROCESS)
     if process and settings.mode == "client":
         conf.insert_json5("id", json.dumps(process_zid(process)))
-    user, password = os.environ.get(ENV_USER), os.environ.get(ENV_PASSWORD)
-    if user and password and settings.mode == "client":
-        # Per-vessel credentials of the access-controlled deployment (services.fleet.acl builds the rule set).
-        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
-        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+    auth = settings.auth or (env_credentials() if settings.mode == "client" else None)
+    if auth:
+        # Per-process credentials of the access-controlled router (services.fleet.acl builds the rule set).
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(auth[0]))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(auth[1]))
     for path, value in settings.extra.items():
         conf.insert_json5(path, value if isinstance(value, str) else json.dumps(value))
     return conf
+
+
+def read_credentials(path: str | Path) -> tuple[str, str]:
+    """(user, password) from a `user:password` file; a clear error if it is missing or malformed."""
+    try:
+        text = Path(path).read_text().strip()
+    except OSError as exc:
+        raise ValueError(f"cannot read Zenoh credentials {path}: {exc.strerror}") from exc
+    user, sep, password = text.partition(":")
+    if not sep or not user or not password or "\n" in text:
+        raise ValueError(f"Zenoh credentials {path} must hold one line user:password")
+    return user, password
+
+
+def env_credentials() -> tuple[str, str] | None:
+    """This process's credentials: the file named by `FLEET_ZENOH_CREDENTIALS`, else user/password variables."""
+    path = os.environ.get(ENV_CREDENTIALS)
+    if path:
+        return read_credentials(path)
+    user, password = os.environ.get(ENV_USER), os.environ.get(ENV_PASSWORD)
+    return (user, password) if user and password else None
+
+
+def run_secrets(run: str) -> Path:
+    """Where `fleet up` writes a run's credentials and API token: runs/<run>/secrets/ (0700)."""
+    return RUNS_DIR / run / "secrets"
+
+
+def operator_credentials(run: str, path: str | Path | None = None) -> tuple[str, str] | None:
+    """The operator login for talking to a running fleet: `path`, else `FLEET_ZENOH_CREDENTIALS`,
+    else runs/<run>/secrets/operator.cred if `fleet up` wrote one; None = connect without (a bare router)."""
+    if path:
+        return read_credentials(path)
+    if os.environ.get(ENV_CREDENTIALS):
+        return env_credentials()
+    own = run_secrets(run) / "operator.cred"
+    return read_credentials(own) if own.exists() else None
 
 
 _KINDS = (*SERVICES, "operator")

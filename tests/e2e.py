@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import subprocess
 import sys
 import threading
@@ -15,6 +16,7 @@ from pathlib import Path
 
 from mcap.reader import make_reader
 
+from services.transport import ZenohSettings, read_credentials
 from tests.net import free_tcp_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -45,10 +47,32 @@ class FleetRun:
         self._poller = threading.Thread(target=self._poll, daemon=True)
         self._poller.start()
 
+    @property
+    def secrets(self) -> Path:
+        """Where this run's `fleet up` wrote its credentials and API token (docs/security.md)."""
+        return ROOT / "runs" / self.run / "secrets"
+
+    def login(self, identity: str = "operator", timeout_s: float = 60.0) -> ZenohSettings:
+        """Settings to reach this run's router as `identity` (the operator by default), once `fleet up` wrote them."""
+        path = self.secrets / f"{identity}.cred"
+        if not wait_for(lambda: path.exists() and self._router_listens(), timeout_s):
+            raise TimeoutError(f"fleet up wrote no {path} or its router does not listen (see {self.tmp / 'fleet.log'})")
+        return ZenohSettings(connect=(f"tcp/127.0.0.1:{self.router_port}",), auth=read_credentials(path))
+
+    def _router_listens(self) -> bool:
+        with socket.socket() as s:
+            return s.connect_ex(("127.0.0.1", self.router_port)) == 0
+
+    def api_token(self) -> str:
+        path = self.secrets / "api-token"
+        return path.read_text().strip() if path.exists() else ""
+
     def _poll(self) -> None:
         while not self._stop.is_set():
+            token = self.api_token()
+            req = urllib.request.Request(f"http://127.0.0.1:{self.api_port}/fleet?token={token}", headers={"Authorization": f"Bearer {token}"})
             try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{self.api_port}/fleet", timeout=2) as r:
+                with urllib.request.urlopen(req, timeout=2) as r:
                     self.samples.append(json.loads(r.read()))
             except (OSError, ValueError):
                 pass

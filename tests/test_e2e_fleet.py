@@ -17,7 +17,7 @@ from protocol.codec import HEADER
 from protocol.keys import SENSOR_STREAMS, Keys
 from protocol.messages import Action, Nav
 from services.fleet.isolation import isolation_violations, router_declarations
-from services.transport import ZenohSettings, open_session
+from services.transport import open_session
 from tests.e2e import ROOT, FleetRun, read_recording, wait_for
 
 N_USV, STEPS = 2, 150  # real time at 5 steps/s: 30 s of wall time
@@ -34,24 +34,30 @@ def _hostile_payloads() -> list[bytes]:
     ]
 
 
-def _attack(endpoint: str, keys: Keys, stop: threading.Event, sent: list[int]) -> None:
-    """Garbage on every key, then a flood on one, until `stop`."""
-    targets = [keys.sensor(u, s) for u in range(N_USV) for s in SENSOR_STREAMS]
-    targets += [keys.entities(u) for u in range(N_USV)] + [keys.action(u) for u in range(N_USV)]
-    targets += [keys.beacon(u) for u in range(N_USV)] + [keys.status(u) for u in range(N_USV)]
-    targets += [keys.shore_command(u) for u in range(N_USV)] + [keys.sim_clock(), keys.sim_control(), keys.fault_events()]
-    with open_session(ZenohSettings(connect=(endpoint,))) as s:
+def _attack(fleet: FleetRun, keys: Keys, stop: threading.Event, sent: list[int]) -> None:
+    """Garbage on every key, then a flood on one, until `stop`: each key from its own publisher's
+    credentials (a compromised process; anyone else is refused by the router, docs/security.md)."""
+    targets = [("sim", keys.sensor(u, s)) for u in range(N_USV) for s in SENSOR_STREAMS]
+    targets += [(f"perception{u}", keys.entities(u)) for u in range(N_USV)] + [(f"policy{u}", keys.action(u)) for u in range(N_USV)]
+    targets += [(f"policy{u}", keys.beacon(u)) for u in range(N_USV)] + [(f"policy{u}", keys.status(u)) for u in range(N_USV)]
+    targets += [("shore", keys.shore_command(u)) for u in range(N_USV)]
+    targets += [("sim", keys.sim_clock()), ("operator", keys.sim_control()), ("operator", keys.fault_events())]
+    sessions = {who: open_session(fleet.login(who)) for who in {w for w, _ in targets}}
+    try:
         spoof = encode(Action(usv=7, seq=0, stamp_s=0.0, action=3, flags=0, latency_ms=0.0, bundle="x", q_values=np.zeros(9, np.float32)))
         while not stop.is_set():
-            for key in targets:
+            for who, key in targets:
                 for payload in _hostile_payloads():
-                    s.put(key, payload)
+                    sessions[who].put(key, payload)
                     sent[0] += 1
             for _ in range(200):  # a flood on one key
-                s.put(keys.entities(1), b"flood")
-                s.put(keys.action(0), spoof)
+                sessions["perception1"].put(keys.entities(1), b"flood")
+                sessions["policy0"].put(keys.action(0), spoof)
                 sent[0] += 2
             stop.wait(0.5)
+    finally:
+        for s in sessions.values():
+            s.close()
 
 
 def test_live_swap_isolation_and_hostile_input_on_a_running_fleet(tmp_path, run_name):
@@ -68,13 +74,13 @@ def test_live_swap_isolation_and_hostile_input_on_a_running_fleet(tmp_path, run_
     try:
         assert wait_for(lambda: any(s["vessels"][0]["state"] == "live" for s in fleet.samples), 120), fleet.logs("sim")[-2000:]
         # --- isolation, from the router's own subscriber and queryable tables, mid-run
-        with open_session(ZenohSettings(connect=(endpoint,))) as probe:
+        with open_session(fleet.login("operator")) as probe:  # the operator may read the router's admin space
             decls = router_declarations(probe)
         declared = {d.process for d in decls}
         assert {f"{k}-{u}" for k in ("perception", "policy") for u in range(N_USV)} <= declared, declared
         assert isolation_violations(decls, run_name) == []
 
-        attacker = threading.Thread(target=_attack, args=(endpoint, keys, stop, sent), daemon=True)
+        attacker = threading.Thread(target=_attack, args=(fleet, keys, stop, sent), daemon=True)
         if not os.environ.get("E2E_NO_ATTACK"):
             attacker.start()
         time.sleep(2.0)

@@ -99,3 +99,21 @@ def test_a_vessels_processes_restart_promptly_when_its_router_returns(tmp_path):
     assert waiting.restarts_in_row == 0 and waiting.next_start_at - time.monotonic() <= 0.5
     assert sup.children["policy-1"].restarts_in_row > 0
     sup.stop_all()
+
+
+def test_each_child_gets_only_its_own_credentials_file(tmp_path):
+    specs = [ProcessSpec("policy-1", "child_process", ("--sleep", "30"), "policy", usv=1), ProcessSpec("sim", "child_process", ("--sleep", "30"), "sim")]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FLEET_ZENOH")} | {"PYTHONPATH": TESTS}
+    sup = Supervisor(specs, python=sys.executable, log_dir=tmp_path, env=env, on_event=lambda _m: None,
+                     child_env=lambda spec: {"FLEET_ZENOH_CREDENTIALS": f"/secrets/{spec.identity}.cred"})
+    sup.start_all()
+    try:
+        seen = {}
+        for name, child in sup.children.items():
+            raw = Path(f"/proc/{child.proc.pid}/environ").read_bytes().split(b"\0")
+            seen[name] = dict(v.decode().split("=", 1) for v in raw if b"=" in v)
+    finally:
+        sup.stop_all()
+    assert seen["policy-1"]["FLEET_ZENOH_CREDENTIALS"] == "/secrets/policy1.cred"
+    assert seen["sim"]["FLEET_ZENOH_CREDENTIALS"] == "/secrets/sim.cred"
+    assert seen["sim"]["FLEET_PROCESS"] == "sim"

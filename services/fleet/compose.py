@@ -1,24 +1,33 @@
-"""Render `docker-compose.yml` from the same topology `fleet up` runs.
+"""Render `docker-compose.yml` from the same topology `fleet up` runs, safe by default.
 
-`python -m services.fleet.compose > docker-compose.yml` regenerates the committed file;
+`python -m services.fleet.compose --router-config deploy/zenoh-router-acl.json5 > docker-compose.yml`
+regenerates both committed files;
 a test checks the two are identical and match `fleet_topology` service for service.
+Published ports bind to 127.0.0.1 (`--publish-host` to change); no secret is committed: a
+one-shot `init` service writes random credentials and the API token into the `fleet-secrets`
+volume at first start, and every service reads its own file from there (docs/security.md).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+from pathlib import Path
 
 import yaml
 
-from services.fleet.acl import credentials
+from services.fleet.acl import API_TOKEN, DICTIONARY, grants, router_config
 from services.fleet.topology import FleetOptions, ProcessSpec, fleet_topology
 from services.sim.config import add_scenario_arguments
 
 IMAGE = "usv-fleet-twin:latest"
-DEMO_SECRET = "usv-fleet-twin-demo"
-"""The secret deploy/credentials.txt derives from (`python -m services.fleet.acl`); rotate it for real use."""
 ROUTER = "tcp/router:7447"
+SECRETS = "/run/fleet-secrets"
+"""Where the `fleet-secrets` volume is mounted: the router's dictionary, `<identity>.cred` each, the API token."""
+ROUTER_CONFIG = "deploy/zenoh-router-acl.json5"
+PUBLISH_HOST = "127.0.0.1"
+"""Host address the published ports bind to: this machine only, unless you ask for more."""
 
 
 def compose_options(n_usv: int = 8, scenario: str = "complex") -> FleetOptions:
@@ -36,58 +45,73 @@ def _healthcheck(spec: ProcessSpec) -> dict:
     return {"test": test, "interval": "10s", "timeout": "5s", "retries": 3, "start_period": "30s"}
 
 
-def _user(spec: ProcessSpec) -> str:
-    """Vessel processes log in as their vessel; the sim and the shore station as themselves."""
-    return f"usv{spec.usv}" if spec.usv is not None else spec.kind
-
-
-def render_compose(n_usv: int = 8, scenario: str = "complex") -> dict:
+def router_deploy_config(n_usv: int = 8, scenario: str = "complex") -> dict:
+    """deploy/zenoh-router-acl.json5: the same rule set as `fleet up` (run `default`, the sim records)."""
     opts = compose_options(n_usv, scenario)
-    creds = credentials(n_usv, DEMO_SECRET)
+    return router_config(grants(n_usv, opts.run, record=bool(opts.record)), "tcp/0.0.0.0:7447", f"{SECRETS}/{DICTIONARY}")
+
+
+def render_compose(n_usv: int = 8, scenario: str = "complex", publish_host: str = PUBLISH_HOST) -> dict:
+    opts = compose_options(n_usv, scenario)
+    secrets = f"fleet-secrets:{SECRETS}:ro"
+
+    def ready() -> dict:  # a fresh dict each time: shared ones become YAML anchors
+        return {"init": {"condition": "service_completed_successfully"}}
+
     services: dict[str, dict] = {
-        "router": {
+        "init": {
             "image": IMAGE,
             "build": {"context": "."},
-            "command": ["python", "-m", "services.fleet.router", "--listen", "tcp/0.0.0.0:7447", "--config", "/app/deploy/zenoh-router-acl.json5"],
-            "ports": ["7447:7447"],
+            "command": ["python", "-m", "services.fleet.acl", "--n-usv", str(n_usv), "--out", SECRETS],
+            "volumes": [f"fleet-secrets:{SECRETS}"],
+            "restart": "no",
+        },
+        "router": {
+            "image": IMAGE,
+            "command": ["python", "-m", "services.fleet.router", "--config", f"/app/{ROUTER_CONFIG}", "--denials", "/data/acl-denials.json"],
+            "ports": [f"{publish_host}:7447:7447"],
+            "volumes": [secrets, "fleet-data:/data"],
+            "depends_on": ready(),
             "restart": "unless-stopped",
-        }
+        },
     }
     for spec in fleet_topology(opts):
         svc: dict = {
             "image": IMAGE,
             "command": ["python", "-m", spec.module, *spec.args],
-            "depends_on": {"router": {"condition": "service_started"}},
+            "depends_on": {"router": {"condition": "service_started"}, **ready()},
             "restart": "unless-stopped" if spec.restart else "no",
             "healthcheck": _healthcheck(spec),
-            "environment": {
-                "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1",
-                "FLEET_ZENOH_USER": _user(spec), "FLEET_ZENOH_PASSWORD": creds[_user(spec)],
-            },
+            "environment": {"OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1", "FLEET_ZENOH_CREDENTIALS": f"{SECRETS}/{spec.identity}.cred"},
+            "volumes": [secrets],
         }
         if spec.kind == "sim":
-            svc["volumes"] = ["fleet-data:/data"]
+            svc["volumes"].append("fleet-data:/data")
         if spec.kind == "shore":
-            svc["ports"] = [f"{opts.map_port}:{opts.map_port}", f"{opts.api_port}:{opts.api_port}"]
+            svc["environment"]["FLEET_API_TOKEN_FILE"] = f"{SECRETS}/{API_TOKEN}"  # deploy/entrypoint.sh exports FLEET_API_TOKEN
+            svc["ports"] = [f"{publish_host}:{opts.map_port}:{opts.map_port}", f"{publish_host}:{opts.api_port}:{opts.api_port}"]
         services[spec.name] = svc
-    services["trainer"] = {
+    services["trainer"] = {  # reads shards from the volume; it never joins the Zenoh network
         "image": IMAGE,
         "profiles": ["train"],
         "command": ["python", "-m", "services.fleet", "train", "--scenario", scenario, "--agent", "ggt", "--mixer", "qmix", "--shards", "/data"],
         "volumes": ["fleet-data:/data", "./models:/app/models"],
-        "depends_on": {"router": {"condition": "service_started"}},
-        "environment": {"FLEET_ZENOH_USER": "trainer", "FLEET_ZENOH_PASSWORD": creds["trainer"]},
     }
-    return {"name": "usv-fleet-twin", "services": services, "volumes": {"fleet-data": {}}}
+    return {"name": "usv-fleet-twin", "services": services, "volumes": {"fleet-data": {}, "fleet-secrets": {}}}
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m services.fleet.compose", description=__doc__)
     p.add_argument("--n-usv", type=int, default=8)
+    p.add_argument("--publish-host", default=PUBLISH_HOST, help="host address for the published ports (0.0.0.0 = every interface)")
+    p.add_argument("--router-config", default=None, metavar="FILE", help=f"also write the router's ACL config here (the committed one is {ROUTER_CONFIG})")
     add_scenario_arguments(p, overrides=False)
     args = p.parse_args(argv)
+    if args.router_config:
+        header = "// Generated by `python -m services.fleet.compose --router-config`; do not edit by hand (docs/security.md).\n"
+        Path(args.router_config).write_text(header + json.dumps(router_deploy_config(args.n_usv, args.scenario), indent=2) + "\n")
     sys.stdout.write("# Generated by `python -m services.fleet.compose`; do not edit by hand.\n")
-    sys.stdout.write(yaml.safe_dump(render_compose(args.n_usv, args.scenario), sort_keys=False, width=200))
+    sys.stdout.write(yaml.safe_dump(render_compose(args.n_usv, args.scenario, args.publish_host), sort_keys=False, width=200))
     return 0
 
 

@@ -32,8 +32,10 @@ class FaultLog:
 class FaultPlayer:
     """Fires each fault when the sim clock passes its `at_s`, and clears it at `end_s`."""
 
-    def __init__(self, faults: list[Fault], session: zenoh.Session, keys: Keys, sup: Supervisor, shore_api: str | None) -> None:
-        self.keys, self.session, self.sup, self.shore_api = keys, session, sup, shore_api
+    def __init__(
+        self, faults: list[Fault], session: zenoh.Session, keys: Keys, sup: Supervisor, shore_api: str | None, api_token: str | None = None,
+    ) -> None:
+        self.keys, self.session, self.sup, self.shore_api, self.api_token = keys, session, sup, shore_api, api_token
         self._pending = sorted(((f.at_s, "start", f) for f in faults), key=lambda e: e[0])
         self._pending += sorted(((f.end_s, "end", f) for f in faults if f.end_s is not None and f.kind != "link_cut"), key=lambda e: e[0])
         self._pending.sort(key=lambda e: e[0])
@@ -115,7 +117,8 @@ class FaultPlayer:
         else:
             body = {"restore": True}
         req = urllib.request.Request(
-            f"{self.shore_api}/link/{f.usv}/faults", data=json.dumps(body).encode(), headers={"Content-Type": "application/json"}, method="POST",
+            f"{self.shore_api}/link/{f.usv}/faults", data=json.dumps(body).encode(), method="POST",
+            headers={"Content-Type": "application/json", **({"Authorization": f"Bearer {self.api_token}"} if self.api_token else {})},
         )
         try:
             with urllib.request.urlopen(req, timeout=3) as resp:

@@ -1,7 +1,8 @@
 """`python -m services.fleet.health SERVICE [USV]`: exit 0 when that process's liveliness token is up.
 
 Used as the container health check: health comes from Zenoh liveliness, the same signal
-the sim and the shore station use to notice a lost process.
+the sim and the shore station use to notice a lost process. It logs in with the container's own
+credentials (`FLEET_ZENOH_CREDENTIALS`), which may watch that process's own token (docs/security.md).
 """
 
 from __future__ import annotations

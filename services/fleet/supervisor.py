@@ -61,6 +61,7 @@ class Supervisor:
         log_dir: Path,
         env: dict[str, str] | None = None,
         on_event: Callable[[str], None] = print,
+        child_env: Callable[[ProcessSpec], dict[str, str]] | None = None,
     ) -> None:
         self.children = {s.name: Child(s) for s in specs}
         self.python = python
@@ -70,6 +71,8 @@ class Supervisor:
         self.env.setdefault("PYTHONUNBUFFERED", "1")
         self.env.setdefault("OMP_NUM_THREADS", "1")
         self.on_event = on_event
+        self.child_env = child_env
+        """Extra variables per child (its own credentials file: each process gets only its own)."""
         self.stopping = threading.Event()
         self.events: list[tuple[float, str, str]] = []
         self._lock = threading.Lock()
@@ -82,7 +85,7 @@ class Supervisor:
     def _start(self, child: Child) -> None:
         log = open(self.log_dir / f"{child.spec.name}.log", "ab", buffering=0)
         log.write(f"\n=== start {time.strftime('%H:%M:%S')} (restart {child.restarts}) ===\n".encode())
-        env = dict(self.env, FLEET_PROCESS=child.spec.name)
+        env = dict(self.env, FLEET_PROCESS=child.spec.name, **(self.child_env(child.spec) if self.child_env else {}))
         child.proc = subprocess.Popen(
             child.spec.argv(self.python), stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             env=env, start_new_session=True, preexec_fn=_die_with_parent,

@@ -9,6 +9,8 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass, field
 
+from services.fleet.acl import identity
+
 DEFAULT_BUNDLE = "ggt-qmix-complex@latest"
 
 
@@ -39,6 +41,8 @@ class FleetOptions:
     shore: bool = True
     vessel_routers: bool = False
     """A Zenoh router in front of each vessel's processes, so a fault can cut sim <-> vessel for real."""
+    secrets_dir: str | None = None
+    """Where `fleet up` wrote this run's credentials and vessel-router configs (`router-<i>.json5`)."""
     python: str = field(default=sys.executable)
 
 
@@ -55,6 +59,11 @@ class ProcessSpec:
 
     def argv(self, python: str) -> list[str]:
         return [python, "-m", self.module, *self.args]
+
+    @property
+    def identity(self) -> str:
+        """The Zenoh username it logs in with (`policy3`, `router3`, `sim`, `shore`; docs/security.md)."""
+        return identity(self.kind, self.usv)
 
 
 def vessel_router_endpoint(opts: FleetOptions, usv: int) -> str:
@@ -80,8 +89,12 @@ def fleet_topology(opts: FleetOptions) -> list[ProcessSpec]:
         vessel = common
         if opts.vessel_routers:
             endpoint = vessel_router_endpoint(opts, i)
+            access = ()
+            if opts.secrets_dir:  # its ACL, and its refusals counted beside the main router's
+                run_dir = opts.secrets_dir.rsplit("/", 1)[0]
+                access = ("--config", f"{opts.secrets_dir}/router-{i}.json5", "--denials", f"{run_dir}/acl-denials-router-{i}.json")
             procs.append(ProcessSpec(
-                f"router-{i}", "services.fleet.router", ("--listen", endpoint, "--connect", opts.router), "router", usv=i,
+                f"router-{i}", "services.fleet.router", ("--listen", endpoint, "--connect", opts.router, *access), "router", usv=i,
             ))
             vessel = ("--router", endpoint, "--run", opts.run)
         procs.append(ProcessSpec(

@@ -1,21 +1,24 @@
 """`./fleet up`: the whole twin on this machine, supervised.
 
-Starts a Zenoh router in this process (router mode, loopback), then the sim, a perception
-and a policy process per vessel, and the shore station (map + API); restarts what crashes;
-Ctrl-C stops everything cleanly.
+Writes fresh credentials for every process and an API token into runs/<run>/secrets/ (0700),
+starts a Zenoh router in this process (loopback, usrpwd login, the fleet's ACL), then the sim,
+a perception and a policy process per vessel, and the shore station (map + API), each logged in
+as itself; restarts what crashes; Ctrl-C stops everything cleanly (docs/security.md).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import secrets
 import signal
 import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
-from services.fleet.topology import FleetOptions, default_bundle, fleet_topology
+from services.fleet.topology import FleetOptions, default_bundle, fleet_topology, vessel_router_endpoint
 from services.sim.config import SCENARIOS, add_scenario_arguments, scenario_from_args
 
 
@@ -63,6 +66,8 @@ def options_from_args(args: argparse.Namespace) -> FleetOptions:
 
 
 FALLBACK_BUNDLE = "baseline:frontier"
+ENV_API_TOKEN = "FLEET_API_TOKEN"
+"""The shore station's API/map token, passed to the shore process only."""
 
 
 def check_bundle(ref: str) -> str | None:
@@ -91,20 +96,69 @@ def run(args: argparse.Namespace) -> int:
     elif problem:
         print(f"fleet up: cannot use bundle {opts.bundle}: {problem}\n(see ./fleet policy list)", file=sys.stderr)
         return 2
+    from services.transport import run_secrets
+
+    opts = replace(opts, secrets_dir=str(run_secrets(opts.run).resolve()))
     specs = fleet_topology(opts)
     if args.dry_run:
         print(json.dumps([{"name": s.name, "argv": s.argv("python")} for s in specs], indent=2))
         return 0
 
+    import zenoh
+
     from protocol.faults import load_faults
     from protocol.keys import Keys
+    from services.fleet.acl import (
+        OPERATOR,
+        grants,
+        read_api_token,
+        router_config,
+        users,
+        vessel_router_config,
+        write_credentials,
+        write_private,
+    )
     from services.fleet.fault_player import FaultPlayer
+    from services.fleet.router import AclLog, ZenohLogCapture
     from services.fleet.supervisor import Supervisor
-    from services.transport import ZenohSettings, open_session, router_settings
+    from services.transport import (
+        ENV_CREDENTIALS,
+        ENV_PASSWORD,
+        ENV_USER,
+        RUNS_DIR,
+        ZenohSettings,
+        open_session,
+    )
 
-    log_dir = Path("runs") / opts.run / "logs"
-    router = open_session(router_settings(opts.router))
-    sup = Supervisor(specs, python=opts.python, log_dir=log_dir)
+    run_dir = RUNS_DIR / opts.run
+    log_dir = run_dir / "logs"
+    secrets_dir = run_secrets(opts.run).resolve()
+    creds = write_credentials(secrets_dir, users(opts.n_usv, opts.vessel_routers))  # new ones every start
+    token = read_api_token(secrets_dir)
+    rules = grants(opts.n_usv, opts.run, record=bool(opts.record), vessel_routers=opts.vessel_routers)
+    dictionary = str(secrets_dir / "credentials.txt")
+    # vessel routers know the main router by this id (no leading 0: Zenoh refuses that)
+    conf = router_config(rules, opts.router, dictionary) | {"id": "f" + secrets.token_hex(16)[1:]}
+    for spec in specs:
+        if spec.kind == "router":
+            vconf = vessel_router_config(rules, spec.usv, vessel_router_endpoint(opts, spec.usv), opts.router, conf["id"], dictionary)
+            write_private(secrets_dir / f"router-{spec.usv}.json5", json.dumps(vconf))
+    denials = (run_dir / "acl-denials.json").resolve()
+    capture = ZenohLogCapture(AclLog(denials))
+    capture.start()
+    try:
+        router = zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+    except zenoh.ZError as exc:
+        capture.stop()
+        print(f"fleet up: cannot start the router on {opts.router}: {exc}", file=sys.stderr)
+        return 2
+    base_env = {k: v for k, v in os.environ.items() if k not in (ENV_CREDENTIALS, ENV_USER, ENV_PASSWORD, ENV_API_TOKEN)}
+
+    def child_env(spec) -> dict[str, str]:
+        env = {ENV_CREDENTIALS: str(secrets_dir / f"{spec.identity}.cred")}
+        return env | ({ENV_API_TOKEN: token} if spec.kind == "shore" else {})
+
+    sup = Supervisor(specs, python=opts.python, log_dir=log_dir, env=base_env, child_env=child_env)
 
     def on_signal(signum, _frame):
         print(f"\n[fleet] {signal.Signals(signum).name}: stopping everything ...", flush=True)
@@ -112,17 +166,21 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    print(f"[fleet] router {opts.router}; {len(specs)} processes; logs in {log_dir}/", flush=True)
+    print(f"[fleet] router {opts.router} (login + ACL, {len(creds)} identities); {len(specs)} processes; logs in {log_dir}/", flush=True)
+    print(f"[fleet] credentials in {secrets_dir}/; refusals counted in {denials}", flush=True)
     sup.start_all()
-    control = open_session(ZenohSettings(connect=(opts.router,))) if opts.faults else None
+    operator = ZenohSettings(connect=(opts.router,), auth=(OPERATOR, creds[OPERATOR]))
+    control = open_session(operator) if opts.faults else None
     player = None
     if opts.faults:
         shore_api = f"http://{opts.map_host}:{opts.api_port}" if opts.shore else None
-        player = FaultPlayer(load_faults(opts.faults, opts.n_usv), control, Keys(opts.run), sup, shore_api)
+        player = FaultPlayer(load_faults(opts.faults, opts.n_usv), control, Keys(opts.run), sup, shore_api, api_token=token)
         player.start()
         print(f"[fleet] playing fault scenario {opts.faults}", flush=True)
     if opts.shore:
-        print(f"[fleet] map: http://{opts.map_host}:{opts.map_port}   API: http://{opts.map_host}:{opts.api_port}/docs", flush=True)
+        print(f"[fleet] map: http://{opts.map_host}:{opts.map_port}/?token={token}", flush=True)
+        print(f"[fleet] API: http://{opts.map_host}:{opts.api_port}/docs   (send the token: "
+              f"-H \"Authorization: Bearer $(cat {secrets_dir / 'api-token'})\")", flush=True)
     t0 = time.monotonic()
     try:
         why = sup.run_until(lambda: bool(args.duration) and time.monotonic() - t0 > args.duration)
@@ -135,6 +193,9 @@ def run(args: argparse.Namespace) -> int:
             if control is not None:
                 control.close()
             router.close()
+            capture.stop()
+    refused = capture.log.snapshot()
+    print(f"[fleet] the router refused {refused['refused_total']} messages and {refused['login_failures_total']} logins ({denials})", flush=True)
     summary = sup.summary()
     restarts = {k: v["restarts"] for k, v in summary.items() if v["restarts"]}
     print(f"[fleet] stopped ({why}); restarts: {restarts or 'none'}", flush=True)

@@ -30,6 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         who.add_argument("--all", action="store_true", help="every vessel 0..N-1 (with --n-usv)")
         q.add_argument("--n-usv", type=int, default=None, help="fleet size for --all")
         q.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for each vessel's answer")
+        q.add_argument("--credentials", default=None, metavar="FILE",
+                       help="operator user:password file (default: $FLEET_ZENOH_CREDENTIALS, else runs/<run>/secrets/operator.cred)")
         add_zenoh_arguments(q)
 
 
@@ -60,7 +62,16 @@ def run(args: argparse.Namespace) -> int:
         return 2
     vessels = list(range(args.n_usv)) if args.all else [args.usv]
     req = {"op": args.policy_cmd} | ({"to": args.to} if args.policy_cmd == "swap" else {})
-    answers = control(args.router, args.run, vessels, req, args.timeout)
+    import zenoh
+
+    try:
+        answers = control(args.router, args.run, vessels, req, args.timeout, credentials=args.credentials)
+    except ValueError as exc:  # unreadable credentials
+        print(f"fleet policy: {exc}", file=sys.stderr)
+        return 2
+    except zenoh.ZError as exc:
+        print(f"fleet policy: cannot log in to {args.router} ({exc}); is the fleet up, and is --credentials its operator.cred?", file=sys.stderr)
+        return 2
     failed = 0
     for usv in vessels:
         a = answers.get(usv)
@@ -76,14 +87,14 @@ def run(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
-def control(router: str, run_name: str, vessels: list[int], req: dict, timeout_s: float) -> dict[int, dict]:
-    """Send one control request to each vessel's policy process; {usv: JSON answer}."""
+def control(router: str, run_name: str, vessels: list[int], req: dict, timeout_s: float, credentials: str | None = None) -> dict[int, dict]:
+    """Send one control request to each vessel's policy process, logged in as the run's operator; {usv: JSON answer}."""
     from protocol.keys import Keys
-    from services.transport import client_settings, open_session
+    from services.transport import ZenohSettings, open_session, operator_credentials
 
     keys = Keys(run_name)
     out: dict[int, dict] = {}
-    with open_session(client_settings(router)) as s:
+    with open_session(ZenohSettings(connect=(router,), auth=operator_credentials(run_name, credentials))) as s:
         pending = {usv: s.get(keys.policy_control(usv), payload=json.dumps(req).encode(), timeout=timeout_s) for usv in vessels}
         for usv, replies in pending.items():
             for reply in replies:
