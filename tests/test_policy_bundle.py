@@ -74,6 +74,25 @@ def test_registry_refuses_a_file_changed_since_publication(tmp_path):
         reg.load("ggt@1")
 
 
+def test_registry_loads_a_bundle_file_only_when_allowed(tmp_path):
+    reg = Registry(tmp_path / "models")
+    reg.publish(_agent(), "ggt")
+    for path in (save_bundle(tmp_path / "elsewhere.safetensors", _agent(seed=5), "ggt", 9), reg.root / "ggt@1.safetensors"):
+        with pytest.raises(BundleError, match="file path.*--allow-bundle-files"):
+            reg.load(str(path))
+    assert reg.load(str(tmp_path / "elsewhere.safetensors"), allow_files=True).ref == "ggt@9"  # the operator's own choice
+
+
+def test_registry_refuses_what_its_manifest_does_not_vouch_for(tmp_path):
+    reg = Registry(tmp_path)
+    reg.publish(_agent(), "ggt")
+    manifest = json.loads(reg.manifest_path.read_text())
+    for change, match in (({"sha256": None}, "no SHA-256"), ({"file": "../outside@1.safetensors"}, "not a file inside")):
+        reg.manifest_path.write_text(json.dumps({**manifest, "bundles": [{**manifest["bundles"][0], **change}]}))
+        with pytest.raises(BundleError, match=match):
+            reg.load("ggt@1")
+
+
 @pytest.fixture
 def good(tmp_path):
     return save_bundle(tmp_path / "good.safetensors", _agent(), "ggt", 1).read_bytes()

@@ -112,6 +112,30 @@ def test_refused_swap_keeps_the_running_bundle(zenoh_client, zenoh_router, run_n
     assert len(acts) == 5 and {a.bundle for a in acts} == {"ggt-qmix-complex@1"} and not any(a.flags & ActionFlag.SWAPPED for a in acts)
 
 
+def test_swap_requests_cannot_name_a_file(zenoh_router, run_name, service, registry, tmp_path):
+    from services.policy.bundle import save_bundle
+
+    outside = save_bundle(tmp_path / "x.safetensors", build_agent("ggt", AgentConfig(feature_dims=DIMS, feature_spec=SPEC)), "ggt-qmix-complex", 99)
+    for to in (str(outside), str(registry.root / "ggt-qmix-complex@2.safetensors")):
+        ans = control(zenoh_router, run_name, [3], {"op": "swap", "to": to}, 5.0)[3]
+        assert not ans["ok"] and "--allow-bundle-files" in ans["error"] and ans["pending"] is None, to
+    assert service.counters["swaps_refused"] == 2 and service.counters["swap_requests"] == 0
+    assert control(zenoh_router, run_name, [3], {"op": "swap", "to": "ggt-qmix-complex@2"}, 5.0)[3]["ok"]  # the registry's is fine
+
+
+def test_an_operator_flag_lets_the_policy_load_bundle_files(zenoh_router, run_name, registry, tmp_path):
+    from services.policy.bundle import save_bundle
+
+    outside = save_bundle(tmp_path / "x.safetensors", build_agent("ggt", AgentConfig(feature_dims=DIMS, feature_spec=SPEC)), "ggt-qmix-complex", 99)
+    cfg = PolicyServiceConfig(usv=0, bundle=str(outside), run=run_name, models=registry.root, allow_bundle_files=True)
+    svc = PolicyService(cfg, client_settings(zenoh_router))
+    assert svc.decider.policy.name == "ggt-qmix-complex@99"
+    assert svc.handle_control({"op": "swap", "to": str(registry.root / "ggt-qmix-complex@1.safetensors")})["ok"]
+    proc = subprocess.run([sys.executable, "-m", "services.policy", "--usv", "0", "--bundle", str(outside), "--models", str(registry.root)],
+                          cwd=REPO, capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert proc.returncode == 2 and "--allow-bundle-files" in proc.stderr  # off unless the operator says so
+
+
 def test_shore_commands_and_failsafe_over_zenoh(zenoh_client, run_name, service):
     keys = Keys(run_name)
     log = ActionLog(zenoh_client, keys.action(3))

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from protocol.beacon import Mode, decode_beacon, decode_status
+from protocol.beacon import Alarm, Mode, decode_beacon, decode_status
 from protocol.faults import parse_faults
 from protocol.messages import StreamFlag, Truth
 from services.policy.onboard import OnboardReporter
@@ -20,7 +20,7 @@ def test_reporter_sends_1_hz_beacons_and_0_1_hz_status_from_a_2_s_decision_step(
     out = []
     for k in range(50):
         t = 2.0 * k
-        out += rep.step(make_frame(2, t, 10 + 2 * t, 50), mode=Mode.COVERAGE, coverage=0.1, bundle="ggt-v3", vetoes=k % 7 == 0)
+        out += rep.step(make_frame(2, t, 10 + 2 * t, 50, energy=0.75), mode=Mode.COVERAGE, coverage=0.1, bundle="ggt-v3", vetoes=k % 7 == 0)
     beacons = [o for o in out if o.kind == "beacon"]
     status = [o for o in out if o.kind == "status"]
     assert [o.stamp_s for o in beacons] == [float(s) for s in range(0, 99)]
@@ -32,6 +32,29 @@ def test_reporter_sends_1_hz_beacons_and_0_1_hz_status_from_a_2_s_decision_step(
     s = decode_status(status[-1].frame)
     assert (s.usv, s.mode, s.bundle, s.time_s) == (2, Mode.COVERAGE, "ggt-v3", 90)
     assert s.vetoes_total == 7 and abs(s.energy_frac - 0.75) < 1e-3
+
+
+def test_status_energy_is_the_sim_nav_fraction_and_low_energy_only_when_it_is_low():
+    from services.perception.encoders import EncoderConfig, random_bundle
+    from services.perception.pipeline import PerceptionPipeline
+    from services.sim.config import make_config
+    from services.sim.core import BatchedSim
+
+    cfg = make_config("simple", n_usv=2, n_obstacles=0)
+    sim = BatchedSim(cfg, batch=1, seed=0, sensors=True)
+    for _ in range(60):  # full speed east for 2 minutes: some battery used, far from empty
+        sim.step(np.ones((1, cfg.n_usv), np.int64))
+    msgs = sim.sensor_messages(0, 0)
+    nav = msgs["nav"]
+    assert 0.5 < nav.energy < 0.99  # the sim sends the remaining fraction, not energy units
+    small = EncoderConfig(resnet_width=8, vision_dim=16, sonar_dim=8, state_dim=8, pointnet_widths=(16, 32), state_hidden=16)
+    frame = PerceptionPipeline(0, cfg.n_usv, cfg, random_bundle(0, small)).step(sim.time_s, msgs, seq=sim.step_index)
+    out = OnboardReporter(0).step(frame, mode=Mode.COVERAGE, coverage=None, bundle="b")
+    status = decode_status(next(o.frame for o in out if o.kind == "status"))
+    assert abs(status.energy_frac - nav.energy) < 0.01
+    assert not status.alarms & Alarm.LOW_ENERGY
+    low = OnboardReporter(0).step(make_frame(0, 0.0, 10, 10, energy=0.1), mode=Mode.COVERAGE, coverage=None, bundle="b")
+    assert decode_status(next(o.frame for o in low if o.kind == "status")).alarms & Alarm.LOW_ENERGY
 
 
 def test_reporter_flags_missing_nav_and_never_exceeds_the_catch_up_after_a_gap():

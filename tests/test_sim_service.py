@@ -16,8 +16,9 @@ from protocol.keys import Keys
 from protocol.messages import Action, Clock, Nav, Truth
 from services.sim.config import make_config
 from services.sim.lockstep import ActionBook, SensorFaults
+from services.sim.recording import SOURCE_KEY
 from services.sim.service import SimService, SimServiceConfig
-from services.transport import client_settings
+from services.transport import ZenohSettings, client_settings, open_session, process_zid
 
 N = 2
 STEPS = 6
@@ -116,6 +117,7 @@ def test_action_book_failsafe_keeps_last_command_once_then_holds():
     a, fs = book.resolve()
     assert a.tolist() == [4, 0] and fs.tolist() == [False, True]  # then holds
     assert book.counts["late"] == 1 and not book.offer(5, 7, 1, tick=7) and book.counts["invalid"] == 1
+    assert not book.offer(1, 7, 3, tick=7, key_usv=0) and book.counts["forged"] == 1 and book.received == {}  # usv 0's key never steers usv 1
 
 
 def test_sensor_faults_drop_and_delay_a_stream():
@@ -187,3 +189,70 @@ def test_lockstep_waits_only_for_live_policies(zenoh_router, zenoh_client, run_n
         svc.close()
         for ent in (token, clocks, pub):
             ent.undeclare()
+
+
+def test_an_action_for_another_vessel_on_a_vessels_key_is_refused(zenoh_router, zenoh_client, run_name):
+    keys = Keys(run_name)
+    clocks = zenoh_client.declare_subscriber(keys.sim_clock(), zenoh.handlers.FifoChannel(64))
+    truths = zenoh_client.declare_subscriber(keys.truth(), zenoh.handlers.FifoChannel(64))
+    on_0 = zenoh_client.declare_publisher(keys.action(0))
+    time.sleep(0.3)
+    svc, th, stop, results = _start(zenoh_router, run_name, deadline_s=0.3)
+    try:
+        th.start()
+        while not (clock := decode(clocks.recv().payload.to_bytes(), expect=Clock)).done:
+            # someone on vessel 0's key tries to send vessel 1 north
+            on_0.put(encode(Action(usv=1, seq=clock.step, stamp_s=clock.stamp_s, action=3, flags=0, latency_ms=1.0, bundle="x", q_values=np.zeros(9, np.float32))))
+        th.join(timeout=30)
+        r = results[0]
+        assert r["actions_forged"] == STEPS and r["actions_on_time"] == 0 and r["failsafe_holds"] == N * (STEPS - 1)
+        truth = [decode(truths.recv().payload.to_bytes(), expect=Truth) for _ in range(STEPS + 1)]
+        assert abs(truth[-1].usv[1, 1] - truth[0].usv[1, 1]) < 1.0  # vessel 1 held station
+    finally:
+        stop.set()
+        th.join(timeout=5)
+        svc.close()
+        for ent in (clocks, truths, on_0):
+            ent.undeclare()
+
+
+def test_the_recording_names_the_publisher_of_every_sample(zenoh_router, run_name, tmp_path):
+    """Each channel says which fleet process published it (from the Zenoh source id): the sim's own samples,
+    perception-0's frames, and anything else on the same key in a channel of its own."""
+    from protocol.codec import to_json
+    from tests.policy_frames import make_frame
+
+    keys = Keys(run_name)
+    sessions = {name: open_session(ZenohSettings(connect=(zenoh_router,), extra={"id": json.dumps(process_zid(name))})) for name in ("perception-0", "perception-1")}
+    sessions["anonymous"] = open_session(client_settings(zenoh_router))
+    svc, th, stop, _ = _start(zenoh_router, run_name, deadline_s=0.05, record=str(tmp_path / "run.mcap"))
+    try:
+        time.sleep(0.5)
+        for name, s in sessions.items():
+            pub = s.declare_publisher(keys.entities(0))
+            time.sleep(0.2)
+            frame = encode(make_frame(usv=0, seq=0, seed=len(name)))
+            if name == "anonymous":
+                pub.put(frame)  # no source info: not a fleet service
+            else:
+                pub.put(frame, source_info=zenoh.SourceInfo(pub.id, 1))
+        time.sleep(0.3)
+        th.start()
+        th.join(timeout=90)
+        assert not th.is_alive()
+    finally:
+        stop.set()
+        svc.close()
+        for s in sessions.values():
+            s.close()
+    sources: dict[str, set[str]] = {}
+    frames: dict[str, dict] = {}
+    with open(tmp_path / "run.mcap", "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            sources.setdefault(channel.topic, set()).add(channel.metadata.get(SOURCE_KEY))
+            if channel.topic == keys.entities(0):
+                frames[channel.metadata[SOURCE_KEY]] = json.loads(message.data)
+    assert sources[keys.entities(0)] == {"perception-0", "perception-1", "none"}
+    assert frames["perception-0"] == to_json(make_frame(usv=0, seq=0, seed=len("perception-0")))
+    for topic in (keys.sim_clock(), keys.truth(), keys.sensor(1, "nav"), "sim/applied", "sim/state", "/foxglove/scene"):
+        assert sources[topic] == {"sim"}, topic

@@ -243,3 +243,80 @@ def test_trainer_modules_import_each_other_without_a_cycle():
 
     for mod in graph:
         visit(mod, ())
+
+
+# ----------------------------------------------------------------------------- live recordings: who published what
+
+LIVE_N, LIVE_STEPS = 2, 4
+
+
+def _live_recording(path, named: bool):
+    """A fleet recording of LIVE_STEPS steps (the recorder's own writer when `named`; else the layout recordings
+    had before publishers were named), with a forged entity frame for usv 0 after every real one and a forged action."""
+    from mcap.writer import Writer as McapWriter
+
+    from protocol.keys import Keys
+    from protocol.messages import Action
+    from services.mixer_trainer.live import APPLIED_TOPIC, STATE_TOPIC
+    from services.sim.recording import McapRecorder
+    from tests.policy_frames import make_frame
+
+    keys = Keys("rec")
+    real = {(i, k): make_frame(usv=i, seq=k, seed=10 * k + i) for i in range(LIVE_N) for k in range(LIVE_STEPS + 1)}
+    messages = []  # (topic, source, JSON)
+    for k in range(LIVE_STEPS + 1):
+        messages.append((STATE_TOPIC, "sim", {"step": k, "episode": 0, "state": [float(k)] * 3}))
+        for i in range(LIVE_N):
+            messages.append((keys.entities(i), f"perception-{i}", to_json(real[(i, k)])))
+        messages.append((keys.entities(0), "unknown", to_json(make_frame(usv=0, seq=k, seed=999))))  # same key, same step
+        action = Action(usv=1, seq=k, stamp_s=2.0 * k, action=1, flags=0, latency_ms=1.0, bundle="evil@1", q_values=np.zeros(9, np.float32))
+        messages.append((keys.action(1), "policy-0", to_json(action)))  # another vessel's process on usv 1's key
+        if k < LIVE_STEPS:
+            applied = {"step": k, "episode": 0, "actions": [1, 2], "source": ["policy", "policy"], "reward": 0.5, "collisions": 0,
+                       "done": k == LIVE_STEPS - 1, "truncated": False}  # fmt: skip
+            messages.append((APPLIED_TOPIC, "sim", applied))
+    if named:
+        rec = McapRecorder(path)
+        for n, (topic, source, obj) in enumerate(messages):
+            rec.write_json(topic, "", None, obj, float(n), source=source)
+        rec.close()
+    else:
+        with open(path, "wb") as f:
+            w = McapWriter(f)
+            w.start()
+            channels = {}
+            for n, (topic, _, obj) in enumerate(messages):
+                if topic not in channels:
+                    channels[topic] = w.register_channel(topic=topic, message_encoding="json", schema_id=0)
+                w.add_message(channels[topic], log_time=n, data=json.dumps(obj).encode(), publish_time=n)
+            w.finish()
+    return real
+
+
+def test_live_recording_takes_frames_and_actions_only_from_the_vessels_own_services(tmp_path, caplog):
+    from services.mixer_trainer.live import transitions_from_recording
+
+    real = _live_recording(tmp_path / "run.mcap", named=True)
+    report = ShardReport()
+    with caplog.at_level(logging.WARNING):
+        got = list(transitions_from_recording(tmp_path / "run.mcap", report))
+    assert [r.step for r in got] == list(range(LIVE_STEPS))
+    for r in got:  # vessel 0's features are its perception's, never the forged frame published after it
+        assert np.array_equal(r.obs_features[0], real[(0, r.step)].features) and np.array_equal(r.next_features[0], real[(0, r.step + 1)].features)
+        assert r.bundle != "evil@1"
+    assert report.foreign_source == 2 * (LIVE_STEPS + 1) and report.incomplete == 0
+    assert "not 'perception-0'" in caplog.text
+
+
+def test_a_recording_without_publisher_names_is_refused_unless_asked_for(tmp_path, caplog):
+    from services.mixer_trainer.live import transitions_from_recording
+
+    _live_recording(tmp_path / "old.mcap", named=False)
+    report = ShardReport()
+    with caplog.at_level(logging.WARNING):
+        assert list(read_shards([tmp_path / "old.mcap"], report)) == []
+    assert report.records == 0 and report.foreign_source == 5 * (LIVE_STEPS + 1) + LIVE_STEPS  # every message a transition is built from
+    assert "allow_unattributed=True" in caplog.text
+    trusting = ShardReport()
+    assert len(list(transitions_from_recording(tmp_path / "old.mcap", trusting, allow_unattributed=True))) == LIVE_STEPS
+    assert trusting.foreign_source == 0

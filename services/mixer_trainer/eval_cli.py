@@ -76,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         from services.policy.bundle import Registry
 
-        bundle = Registry(args.registry).load(args.bundle, expect_feature_spec=encoders.spec.id)
+        bundle = Registry(args.registry).load(args.bundle, expect_feature_spec=encoders.spec.id, allow_files=True)  # the operator's own command line
         name = bundle.ref
         if args.deployed:
             from services.policy.decide import LearnedPolicy

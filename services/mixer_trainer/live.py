@@ -6,6 +6,14 @@ mixer's global state (`sim/state`). Those are exactly a transition's parts, so t
 reads a recording like a shard: `transitions_from_recording` builds the `TransitionRecord`s.
 A step where some vessel has no entity frame (a blind vessel, a dead perception process) is
 skipped and counted as incomplete; a killed recorder's file is read up to the cut.
+
+Only what the right service published is training input: the recorder names every channel's
+publisher (`services.sim.recording.SOURCE_KEY`), and an entity frame on vessel i's key counts
+only from `perception-i`, an action only from `policy-i`, `sim/state` and `sim/applied` only
+from `sim`. Anything else (forged, or from a process that is not the fleet's) is refused and
+counted in `ShardReport.foreign_source`. A recording made before the recorder named publishers
+is refused the same way unless the caller passes `allow_unattributed=True` (only for a
+recording you trust: nothing in it says who sent what).
 """
 
 from __future__ import annotations
@@ -24,6 +32,7 @@ from mcap.reader import make_reader
 from protocol import ProtocolError, from_json
 from protocol.messages import EntityFrame, TransitionRecord
 from services.mixer_trainer.transitions import ShardReport, record_from_frames
+from services.sim.recording import SIM_SOURCE, SOURCE_KEY
 
 log = logging.getLogger("trainer")
 APPLIED_TOPIC = "sim/applied"
@@ -59,7 +68,19 @@ def _scan_topics(path: str | Path) -> bool:
     return False
 
 
-def _messages(path: Path, report: ShardReport) -> Iterator[tuple[str, dict]]:
+def expected_source(topic: str) -> str | None:
+    """The service whose messages on `topic` are training input (`perception-3` for usv 3's entities), None = unused."""
+    if topic in (STATE_TOPIC, APPLIED_TOPIC):
+        return SIM_SOURCE
+    if (m := _ENTITIES.match(topic)) is not None:
+        return f"perception-{int(m.group(1))}"
+    if (m := _ACTION.match(topic)) is not None:
+        return f"policy-{int(m.group(1))}"
+    return None
+
+
+def _messages(path: Path, report: ShardReport, allow_unattributed: bool = False) -> Iterator[tuple[str, dict]]:
+    """(topic, JSON message) of the channels a transition is built from, from the publisher that owns each."""
     from mcap.records import Channel, Message
     from mcap.stream_reader import StreamReader
 
@@ -71,7 +92,7 @@ def _messages(path: Path, report: ShardReport) -> Iterator[tuple[str, dict]]:
                     channels[rec.id] = rec
                 elif isinstance(rec, Message):
                     ch = channels.get(rec.channel_id)
-                    if ch is None or ch.message_encoding != "json":
+                    if ch is None or ch.message_encoding != "json" or not _trusted(ch, path, report, allow_unattributed):
                         continue
                     try:
                         yield ch.topic, json.loads(rec.data)
@@ -82,8 +103,36 @@ def _messages(path: Path, report: ShardReport) -> Iterator[tuple[str, dict]]:
             log.warning("live recording %s ends early (%s); keeping what came before", path, exc)
 
 
-def transitions_from_recording(path: str | Path, report: ShardReport | None = None) -> Iterator[TransitionRecord]:
-    """Yield one `TransitionRecord` per complete step of a live recording, in order."""
+def _trusted(ch, path: Path, report: ShardReport, allow_unattributed: bool) -> bool:
+    """Whether a message of channel `ch` may be used (refusals of used topics are counted)."""
+    want = expected_source(ch.topic)
+    if want is None:
+        return True  # not training input: nothing to check
+    got = (ch.metadata or {}).get(SOURCE_KEY)
+    if got == want:
+        return True
+    if got is None:
+        if allow_unattributed:
+            return True
+        report.foreign_source += 1
+        report.warn(
+            "unattributed",
+            f"live recording {path} does not say who published {ch.topic} (recorded before the recorder named publishers); "
+            "refused: re-record it, or read it with allow_unattributed=True if you trust every process that was on the bus",
+        )
+        return False
+    report.foreign_source += 1
+    report.warn("forged", f"live recording {path}: {ch.topic} published by {got!r} (zid {(ch.metadata or {}).get('zid')}), not {want!r}; refused")
+    return False
+
+
+def transitions_from_recording(
+    path: str | Path, report: ShardReport | None = None, allow_unattributed: bool = False
+) -> Iterator[TransitionRecord]:
+    """Yield one `TransitionRecord` per complete step of a live recording, in order.
+
+    `allow_unattributed`: also use channels recorded without their publisher's name (old recordings).
+    """
     report = ShardReport() if report is None else report
     path = Path(path)
     report.files += 1
@@ -92,7 +141,7 @@ def transitions_from_recording(path: str | Path, report: ShardReport | None = No
     applied: dict[tuple[int, int], dict] = {}
     bundles: dict[tuple[int, int], str] = {}
     episode = 0
-    for topic, msg in _messages(path, report):
+    for topic, msg in _messages(path, report, allow_unattributed):
         if topic == STATE_TOPIC:
             episode = int(msg["episode"])
             states[(episode, int(msg["step"]))] = np.asarray(msg["state"], np.float32)

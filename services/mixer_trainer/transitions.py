@@ -186,11 +186,13 @@ class ShardReport:
     files: int = 0
     incomplete: int = 0
     """Live-recording steps without every vessel's entity frame (a blind vessel): not a transition."""
+    foreign_source: int = 0
+    """Live-recording messages refused for their publisher: not the service that owns the key, or not recorded."""
     _warned: set[str] = field(default_factory=set, repr=False)
 
     @property
     def skipped(self) -> int:
-        return self.corrupt + self.unknown_version + self.foreign + self.incomplete
+        return self.corrupt + self.unknown_version + self.foreign + self.incomplete + self.foreign_source
 
     def warn(self, kind: str, text: str) -> None:
         if kind not in self._warned:  # one warning per kind, the counts carry the rest

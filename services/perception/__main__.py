@@ -41,7 +41,9 @@ def main(argv: list[str] | None = None) -> int:
     except (EncoderBundleError, ValueError) as exc:
         print(f"perception {args.usv}: cannot start: {exc}", file=sys.stderr)
         return 2
-    cfg = PerceptionServiceConfig(usv=args.usv, run=args.run, grace_s=args.grace_ms / 1e3, sonar_period=scenario.sonar_period)
+    cfg = PerceptionServiceConfig(
+        usv=args.usv, run=args.run, grace_s=args.grace_ms / 1e3, sonar_period=scenario.sonar_period, episode_steps=scenario.episode_steps
+    )
     service = PerceptionService(cfg, pipe, client_settings(args.router))
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

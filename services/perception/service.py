@@ -10,6 +10,14 @@ A decision for step k (time k·dt) is taken once: as soon as nav, camera and rad
 tick or any of its samples), whichever comes first. Zenoh callbacks only enqueue; one worker
 thread decodes, buffers and decides. Malformed, foreign, late, duplicated and out-of-order
 samples are counted and logged once per kind; nothing of that kind stops the service.
+
+Episodes. Samples carry no episode number, and Zenoh keeps order per publisher, not across
+the sim's publishers: a tick's clock can overtake that tick's samples. So the clock is judged
+by `protocol.clock.ClockGuard` (a forged or absurd tick is refused and counted), a sample more
+than `sample_lead_steps` ahead of the accepted clock is refused (`ahead_of_clock`: a straggler
+of the previous episode's last step, which would otherwise be decided as a step ahead and
+lock out the whole new episode), and the first samples of a new episode that arrive before
+its clock are held and replayed once that clock comes.
 """
 
 from __future__ import annotations
@@ -22,7 +30,10 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 
+import zenoh
+
 from protocol import ProtocolError, decode, encode
+from protocol.clock import ClockGuard, ClockRules, Tick
 from protocol.keys import SENSOR_STREAMS, Keys
 from protocol.messages import Camera, Clock, Nav, Radar, Sonar
 from services.transport import DECISION_QOS, ZenohSettings, open_session
@@ -40,6 +51,15 @@ class PerceptionServiceConfig:
     """Wall-clock wait for the rest of a step's samples once the step has begun (late ones are dropped)."""
     sonar_period: int = 2
     """Sonar comes every this many steps: only those steps wait for it."""
+    episode_steps: int | None = None
+    """The scenario's episode length (`ScenarioConfig.episode_steps`): a clock tick beyond it is refused. None = not known."""
+    sample_lead_steps: int = 2
+    """A sample may be this many steps ahead of the last accepted clock tick (a tick's samples go out just
+    before its clock, and may overtake it); further ahead it belongs to another episode (or is forged)."""
+    holdover_s: float = 1.0
+    """Wall seconds that samples arriving before their new episode's clock are kept for it."""
+    holdover_max: int = 32
+    """At most this many such samples are kept (a new episode's first step has 4)."""
 
 
 class PerceptionService:
@@ -58,7 +78,12 @@ class PerceptionService:
         self._session = None
         self._pending: dict[int, tuple[float, set[str]]] = {}  # step -> (deadline, streams in)
         self._last_step = -1
-        self._episode: int | None = None
+        rules = ClockRules(dt_s=self.period_s)
+        if cfg.episode_steps is not None:
+            rules = ClockRules(dt_s=self.period_s, max_episode_steps=int(cfg.episode_steps))
+        self.clock = ClockGuard(rules)
+        self._holdover: list[tuple[float, str, object]] = []  # (arrival, stream, sample) of a next episode's first steps
+        self._sn = 0
 
     # ------------------------------------------------------------------ wiring
     def start(self) -> None:
@@ -106,17 +131,7 @@ class PerceptionService:
     def handle(self, key: str, payload: bytes, now: float) -> None:
         """One received sample (wiring-free: tests call it directly)."""
         if key == "clock":
-            try:
-                clock = decode(payload, expect=Clock)
-            except ProtocolError as exc:
-                self._count("malformed_clock", str(exc))
-                return
-            if self._episode is not None and clock.episode != self._episode:
-                self.pipe.reset()
-                self._pending.clear()
-                self._last_step = -1
-            self._episode = clock.episode
-            self._begin(int(clock.step), now)
+            self._clock(payload, now)
             return
         stream = key.rsplit("/", 1)[-1]
         cls = STREAM_TYPES.get(stream)
@@ -134,18 +149,63 @@ class PerceptionService:
         if not math.isfinite(msg.stamp_s):
             self._count("bad_stamp", f"{stream} stamp {msg.stamp_s}")
             return
+        step = int(round(msg.stamp_s / self.period_s))
+        clock_step = self.clock.step
+        if clock_step is not None and step > clock_step + self.cfg.sample_lead_steps:
+            self._count("ahead_of_clock", f"{stream} of step {step} while the clock is at step {clock_step}")
+            return
+        if self._starts_next_episode(step):
+            self._holdover = [*self._holdover, (now, stream, msg)][-self.cfg.holdover_max :]
+            return
+        self._push(stream, msg, step, now)
+
+    def _push(self, stream: str, msg, step: int, now: float) -> None:
         before = Counter(self.pipe.sync.counts)
         self.pipe.sync.push(stream, msg)
         for kind, n in (self.pipe.sync.counts - before).items():
             self._count(kind, f"{stream} seq {msg.seq} stamp {msg.stamp_s:.2f}")
             if n > 1:
                 self.counters[kind] += n - 1
-        step = int(round(msg.stamp_s / self.period_s))
         if step <= self._last_step:
             self._count("after_decision", f"{stream} of step {step} came after that step's decision")
         else:
             self._begin(step, now)
             self._pending[step][1].add(stream)
+
+    def _starts_next_episode(self, step: int) -> bool:
+        """A sample of an episode's first steps, well behind this episode's decisions: the next episode's, ahead of its clock."""
+        jump = self.clock.rules.max_step_jump
+        if step > jump or step > self._last_step:
+            return False
+        return self.clock.done or self._last_step - step > 2 * jump
+
+    def _clock(self, payload: bytes, now: float) -> None:
+        try:
+            clock = decode(payload, expect=Clock)
+        except ProtocolError as exc:
+            self._count("malformed_clock", str(exc))
+            return
+        verdict = self.clock.check(clock.episode, clock.step, clock.stamp_s, clock.done)
+        if not verdict.accepted:
+            if verdict != Tick.REPEAT:
+                self._count(f"clock_{verdict.value}", f"episode {clock.episode} step {clock.step} stamp {clock.stamp_s}")
+            return
+        if verdict == Tick.RESYNC:
+            self._count("clock_resync", f"back to episode {clock.episode} step {clock.step} after forged ticks")
+        lead = self.cfg.sample_lead_steps
+        # A first tick below what samples already made us decide: those samples were another episode's.
+        if verdict in (Tick.NEW_EPISODE, Tick.RESYNC) or (verdict == Tick.FIRST and self._last_step > clock.step + lead):
+            self._new_episode(now)
+        self._begin(int(clock.step), now)
+
+    def _new_episode(self, now: float) -> None:
+        self.pipe.reset()
+        self._pending.clear()
+        self._last_step = -1
+        held, self._holdover = self._holdover, []
+        for arrived, stream, msg in held:
+            if now - arrived <= self.cfg.holdover_s:
+                self._push(stream, msg, int(round(msg.stamp_s / self.period_s)), now)
 
     def _begin(self, step: int, now: float) -> None:
         if step <= self._last_step or step in self._pending:
@@ -165,7 +225,9 @@ class PerceptionService:
     def _decide(self, step: int) -> None:
         self._last_step = step
         frame = self.pipe.step(step * self.period_s, None, seq=step)
-        self._pub.put(encode(frame))
+        self._sn += 1
+        # Who published it rides with the frame (the recorder writes it; the trainer checks it).
+        self._pub.put(encode(frame), source_info=zenoh.SourceInfo(self._pub.id, self._sn))
         self.counters["frames"] += 1
 
 

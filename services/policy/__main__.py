@@ -17,7 +17,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = argparse.ArgumentParser(prog="python -m services.policy", description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--usv", type=int, required=True, help="vessel index")
-    p.add_argument("--bundle", required=True, help="policy bundle NAME@VERSION, NAME@latest, a .safetensors path, or baseline:NAME")
+    p.add_argument("--bundle", required=True, help="policy bundle NAME@VERSION, NAME@latest, or baseline:NAME (a .safetensors path with --allow-bundle-files)")
+    p.add_argument("--allow-bundle-files", action="store_true",
+                   help="let --bundle and live swap requests name a bundle file; off: only registry bundles whose manifest SHA-256 matches")
     p.add_argument("--models", type=Path, default=None, help="bundle registry folder (default: the repository's models/)")
     p.add_argument("--feature-spec", default=None, help="feature-spec id this vessel's perception produces (default: the bundle's)")
     add_scenario_arguments(p, "scenario the baselines plan on (map, fleet size)")
@@ -53,6 +55,7 @@ def main(argv: list[str] | None = None) -> int:
             decider=DeciderConfig(shield=shield),
             runtime=args.runtime,
             beacons=not args.no_beacons,
+            allow_bundle_files=args.allow_bundle_files,
         )
         service = PolicyService(cfg, client_settings(args.router))
     except (BundleError, ValueError) as exc:

@@ -9,6 +9,9 @@ touches nothing already loaded.
 
 The registry is a folder (`models/` by default) holding `<name>@<version>.safetensors`
 files and `manifest.json` listing them; references read `name@3`, `name@latest` or `name`.
+`Registry.load` loads only bundles the manifest lists, and only when the file's SHA-256 is the
+manifest's; a path to a bundle file is taken only with `allow_files=True` (an operator's own
+command line, e.g. `python -m services.policy --allow-bundle-files`; never a network request).
 """
 
 from __future__ import annotations
@@ -228,9 +231,16 @@ class Registry:
         rows = [r for r in self.manifest()["bundles"] if name is None or r["name"] == name]
         return sorted(rows, key=lambda r: (r["name"], r["version"]))
 
-    def resolve(self, ref: str) -> tuple[str, Path]:
-        """(`name@version`, file) of a reference; a path to a bundle file is accepted as is."""
-        if ref.endswith(SUFFIX) and Path(ref).is_file():
+    def resolve(self, ref: str, allow_files: bool = False) -> tuple[str, Path]:
+        """(`name@version`, file) of a reference; a path to a bundle file only with `allow_files`."""
+        if ref.endswith(SUFFIX) or "/" in ref:
+            if not allow_files:
+                raise BundleError(
+                    f"bundle reference {ref!r} is a file path; only registry bundles (name@N, listed in {self.manifest_path}) "
+                    "are loaded here: publish it into the registry, or start the policy process with --allow-bundle-files"
+                )
+            if not Path(ref).is_file():
+                raise BundleError(f"policy bundle {ref} does not exist")
             header = read_header(ref)
             return f"{header['name']}@{header['version']}", Path(ref)
         name, version = parse_ref(ref)
@@ -245,14 +255,25 @@ class Registry:
             if not match:
                 raise BundleError(f"{name} has no version {version}; versions: {[r['version'] for r in rows]}")
             row = match[0]
+        if Path(str(row.get("file", ""))).name != row.get("file"):
+            raise BundleError(f"{self.manifest_path}: {name}@{row['version']} names file {row.get('file')!r}, not a file inside {self.root}")
         return f"{name}@{row['version']}", self.root / row["file"]
 
-    def load(self, ref: str, expect_feature_spec: str | None = None) -> LoadedBundle:
-        """Resolve and load; the file's hash must match the manifest's."""
-        full, path = self.resolve(ref)
-        row = next((r for r in self.list() if f"{r['name']}@{r['version']}" == full), None)
-        if row is not None and path.is_file() and _file_sha256(path) != row.get("sha256"):
-            raise BundleError(f"{path} does not match the SHA-256 in {self.manifest_path} (changed or corrupt); re-publish it")
+    def load(self, ref: str, expect_feature_spec: str | None = None, allow_files: bool = False) -> LoadedBundle:
+        """Resolve and load; a registry bundle's file must have the manifest's SHA-256.
+
+        A file path (only with `allow_files`) is checked against its own header's weight digest only.
+        """
+        is_file = ref.endswith(SUFFIX) or "/" in ref
+        full, path = self.resolve(ref, allow_files)
+        if not is_file:
+            row = next((r for r in self.list() if f"{r['name']}@{r['version']}" == full), None)
+            if row is None or not row.get("sha256"):
+                raise BundleError(f"{full} has no SHA-256 in {self.manifest_path}; re-publish it")
+            if not path.is_file():
+                raise BundleError(f"policy bundle {path} does not exist (listed in {self.manifest_path}); restore or re-publish it")
+            if _file_sha256(path) != row["sha256"]:
+                raise BundleError(f"{path} does not match the SHA-256 in {self.manifest_path} (changed or corrupt); re-publish it")
         return load_bundle(path, expect_feature_spec, ref=full)
 
     def publish(self, agent: nn.Module, name: str, **kw) -> str:

@@ -41,8 +41,6 @@ class ReporterConfig:
     """0.1 Hz: the paper's status budget (100 B at 0.1 Hz)."""
     max_catch_up: int = 3
     """Beacons sent at most for one call after a gap: older seconds are gone, not worth the air time."""
-    energy_capacity: float = 4000.0
-    """Battery capacity in nav energy units (`ScenarioConfig.energy_capacity`), to send a fraction."""
     low_energy_frac: float = 0.15
     """Below this remaining fraction the LOW_ENERGY alarm is raised."""
     min_cog_speed: float = 0.1
@@ -128,7 +126,7 @@ class OnboardReporter:
         )
         self._vetoes_recent += max(0, int(vetoes))
         self._vetoes_total += max(0, int(vetoes))
-        energy_frac = _clip01(_num(nav[_NAV["energy"]], math.nan) / self.config.energy_capacity)
+        energy_frac = _clip01(_num(nav[_NAV["energy"]], math.nan))  # nav already carries the remaining fraction (0..1)
         alarms = Alarm(int(alarms) | (int(frame.flags) & 0xFF))
         if energy_frac is not None and energy_frac < self.config.low_energy_frac:
             alarms |= Alarm.LOW_ENERGY

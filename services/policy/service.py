@@ -2,8 +2,10 @@
 
 Reads   Keys.entities(i)        EntityFrame  -> one Action per frame
         Keys.shore_command(i)   ShoreCommand -> hold / resume / return-to-start
-Serves  Keys.policy_control(i)  queryable, JSON: {"op": "swap", "to": REF} | {"op": "rollback"} | {"op": "status"}
-Writes  Keys.action(i)          Action (bundle name@version, latency, Q-values, flags)
+Serves  Keys.policy_control(i)  queryable, JSON: {"op": "swap", "to": REF} | {"op": "rollback"} | {"op": "status"};
+                                REF is a registry bundle (name@N, manifest SHA-256 checked) or baseline:NAME, a
+                                file path only when the process was started with --allow-bundle-files
+Writes  Keys.action(i)          Action (bundle name@version, latency, Q-values, flags), with Zenoh source info
         Keys.beacon(i), Keys.status(i)  frames from `OnboardReporter` (shield vetoes, mode, bundle)
 Token   Keys.alive("policy", i)
 
@@ -39,8 +41,10 @@ POLL_S = 0.2
 """How often idle worker threads look at the stop flag (bounds shutdown time, not latency)."""
 
 
-def load_policy(ref: str, registry: Registry, expect_feature_spec: str | None = None, scenario=None, runtime: str = "torch") -> Policy:
-    """A learned bundle (`name@3`, `name@latest`, a .safetensors path) or `baseline:NAME`; raises BundleError.
+def load_policy(
+    ref: str, registry: Registry, expect_feature_spec: str | None = None, scenario=None, runtime: str = "torch", allow_files: bool = False
+) -> Policy:
+    """A learned bundle (`name@3`, `name@latest`; a .safetensors path only with `allow_files`) or `baseline:NAME`; raises BundleError.
 
     Baselines plan on the scenario's map (`scenario`: a `ScenarioConfig`; default "complex").
     `runtime="onnx"` runs a learned bundle through ONNX Runtime (exported at load, fp32: the
@@ -55,7 +59,7 @@ def load_policy(ref: str, registry: Registry, expect_feature_spec: str | None = 
             return BaselinePolicy(name, baselines.make_policy(name, scenario if scenario is not None else make_config("complex")))
         except ValueError as exc:
             raise BundleError(f"baseline {name!r}: {exc}") from exc
-    bundle = registry.load(ref, expect_feature_spec)
+    bundle = registry.load(ref, expect_feature_spec, allow_files=allow_files)
     if runtime == "torch":
         return LearnedPolicy(bundle)
     if runtime == "onnx":
@@ -84,6 +88,9 @@ class PolicyServiceConfig:
     """How learned bundles run: "torch" (eager) or "onnx" (ONNX Runtime, exported at load)."""
     beacons: bool = True
     """Publish beacon/status frames through `services.policy.onboard.OnboardReporter`."""
+    allow_bundle_files: bool = False
+    """Let `bundle` and swap requests name a bundle file instead of a registry entry (`--allow-bundle-files`, the
+    operator's own command line): off, a swap request from the network can only pick what the registry's manifest vouches for."""
 
 
 class PolicyService:
@@ -93,15 +100,16 @@ class PolicyService:
         self.cfg = cfg
         self.keys = Keys(cfg.run)
         self.registry = Registry(cfg.models)
-        policy = load_policy(cfg.bundle, self.registry, cfg.feature_spec, cfg.scenario, cfg.runtime)
+        policy = load_policy(cfg.bundle, self.registry, cfg.feature_spec, cfg.scenario, cfg.runtime, cfg.allow_bundle_files)
         self.decider = Decider(policy, cfg.decider)
         self.reporter = OnboardReporter(cfg.usv) if cfg.beacons else None
         self.counters = self.decider.counters
-        self.counters.update(dict.fromkeys(("bad_frames", "foreign_frames", "bad_commands", "swap_requests", "report_errors"), 0))
+        self.counters.update(dict.fromkeys(("bad_frames", "foreign_frames", "bad_commands", "swap_requests", "swaps_refused", "report_errors"), 0))
         self._settings = zenoh_settings
         self._threads: list[threading.Thread] = []
         self._stopping = threading.Event()
         self._session: zenoh.Session | None = None
+        self._sn = 0
 
     def start(self) -> None:
         s = self._session = open_session(self._settings)
@@ -158,7 +166,9 @@ class PolicyService:
                     self.cfg.usv, self.counters["failsafe"], self.decider.last_failsafe, frame.feature_spec,
                     self.decider.policy.name, self.decider.policy.feature_spec,
                 )
-            self._pub_action.put(encode(action))
+            self._sn += 1
+            # Who published it rides with the action (the recorder writes it; the trainer checks it).
+            self._pub_action.put(encode(action), source_info=zenoh.SourceInfo(self._pub_action.id, self._sn))
             if self.reporter is not None:
                 try:
                     self._report(frame, action)
@@ -204,8 +214,9 @@ class PolicyService:
         try:
             if op == "swap":
                 policy = load_policy(
-                    str(req.get("to", "")), self.registry, self.cfg.feature_spec or self._active_spec(), self.cfg.scenario, self.cfg.runtime
-                )
+                    str(req.get("to", "")), self.registry, self.cfg.feature_spec or self._active_spec(), self.cfg.scenario,
+                    self.cfg.runtime, self.cfg.allow_bundle_files,
+                )  # fmt: skip
                 self.decider.stage(policy)
                 self.counters["swap_requests"] += 1
                 return {**self.status(), "ok": True, "next": policy.name}
@@ -216,6 +227,10 @@ class PolicyService:
                 return {**self.status(), "ok": True}
             return {"ok": False, "error": f"unknown op {op!r}; expected swap, rollback or status"}
         except (BundleError, RuntimeError) as exc:
+            if op == "swap":
+                self.counters["swaps_refused"] += 1
+                if _decade(self.counters["swaps_refused"]):
+                    log.warning("policy %d: refused swap #%d to %r: %s", self.cfg.usv, self.counters["swaps_refused"], req.get("to"), exc)
             return {**self.status(), "ok": False, "error": str(exc)}
 
     def _active_spec(self) -> str | None:

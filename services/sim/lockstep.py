@@ -25,14 +25,21 @@ class ActionBook:
     received: dict[int, int] = field(default_factory=dict)  # usv -> action for the current tick
     last: np.ndarray = field(init=False)
     missed: np.ndarray = field(init=False)
-    counts: dict[str, int] = field(default_factory=lambda: {"on_time": 0, "late": 0, "missing": 0, "invalid": 0})
+    counts: dict[str, int] = field(default_factory=lambda: {"on_time": 0, "late": 0, "missing": 0, "invalid": 0, "forged": 0})
+    """`forged`: an action whose `usv` is not the vessel its key names (refused: one vessel's key never steers another)."""
 
     def __post_init__(self) -> None:
         self.last = np.zeros(self.n_usv, dtype=np.int64)
         self.missed = np.zeros(self.n_usv, dtype=np.int64)
 
-    def offer(self, usv: int, seq: int, action: int, tick: int) -> bool:
-        """Take an action for tick `seq`; only actions for the current tick count. True if taken."""
+    def offer(self, usv: int, seq: int, action: int, tick: int, key_usv: int | None = None) -> bool:
+        """Take an action for tick `seq`; only actions for the current tick count. True if taken.
+
+        `key_usv`: the vessel named by the key it came on (`fleet/<run>/usv/<i>/action`); it must be `usv`.
+        """
+        if key_usv is not None and key_usv != usv:
+            self.counts["forged"] += 1
+            return False
         if not (0 <= usv < self.n_usv) or not (0 <= action < N_ACTIONS):
             self.counts["invalid"] += 1
             return False

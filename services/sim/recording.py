@@ -7,6 +7,13 @@ as `foxglove.SceneUpdate` on `/foxglove/scene` (vessels, obstacles, in frame `ma
 coverage as `foxglove.Grid` on `/foxglove/coverage`, and the
 mixer's global state on `sim/state`, so a recording opens meaningfully in Foxglove and
 carries what a trainer needs.
+
+Every channel says who published its messages: channel metadata `source` (`SOURCE_KEY`) is
+the fleet process named by the sample's Zenoh source id (`sim`, `perception-3`, `policy-3`,
+see `services.transport.process_zid`), `unknown` for an id that names no fleet process, `none`
+for a sample without source info; `zid` holds the raw id. A topic heard from two publishers
+gets two channels, so a forged sample never hides among the real ones. What the recorder
+writes itself (`sim/applied`, `sim/state`, the Foxglove views) is `source` `sim`.
 """
 
 from __future__ import annotations
@@ -23,6 +30,7 @@ from mcap.writer import Writer
 from protocol.codec import REGISTRY, decode, json_schema, peek, to_json
 from protocol.errors import ProtocolError
 from protocol.messages import Truth
+from services.transport import parse_process_zid
 
 MAX_RAW_BYTES = 1024
 """Bit-packed beacons and status frames are <= 100 B; anything bigger that is not a fleet frame is junk."""
@@ -30,6 +38,15 @@ SCENE_TOPIC = "/foxglove/scene"
 COVERAGE_TOPIC = "/foxglove/coverage"
 STATE_TOPIC = "sim/state"
 MAP_FRAME = "map"
+SOURCE_KEY = "source"
+"""Channel metadata key: the fleet process that published the channel's messages."""
+ZID_KEY = "zid"
+"""Channel metadata key: that publisher's Zenoh id."""
+SIM_SOURCE = "sim"
+NO_SOURCE = "none"
+"""`source` of samples that came without Zenoh source info (published by something that is not a fleet service)."""
+UNKNOWN_SOURCE = "unknown"
+"""`source` of samples whose Zenoh id names no fleet process."""
 
 _VEC3 = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
 _QUAT = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
@@ -106,6 +123,13 @@ STATE_SCHEMA: dict[str, Any] = {
 }
 
 
+def source_name(zid: str) -> str:
+    """The fleet process a publisher's Zenoh id names (`perception-3`), or `unknown` / `none` ("" = no source info)."""
+    if not zid:
+        return NO_SOURCE
+    return parse_process_zid(zid) or UNKNOWN_SOURCE
+
+
 def _time(t_s: float) -> dict[str, int]:
     sec = int(math.floor(t_s))
     return {"sec": sec, "nsec": int(round((t_s - sec) * 1e9)) % 1_000_000_000}
@@ -170,7 +194,7 @@ class McapRecorder:
         self._writer = Writer(self._file)
         self._writer.start(profile="", library="usv-fleet-twin sim")
         self._schemas: dict[str, int] = {}
-        self._channels: dict[tuple[str, str], int] = {}
+        self._channels: dict[tuple[str, str, str, str], int] = {}
         self._seq = 0
         self.count = 0
         self.dropped: dict[str, int] = {}
@@ -184,10 +208,13 @@ class McapRecorder:
             self._schemas[name] = self._writer.register_schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())
         return self._schemas[name]
 
-    def _channel(self, topic: str, encoding: str, schema_name: str, schema: dict | None) -> int:
-        key = (topic, schema_name)
+    def _channel(self, topic: str, encoding: str, schema_name: str, schema: dict | None, source: str, zid: str | None) -> int:
+        key = (topic, schema_name, source, zid or "")
         if key not in self._channels:
-            self._channels[key] = self._writer.register_channel(topic=topic, message_encoding=encoding, schema_id=self._schema(schema_name, schema))
+            meta = {SOURCE_KEY: source} | ({ZID_KEY: zid} if zid else {})
+            self._channels[key] = self._writer.register_channel(
+                topic=topic, message_encoding=encoding, schema_id=self._schema(schema_name, schema), metadata=meta
+            )
         return self._channels[key]
 
     def _write(self, channel: int, t_s: float, data: bytes) -> None:
@@ -196,11 +223,16 @@ class McapRecorder:
         self._writer.add_message(channel, log_time=ns, data=data, publish_time=ns, sequence=self._seq)
         self.count += 1
 
-    def write_json(self, topic: str, schema_name: str, schema: dict | None, obj: Any, t_s: float) -> None:
-        self._write(self._channel(topic, "json", schema_name, schema), t_s, json.dumps(obj).encode())
+    def write_json(
+        self, topic: str, schema_name: str, schema: dict | None, obj: Any, t_s: float, source: str = SIM_SOURCE, zid: str | None = None
+    ) -> None:
+        """One JSON message; `source`/`zid`: who published it (default: the sim, for what the recorder writes itself)."""
+        self._write(self._channel(topic, "json", schema_name, schema, source, zid), t_s, json.dumps(obj).encode())
 
-    def write_sample(self, topic: str, payload: bytes, t_s: float) -> None:
-        """One bus sample: a fleet frame as JSON with its schema, JSON text schemaless, else raw bytes."""
+    def write_sample(self, topic: str, payload: bytes, t_s: float, source: str = NO_SOURCE, zid: str | None = None) -> None:
+        """One bus sample: a fleet frame as JSON with its schema, JSON text schemaless, else raw bytes.
+
+        `source` / `zid`: its publisher (`source_name` of the sample's Zenoh source id)."""
         try:
             type_id, _ = peek(payload)
             cls = REGISTRY[type_id]
@@ -212,11 +244,11 @@ class McapRecorder:
                 if len(payload) > MAX_RAW_BYTES:
                     self.dropped[topic] = self.dropped.get(topic, 0) + 1
                     return
-                self._write(self._channel(topic, "application/octet-stream", "", None), t_s, bytes(payload))
+                self._write(self._channel(topic, "application/octet-stream", "", None, source, zid), t_s, bytes(payload))
                 return
-            self.write_json(topic, "", None, obj, t_s)
+            self.write_json(topic, "", None, obj, t_s, source, zid)
             return
-        self.write_json(topic, f"usv_fleet.{cls.SPEC.name}", json_schema(cls), to_json(msg), t_s)
+        self.write_json(topic, f"usv_fleet.{cls.SPEC.name}", json_schema(cls), to_json(msg), t_s, source, zid)
 
     def close(self) -> None:
         if self._file.closed:

@@ -3,12 +3,16 @@
 Writes  Keys.sensor(i, s)   Nav / Camera / Sonar / Radar of vessel i when due (after sensor faults)
         Keys.truth()        Truth, every step
         Keys.sim_clock()    Clock, every step, after that step's sensor samples
-Reads   Keys.all_actions()  Action of every vessel; `seq` = the step it is for
+Reads   Keys.all_actions()  Action of every vessel; `seq` = the step it is for (taken only when the key's vessel is the message's `usv`)
         Keys.sim_control()  JSON sensor-stream faults from the fault injector
         Keys.alive_all()    liveliness: once policies announce themselves, lockstep stops waiting for lost ones
 Token   Keys.alive("sim")
-Records (--record FILE.mcap) every sample under fleet/<run>/, plus /foxglove/scene, /foxglove/coverage
-        and sim/state.
+Records (--record FILE.mcap) every sample under fleet/<run>/ with its publisher's identity (Zenoh source
+        info: the process its Zenoh id names, `services.transport.process_zid`), plus /foxglove/scene,
+        /foxglove/coverage and sim/state.
+
+Every sample the sim publishes carries Zenoh source info (its publisher's id), so a recording (and any
+subscriber) can tell the sim's clock, truth and sensor samples from anyone else's on the same keys.
 
 Zenoh callbacks only enqueue; the main loop does all the work.
 """
@@ -37,11 +41,13 @@ from services.sim.recording import (
     GRID_SCHEMA,
     SCENE_TOPIC,
     SCENE_UPDATE_SCHEMA,
+    SIM_SOURCE,
     STATE_SCHEMA,
     STATE_TOPIC,
     McapRecorder,
     coverage_grid,
     scene_update,
+    source_name,
 )
 from services.transport import DECISION_QOS, ZenohSettings, open_session
 
@@ -94,23 +100,26 @@ class SimService:
         self._policies_alive: set[int] = set()
         self._perception_alive: set[int] = set()
         self._policy_seen = False  # once any policy announced itself, lockstep waits only for live ones
+        self._sn = 0  # source sequence number of what the sim publishes
+        self._zid = ""  # this session's Zenoh id: the recorder names its own samples "sim"
 
     # ------------------------------------------------------------------ wiring
     def start(self) -> None:
         s = self._session = open_session(self._settings)
+        self._zid = str(s.zid())
         k, n = self.keys, self.scenario.n_usv
         self._pub = {(i, st): s.declare_publisher(k.sensor(i, st), **DECISION_QOS) for i in range(n) for st in SENSOR_STREAMS}
         self._pub_truth = s.declare_publisher(k.truth())
         self._pub_clock = s.declare_publisher(k.sim_clock(), **DECISION_QOS)
         self._entities = [
             *self._pub.values(), self._pub_truth, self._pub_clock,
-            s.declare_subscriber(k.all_actions(), lambda smp: self._inbox.put(("action", smp.payload.to_bytes()))),
+            s.declare_subscriber(k.all_actions(), lambda smp: self._inbox.put(("action", (str(smp.key_expr), smp.payload.to_bytes())))),
             s.declare_subscriber(k.sim_control(), lambda smp: self._inbox.put(("control", smp.payload.to_bytes()))),
             s.liveliness().declare_subscriber(k.alive_all(), lambda smp: self._inbox.put(("alive", (str(smp.key_expr), smp.kind))), history=True),
             s.liveliness().declare_token(k.alive("sim")),
         ]
         if self.recorder is not None:
-            self._entities.append(s.declare_subscriber(f"{k.root}/**", lambda smp: self._rec_q.put((str(smp.key_expr), smp.payload.to_bytes()))))
+            self._entities.append(s.declare_subscriber(f"{k.root}/**", lambda smp: self._rec_q.put((str(smp.key_expr), smp.payload.to_bytes(), _source_zid(smp)))))
         log.info("sim: %s, %d vessels, %s mode, run %s", self.scenario.name, n, self.cfg.mode, self.cfg.run)
 
     def close(self) -> None:
@@ -192,6 +201,7 @@ class SimService:
         except queue.Empty:
             return
         if kind == "action":
+            key, payload = payload
             try:
                 a = decode(payload, expect=Action)
             except ProtocolError as exc:
@@ -199,7 +209,10 @@ class SimService:
                 if self.book.counts["invalid"] == 1:  # logged once; the count carries the rest
                     log.warning("sim: refused an action frame: %s (further ones are only counted)", exc)
                 return
-            self.book.offer(int(a.usv), int(a.seq), int(a.action), tick)
+            key_usv = _key_vessel(key)
+            self.book.offer(int(a.usv), int(a.seq), int(a.action), tick, key_usv=key_usv)
+            if key_usv != int(a.usv) and self.book.counts["forged"] == 1:
+                log.warning("sim: refused an action for usv %d published on %s (further ones are only counted)", a.usv, key)
         elif kind == "control":
             self.faults.command(payload)
             while self.faults.errors:
@@ -221,12 +234,12 @@ class SimService:
         for i, msgs in enumerate(sim.sensor_messages_batch(0)):
             for stream, msg in msgs.items():
                 if msg is not None and (msg := self.faults.filter(t, i, stream, msg)) is not None:
-                    self._pub[(i, stream)].put(encode(msg))
+                    self._put(self._pub[(i, stream)], encode(msg))
         for i, stream, msg in self.faults.due(t):
-            self._pub[(i, stream)].put(encode(msg))
+            self._put(self._pub[(i, stream)], encode(msg))
         truth = sim.truth(0)
-        self._pub_truth.put(encode(truth))
-        self._pub_clock.put(encode(Clock(step=sim.step_index, stamp_s=t, episode=self.episode, done=done)))
+        self._put(self._pub_truth, encode(truth))
+        self._put(self._pub_clock, encode(Clock(step=sim.step_index, stamp_s=t, episode=self.episode, done=done)))
         if self.recorder is not None:
             t_rec = self._record_time(t)
             self.recorder.write_json(SCENE_TOPIC, "foxglove.SceneUpdate", SCENE_UPDATE_SCHEMA, scene_update(truth, t_rec, self.scenario.usv_radius), t_rec)
@@ -234,6 +247,10 @@ class SimService:
             state = {"step": sim.step_index, "episode": self.episode, "state": sim.global_state()[0].astype(float).tolist()}
             self.recorder.write_json(STATE_TOPIC, STATE_SCHEMA["title"], STATE_SCHEMA, state, t_rec)
             self._drain_recording()
+
+    def _put(self, pub, data: bytes) -> None:
+        self._sn += 1
+        pub.put(data, source_info=zenoh.SourceInfo(pub.id, self._sn))
 
     def _record_applied(self, tick: int, actions: np.ndarray, res, tick_ms: float) -> None:
         """What every vessel did at this tick and why (its policy's action, the last one kept, or
@@ -278,10 +295,23 @@ class SimService:
         t_rec = self._record_time(self.sim.time_s)
         while True:
             try:
-                key, payload = self._rec_q.get_nowait()
+                key, payload, zid = self._rec_q.get_nowait()
             except queue.Empty:
                 return
-            self.recorder.write_sample(key, payload, t_rec)
+            source = SIM_SOURCE if zid == self._zid else source_name(zid)
+            self.recorder.write_sample(key, payload, t_rec, source=source, zid=zid or None)
+
+
+def _source_zid(sample: zenoh.Sample) -> str:
+    """The Zenoh id of the session that published `sample` ("" when it came without source info)."""
+    info = sample.source_info
+    return str(info.source_id.zid) if info is not None else ""
+
+
+def _key_vessel(key: str) -> int:
+    """Vessel index of `fleet/<run>/usv/<i>/action` (-1 if the key names none: then no action matches it)."""
+    index = key.rsplit("/", 2)[-2]
+    return int(index) if index.isdigit() else -1
 
 
 def _fmt(metrics: dict) -> str:
