@@ -1,4 +1,7 @@
-"""Shore API: endpoints with TestClient, the OpenAPI document, and a schema-driven fuzz run (no 500s)."""
+"""Shore API: endpoints with TestClient, the OpenAPI document, and a schema-driven fuzz run (no 500s).
+
+Access rules (tokens, Host, hostile bodies) are in tests/test_shore_security.py; the fuzz run
+against a live uvicorn is there too."""
 
 from __future__ import annotations
 
@@ -6,21 +9,29 @@ import pytest
 import schemathesis
 from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, settings
-from schemathesis.specs.openapi.checks import positive_data_acceptance
 
 from protocol.beacon import Mode
 from protocol.codec import decode
 from protocol.messages import Command, ShoreCommand
 from services.policy.onboard import OnboardReporter
+from services.shore_station.access import Gate
 from services.shore_station.api import create_app
 from services.shore_station.fake import entity_frame as make_frame
 from services.shore_station.fake import fed_station
+
+TOKEN = "api-test-token"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+def gate() -> Gate:
+    """TestClient sends `Host: testserver`."""
+    return Gate(TOKEN, hosts=frozenset({"testserver"}))
 
 
 @pytest.fixture
 def client():
     st, wall = fed_station()
-    with TestClient(create_app(st, wall=wall)) as c:
+    with TestClient(create_app(st, gate=gate(), wall=wall), headers=AUTH) as c:
         c.station, c.wall = st, wall
         yield c
 
@@ -96,14 +107,12 @@ def test_health_and_openapi_document(client):
 
 
 _st, _wall = fed_station(n_usv=2, t_end=10.0)
-schema = schemathesis.openapi.from_asgi("/openapi.json", create_app(_st, wall=_wall))
+schema = schemathesis.openapi.from_asgi("/openapi.json", create_app(_st, gate=gate(), wall=_wall))
 
 
 @schema.parametrize()
 @settings(max_examples=25, deadline=None, suppress_health_check=list(HealthCheck))
-def test_fuzz_every_endpoint_never_500s_and_matches_its_schema(case):
-    response = case.call()
+def test_fuzz_every_endpoint_never_500s_and_accepts_every_schema_valid_body(case):
+    response = case.call(headers=AUTH)
     assert response.status_code < 500, (case.method, case.path, response.text)
-    # A schema-valid fault can still be meaningless ({"restore": false} does nothing): the API
-    # refuses it with a 422 and a reason, which the positive-data check would call a failure.
-    case.validate_response(response, excluded_checks=[positive_data_acceptance])
+    case.validate_response(response)  # positive_data_acceptance included: a schema-valid body is never a 4xx

@@ -5,8 +5,10 @@ from __future__ import annotations
 import json
 import threading
 import time
+import urllib.error
 import urllib.request
 
+import pytest
 import zenoh
 
 from protocol.beacon import Mode, stamp_attachment
@@ -54,8 +56,13 @@ def test_fake_vessel_beacons_over_a_router_reach_the_picture_and_commands_come_b
             fleet = json.loads(urllib.request.urlopen(f"{svc.api_url}/fleet", timeout=5).read())
             assert fleet["vessels"][1]["state"] == "live" and fleet["vessels"][0]["state"] == "unknown"
 
-            req = urllib.request.Request(f"{svc.api_url}/vessels/1/command", data=b'{"command": "return"}',
-                                         headers={"Content-Type": "application/json"}, method="POST")  # fmt: skip
+            bare = urllib.request.Request(f"{svc.api_url}/vessels/1/command", data=b'{"command": "hold"}',
+                                          headers={"Content-Type": "application/json"}, method="POST")  # fmt: skip
+            with pytest.raises(urllib.error.HTTPError) as refused:
+                urllib.request.urlopen(bare, timeout=5)
+            assert refused.value.code == 401
+            req = urllib.request.Request(f"{svc.api_url}/vessels/1/command", data=b'{"command": "return"}', method="POST",
+                                         headers={"Content-Type": "application/json", "Authorization": f"Bearer {svc.token}"})  # fmt: skip
             assert urllib.request.urlopen(req, timeout=5).status == 202
             zenoh_client.put(keys.sim_clock(), encode(Clock(step=16, stamp_s=32.0, episode=0, done=False)))
             sample = commands.recv()

@@ -1,18 +1,29 @@
 """FastAPI of the shore station: one router per resource, pydantic schemas, shared state by dependency.
 
-`create_app(station)` builds the app; `service.py` serves it with uvicorn. Bad input is a
-4xx whose `detail` says what was wrong; the OpenAPI document is at `/openapi.json`.
+`create_app(station, gate=...)` builds the app; `service.py` serves it with uvicorn. Bad input
+is a 4xx whose `detail` says what was wrong; the OpenAPI document is at `/openapi.json`.
+Access (docs/architecture.md §7): every POST needs `Authorization: Bearer <token>` (401
+without one, 403 with a wrong one); GETs are open while the API binds loopback only and need
+the token otherwise; a Host header off the allow-list is a 421 (DNS rebinding). Refusals and
+unexpected errors are counted in `GET /health` and logged at the 1st, 10th, 100th ...
 """
 
 from __future__ import annotations
 
 import dataclasses
+import logging
+import math
 import time
 from collections.abc import Callable
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Path, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
+from services.shore_station.access import DecadeLog, Gate
 from services.shore_station.link import FaultEvent
 from services.shore_station.schemas import (
     CommandIn,
@@ -35,6 +46,12 @@ from services.shore_station.station import Station
 UsvPath = Annotated[int, Path(ge=0, lt=1024, description="vessel index")]
 NOT_FOUND = {404: {"model": ErrorOut, "description": "no such vessel in this fleet"}}
 BAD_BODY = {400: {"model": ErrorOut, "description": "the body is not JSON"}}
+NEEDS_TOKEN = {
+    401: {"model": ErrorOut, "description": "no `Authorization: Bearer <token>` header"},
+    403: {"model": ErrorOut, "description": "the token is not this station's"},
+}
+BEARER = HTTPBearer(auto_error=False, description="the station's token: FLEET_API_TOKEN, or the one it printed at start")
+log = logging.getLogger("shore.api")
 
 
 def get_station(request: Request) -> Station:
@@ -47,6 +64,23 @@ def get_wall(request: Request) -> float:
 
 StationDep = Annotated[Station, Depends(get_station)]
 WallDep = Annotated[float, Depends(get_wall)]
+
+
+def require_token(request: Request, cred: Annotated[HTTPAuthorizationCredentials | None, Depends(BEARER)]) -> None:
+    """401 without a bearer token, 403 with a wrong one; both counted."""
+    gate: Gate = request.app.state.gate
+    what = f"{request.method} {request.url.path}"
+    if cred is None:
+        gate.refuse("no_token", f"{what} without a token")
+        raise HTTPException(401, f"{what} needs the header 'Authorization: Bearer <token>' (the token "
+                                 "./fleet up wrote to the run folder, or the one the station printed)",
+                            headers={"WWW-Authenticate": "Bearer"})  # fmt: skip
+    if not gate.token_ok(cred.credentials):
+        gate.refuse("bad_token", f"{what} with a wrong token")
+        raise HTTPException(403, f"{what}: that is not this station's token")
+
+
+WriteAccess = [Depends(require_token)]
 
 
 def _require(station: Station, usv: int) -> None:
@@ -94,7 +128,8 @@ def get_vessel(usv: UsvPath, station: StationDep, wall: WallDep) -> VesselOut:
     "/{usv}/command",
     response_model=CommandOut,
     status_code=202,
-    responses={**NOT_FOUND, **BAD_BODY},
+    responses={**NOT_FOUND, **BAD_BODY, **NEEDS_TOKEN},
+    dependencies=WriteAccess,
     summary="Send hold / resume / return over the vessel's downlink",
 )
 def post_command(usv: UsvPath, body: CommandIn, station: StationDep, wall: WallDep) -> CommandOut:
@@ -125,14 +160,13 @@ def get_link(station: StationDep, wall: WallDep) -> LinkOut:
 @link.post(
     "/{usv}/faults",
     response_model=FaultOut,
-    responses={**NOT_FOUND, **BAD_BODY},
+    responses={**NOT_FOUND, **BAD_BODY, **NEEDS_TOKEN},
+    dependencies=WriteAccess,
     summary="Inject a fault on one vessel's link (set parameters, cut for a while, restore)",
 )
 def post_fault(usv: UsvPath, body: FaultIn, station: StationDep, wall: WallDep) -> FaultOut:
     _require(station, usv)
     changes = body.set.model_dump(exclude_none=True) if body.set else {}
-    if not (changes or body.cut_s or body.restore):
-        raise _unprocessable("this fault does nothing: give 'set' with at least one parameter, 'cut_s' or 'restore'")
     ev = FaultEvent(at_s=body.at_s or 0.0, usv=usv, direction=body.direction, set=changes, cut_s=body.cut_s, restore=body.restore)
     try:
         ev = station.fault(ev, wall)
@@ -155,25 +189,94 @@ def get_health(station: StationDep, wall: WallDep, request: Request) -> HealthOu
         zenoh=bool(state.zenoh_ok()),
         map_url=state.map_url,
         episode=station.episode,
+        refused=state.gate.refused,
+        errors=dict(state.errors.counts),
     )
+
+
+def _finite(x: Any) -> Any:
+    """`x` with every non-finite float replaced by its name, so a 422 that quotes it is valid JSON."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return repr(x)
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_finite(v) for v in x]
+    return x
 
 
 def create_app(
     station: Station,
+    *,
+    gate: Gate,
     wall: Callable[[], float] = time.monotonic,
     zenoh_ok: Callable[[], bool] = lambda: False,
     map_url: str | None = None,
 ) -> FastAPI:
-    """The shore API over `station`; `wall` is the clock the station's sim clock is driven by."""
+    """The shore API over `station`, guarded by `gate`; `wall` is the clock the station's sim clock is driven by."""
     app = FastAPI(
         title="USV fleet shore station",
         version="1",
-        description="The fleet as the shore sees it over the emulated beacon link, plus fault injection and commands.",
+        description="The fleet as the shore sees it over the emulated beacon link, plus fault injection and commands. "
+        "POSTs need `Authorization: Bearer <token>`; see docs/architecture.md §7.",
     )
     app.state.station = station
+    app.state.gate = gate
+    app.state.errors = DecadeLog(log)
     app.state.wall = wall
     app.state.zenoh_ok = zenoh_ok
     app.state.map_url = map_url
-    for router in (fleet, vessels, link, health):
-        app.include_router(router)
-    return app
+    # Reads are open while the API binds loopback only, and need the token elsewhere; the OpenAPI
+    # document says which.
+    reads = [] if gate.open_reads else WriteAccess
+    app.include_router(fleet, dependencies=reads)
+    app.include_router(vessels, dependencies=reads)
+    app.include_router(link, dependencies=reads)
+    app.include_router(health, dependencies=reads)
+
+    @app.middleware("http")
+    async def check_host(request: Request, call_next):
+        host = request.headers.get("host")
+        if not gate.host_ok(host):
+            gate.refuse("host", f"Host header {host!r} is not one this station answers to")
+            return JSONResponse({"detail": f"this station does not answer to Host {host!r}"}, status_code=421)
+        return await call_next(request)
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        gate.refuse("bad_body", f"{request.method} {request.url.path}: {len(exc.errors())} validation error(s)")
+        errors = [{k: v for k, v in e.items() if k != "ctx"} for e in exc.errors()]
+        return JSONResponse({"detail": jsonable_encoder(_finite(errors))}, status_code=422)
+
+    @app.exception_handler(Exception)
+    async def unexpected(request: Request, exc: Exception) -> JSONResponse:
+        app.state.errors(type(exc).__name__, f"{request.method} {request.url.path} failed: {type(exc).__name__}: {exc}",
+                         level=logging.ERROR)  # fmt: skip
+        return JSONResponse({"detail": f"internal error ({type(exc).__name__}); counted in GET /health"}, status_code=500)
+
+    return _Contained(app)
+
+
+class _Contained:
+    """The app, minus the traceback Starlette re-raises after its 500 (already counted and logged once per decade)."""
+
+    def __init__(self, app: FastAPI) -> None:
+        self.app = app
+        self.state = app.state
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.app, name)
+
+    async def __call__(self, scope, receive, send) -> None:
+        started = False
+
+        async def tracking_send(message) -> None:
+            nonlocal started
+            started |= message["type"] == "http.response.start"
+            await send(message)
+
+        try:
+            await self.app(scope, receive, tracking_send)
+        except Exception:
+            if scope["type"] == "http" and not started:
+                await JSONResponse({"detail": "internal error"}, status_code=500)(scope, receive, send)

@@ -1,4 +1,8 @@
-"""`./fleet shore` and `python -m services.shore_station`: the station alone against a running fleet."""
+"""`./fleet shore` and `python -m services.shore_station`: the station alone against a running fleet.
+
+The map and every POST need the operator token: `FLEET_API_TOKEN`, or (unset) a random one
+printed in the map URL at start (docs/architecture.md §7).
+"""
 
 from __future__ import annotations
 
@@ -19,6 +23,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--map-port", type=int, default=8080, help="map port (0 = any free port; -1 = no map)")
     p.add_argument("--api-host", default="127.0.0.1", help="address the API binds")
     p.add_argument("--api-port", type=int, default=8000, help="API port (0 = any free port; -1 = no API)")
+    p.add_argument("--allow-host", action="append", default=[], metavar="NAME",
+                   help="a Host name the map and API answer to besides loopback and the bound address "
+                        "(e.g. this machine's name when sharing with --map-host 0.0.0.0); repeatable")  # fmt: skip
     p.add_argument("--faults", type=Path, default=None, help="fault scenario file, the same format as ./fleet up --faults (protocol/faults.py); its link faults are played")
     p.add_argument("--seed", type=int, default=0, help="seed of the link emulators")
     p.add_argument("--bandwidth-bps", type=float, default=5000.0, help="per-vessel link cap, bit/s")
@@ -28,6 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from protocol.faults import FaultFileError, load_faults
+    from services.shore_station.access import Gate, resolve_token
     from services.shore_station.link import LinkParams, link_events
     from services.shore_station.picture import PictureConfig
     from services.shore_station.service import ServiceOptions, serve
@@ -45,6 +53,7 @@ def run(args: argparse.Namespace) -> int:
         picture = PictureConfig(harbour_w_m=cfg.map_w, harbour_h_m=cfg.map_h, cell_m=cfg.cell_m,
                                 swath_radius_m=cfg.swath_radius)  # fmt: skip
     try:
+        Gate(resolve_token()[0])  # a malformed FLEET_API_TOKEN is a clear error before anything starts
         link = LinkParams(bandwidth_bps=args.bandwidth_bps, latency_s=args.latency_s, loss=args.loss).validate()
         faults = tuple(link_events(load_faults(args.faults, args.n_usv))) if args.faults else ()
     except (FaultFileError, ValueError, OSError) as exc:
@@ -58,8 +67,12 @@ def run(args: argparse.Namespace) -> int:
         map_port=None if args.map_port < 0 else args.map_port,
         api_host=args.api_host,
         api_port=None if args.api_port < 0 else args.api_port,
+        allow_hosts=tuple(args.allow_host),
     )
-    return serve(opts)
+    try:
+        return serve(opts)
+    except OSError as exc:  # a taken port: one line in the log, not a traceback per restart
+        raise SystemExit(f"shore: {exc}") from exc
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -2,12 +2,21 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
 from services.shore_station.picture import CoverageView, VesselView
 
+
+def _integral(v: object) -> object:
+    """JSON has one number type: 2035.0 is the integer 2035 (JSON Schema agrees), 2035.5 is not."""
+    if isinstance(v, float) and v.is_integer():
+        return int(v)
+    return v
+
+
+WholeNumber = Annotated[int, BeforeValidator(_integral)]
 Prob = Field(default=None, ge=0.0, le=1.0, allow_inf_nan=False)
 Seconds = Field(default=None, ge=0.0, le=3600.0, allow_inf_nan=False)
 
@@ -157,36 +166,58 @@ class LinkOut(BaseModel):
 
 
 class LinkParamsIn(BaseModel):
-    """Link parameters to change; omitted ones keep their value."""
+    """Link parameters to change; omitted ones keep their value (null is not a value: omit the field)."""
 
-    model_config = ConfigDict(extra="forbid", strict=True)
+    model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra={"minProperties": 1})
 
-    bandwidth_bps: float | None = Field(default=None, gt=0.0, le=1e9, allow_inf_nan=False)
-    overhead_bytes: int | None = Field(default=None, ge=0, le=65535)
-    queue_bytes: int | None = Field(default=None, ge=0, le=10_000_000)
-    latency_s: float | None = Seconds
-    jitter_s: float | None = Seconds
-    loss: float | None = Prob
-    ge_p_good_bad: float | None = Prob
-    ge_p_bad_good: float | None = Prob
-    ge_loss_bad: float | None = Prob
-    corrupt: float | None = Prob
-    duplicate: float | None = Prob
-    reorder: float | None = Prob
-    reorder_delay_s: float | None = Seconds
-    up: bool | None = None
+    bandwidth_bps: float = Field(default=None, gt=0.0, le=1e9, allow_inf_nan=False)
+    overhead_bytes: WholeNumber = Field(default=None, ge=0, le=65535)
+    queue_bytes: WholeNumber = Field(default=None, ge=0, le=10_000_000)
+    latency_s: float = Seconds
+    jitter_s: float = Seconds
+    loss: float = Prob
+    ge_p_good_bad: float = Prob
+    ge_p_bad_good: float = Prob
+    ge_loss_bad: float = Prob
+    corrupt: float = Prob
+    duplicate: float = Prob
+    reorder: float = Prob
+    reorder_delay_s: float = Seconds
+    up: bool = Field(default=None)
+
+    @model_validator(mode="after")
+    def _changes_something(self) -> LinkParamsIn:
+        if not self.model_dump(exclude_none=True):
+            raise ValueError("'set' changes nothing: give at least one link parameter")
+        return self
+
+
+DOES_SOMETHING = {
+    "anyOf": [
+        {"required": ["set"]},
+        {"required": ["cut_s"]},
+        {"required": ["restore"], "properties": {"restore": {"const": True}}},
+    ]
+}
+"""A fault must change parameters, cut or restore: in the schema, so a schema-valid body is never refused."""
 
 
 class FaultIn(BaseModel):
     """A fault to inject now (or at `at_s` if later): change parameters, cut for a while, or restore."""
 
-    model_config = ConfigDict(extra="forbid", strict=True)
+    model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra=DOES_SOMETHING)
 
     direction: Literal["up", "down", "both"] = "both"
-    set: LinkParamsIn | None = None
-    cut_s: float | None = Field(default=None, gt=0.0, le=86400.0, allow_inf_nan=False, description="outage length, s")
+    set: LinkParamsIn = Field(default=None)
+    cut_s: float = Field(default=None, gt=0.0, le=86400.0, allow_inf_nan=False, description="outage length, s")
     restore: bool = False
-    at_s: float | None = Field(default=None, ge=0.0, le=1e7, allow_inf_nan=False, description="sim time; default now")
+    at_s: float = Field(default=None, ge=0.0, le=1e7, allow_inf_nan=False, description="sim time; default now")
+
+    @model_validator(mode="after")
+    def _does_something(self) -> FaultIn:
+        if not (self.set or self.cut_s or self.restore):
+            raise ValueError("this fault does nothing: give 'set' with at least one parameter, 'cut_s' or 'restore': true")
+        return self
 
 
 class FaultOut(BaseModel):
@@ -217,8 +248,11 @@ class HealthOut(BaseModel):
     n_usv: int
     frames_in: int
     zenoh: bool
-    map_url: str | None
+    map_url: str | None = Field(description="the map's address, without its token")
     episode: int
+    refused: dict[str, int] = Field(default_factory=dict, description="requests refused since start, by reason: "
+                                    "host, no_token, bad_token, origin, bad_body (API and map together)")
+    errors: dict[str, int] = Field(default_factory=dict, description="unexpected errors since start, by exception type")
 
 
 class ErrorOut(BaseModel):

@@ -10,6 +10,7 @@ Subscribers use FIFO/ring channels drained by one loop thread; nothing blocks in
 from __future__ import annotations
 
 import json
+import logging
 import signal
 import socket
 import threading
@@ -23,9 +24,10 @@ from protocol.codec import decode
 from protocol.errors import ProtocolError
 from protocol.keys import Keys, parse_usv
 from protocol.messages import Clock, Truth
+from services.shore_station.access import Gate, allowed_hosts, is_loopback, resolve_token
 from services.shore_station.link import FaultEvent
 from services.shore_station.station import Station, StationConfig
-from services.transport import DECISION_QOS, ZenohSettings, open_session
+from services.transport import DECISION_QOS, ZenohSettings, heartbeat, open_session
 
 
 @dataclass(frozen=True)
@@ -44,6 +46,10 @@ class ServiceOptions:
     """None: no API."""
     loop_period_s: float = 0.02
     """Loop tick: 50 Hz keeps the emulated latency honest to ~20 ms of wall time."""
+    token: str | None = None
+    """The operator token; None: `FLEET_API_TOKEN`, or a random one printed at start (`access.resolve_token`)."""
+    allow_hosts: tuple[str, ...] = ()
+    """Host header names accepted beyond loopback and the bound address (e.g. the machine's name when sharing)."""
 
 
 class ShoreService:
@@ -61,6 +67,8 @@ class ShoreService:
         self.api_server = None
         self.api_url: str | None = None
         self.errors: dict[str, int] = {}
+        self.token, self.token_generated = (opts.token, False) if opts.token else resolve_token()
+        self.gate = Gate(self.token, open_reads=is_loopback(opts.api_host))
 
     # ---------------------------------------------------------------- lifecycle
     def __enter__(self) -> ShoreService:
@@ -78,7 +86,8 @@ class ShoreService:
             if self.opts.map_port is not None:
                 from services.shore_station.map import ShoreMap
 
-                self.map = ShoreMap(self.station, self.opts.map_host, self.opts.map_port, wall=self.wall)
+                self.map = ShoreMap(self.station, self.opts.map_host, self.opts.map_port, wall=self.wall, gate=self.gate,
+                                    allow_hosts=self.opts.allow_hosts)  # fmt: skip
             if self.opts.api_port is not None:
                 self._start_api()
         except BaseException:
@@ -108,9 +117,11 @@ class ShoreService:
         sock.bind((self.opts.api_host, self.opts.api_port))
         host, port = sock.getsockname()[:2]
         self.api_url = f"http://{host}:{port}"
-        app = create_app(self.station, wall=self.wall, zenoh_ok=lambda: self.session is not None,
+        # The API and the map share the gate's counters; each has the Host allow-list of its own bind address.
+        api_gate = self.gate.for_hosts(allowed_hosts(host, self.opts.allow_hosts))
+        app = create_app(self.station, gate=api_gate, wall=self.wall, zenoh_ok=lambda: self.session is not None,
                          map_url=self.map.url if self.map else None)  # fmt: skip
-        self.api_server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="off"))
+        self.api_server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="off", access_log=False))
         self._api_thread = threading.Thread(target=self.api_server.run, kwargs={"sockets": [sock]}, daemon=True)
         self._api_thread.start()
         deadline = time.monotonic() + 10
@@ -155,6 +166,7 @@ class ShoreService:
                 att = sample.attachment
                 stamp = parse_stamp_attachment(att.to_bytes() if att is not None else None)
                 st.on_uplink(usv, sample.payload.to_bytes(), stamp, wall)
+                heartbeat()  # the container is healthy while it hears the vessels (services.fleet.health)
         for usv, frame in st.tick(wall):
             if usv in self._pubs:
                 self._pubs[usv].put(frame)
@@ -175,12 +187,16 @@ class ShoreService:
 
 def serve(opts: ServiceOptions) -> int:
     """Run until SIGINT/SIGTERM, printing the map and API URLs."""
+    logging.basicConfig(level=logging.WARNING, format="shore: %(levelname)s %(name)s: %(message)s")
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     with ShoreService(opts) as svc:
-        print(f"shore: map  {svc.map.url if svc.map else '(off)'}", flush=True)
-        print(f"shore: API  {svc.api_url or '(off)'}  (OpenAPI at {svc.api_url}/docs)", flush=True)
+        # Like Jupyter: a token made here is printed in the URL; one from FLEET_API_TOKEN is never echoed.
+        tail = f"/?token={svc.token}" if svc.token_generated else "/?token=$FLEET_API_TOKEN"
+        print(f"shore: map  {svc.map.url + tail if svc.map else '(off)'}", flush=True)
+        print(f"shore: API  {svc.api_url or '(off)'}  (OpenAPI at {svc.api_url}/docs; POSTs need "
+              f"'Authorization: Bearer <token>')", flush=True)  # fmt: skip
         print(f"shore: {svc.station.n_usv} vessels, run {opts.run!r}, router {', '.join(opts.zenoh.connect)}", flush=True)
         svc.run(stop)
     print("shore: stopped", flush=True)
