@@ -12,7 +12,7 @@ from hypothesis import HealthCheck, settings
 
 from protocol.beacon import Mode
 from protocol.codec import decode
-from protocol.messages import Command, ShoreCommand
+from protocol.messages import Clock, Command, ShoreCommand
 from services.policy.onboard import OnboardReporter
 from services.shore_station.access import Gate
 from services.shore_station.api import create_app
@@ -62,7 +62,7 @@ def test_fault_cut_makes_the_vessel_stale_and_restore_brings_it_back(client):
     rep = OnboardReporter(2)
     for t in range(32, 80, 2):
         wall.t = 1000.0 + t
-        st.on_clock(float(t), wall.t)
+        st.on_clock(Clock(step=t // 2, stamp_s=float(t), episode=0, done=False), wall.t)
         for o in rep.step(make_frame(2, float(t), 40 + 1.5 * t, 200 + 0.3 * t, vx=1.5, vy=0.3), mode=Mode.COVERAGE, coverage=0.3, bundle="ggt-v2"):
             st.on_uplink(2, o.frame, o.stamp_s, wall.t)
         st.tick(wall.t)

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import numpy as np
+
+from protocol.clock import Tick
+from protocol.messages import Clock, Truth
 from services.shore_station.station import SimClock, Station, StationConfig
 
 
@@ -22,9 +26,25 @@ def test_clock_ticks_set_the_rate_and_time_never_runs_backwards():
     assert clock.now(1e6) == 38.0 + 2.0
 
 
-def test_sim_time_going_back_starts_a_new_episode_with_a_fresh_picture():
+def test_a_new_episode_starts_a_fresh_picture():
     st = Station(StationConfig(n_usv=2))
-    st.on_clock(300.0, 1.0)
+    st.on_clock(Clock(step=150, stamp_s=300.0, episode=0, done=True), 1.0)
     st.picture.grid[:] = True
-    st.on_clock(0.0, 2.0)
+    assert st.on_clock(Clock(step=0, stamp_s=0.0, episode=1, done=False), 2.0) is Tick.NEW_EPISODE
     assert st.episode == 1 and not st.picture.grid.any()
+
+
+def test_forged_ticks_and_truth_neither_reset_nor_stall_the_picture():
+    st = Station(StationConfig(n_usv=2))
+    for k in range(10):
+        st.on_clock(Clock(step=k, stamp_s=2.0 * k, episode=0, done=False), 1.0 + k)
+    st.picture.grid[:] = True
+    # a stamp-0 clock of the same episode, and a clock from the far future
+    assert st.on_clock(Clock(step=0, stamp_s=0.0, episode=0, done=False), 11.0) is Tick.BACKWARDS
+    assert st.on_clock(Clock(step=10**9, stamp_s=2.0 * 10**9, episode=0, done=False), 11.5) is Tick.ABSURD
+    assert st.episode == 0 and st.picture.grid.all() and st.now(11.5) < 25.0
+    assert st.on_clock(Clock(step=10, stamp_s=20.0, episode=0, done=False), 12.0).accepted  # the real clock goes on
+    truth = Truth(step=900, stamp_s=1800.0, scenario="t", seed=0, usv=np.zeros((2, 7), np.float32), obstacles=np.zeros((0, 6), np.float32),
+                  coverage=np.zeros((2, 2), np.uint8), collisions=np.zeros(2, np.uint32), coverage_rate=0.0)  # fmt: skip
+    assert not st.on_truth(truth, 12.0) and st.truth is None
+    assert st.refused["clock_backwards"] == 1 and st.refused["clock_absurd"] == 1 and st.refused["truth"] == 1

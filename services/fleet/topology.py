@@ -107,7 +107,7 @@ def fleet_topology(opts: FleetOptions) -> list[ProcessSpec]:
         ))
     if opts.shore:
         shore_args = (
-            *common, "--n-usv", str(opts.n_usv), "--scenario", opts.scenario, "--seed", str(opts.seed),
+            *common, "--n-usv", str(opts.n_usv), "--scenario", opts.scenario, *sets, "--seed", str(opts.seed),
             "--map-host", opts.map_host, "--map-port", str(opts.map_port),
             "--api-host", opts.map_host, "--api-port", str(opts.api_port),
         )

@@ -189,7 +189,7 @@ def get_health(station: StationDep, wall: WallDep, request: Request) -> HealthOu
         zenoh=bool(state.zenoh_ok()),
         map_url=state.map_url,
         episode=station.episode,
-        refused=state.gate.refused,
+        refused={**state.gate.refused, **station.refused},
         errors=dict(state.errors.counts),
     )
 

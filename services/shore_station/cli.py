@@ -17,6 +17,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(p)
     p.add_argument("--n-usv", type=int, default=4, help="vessels in the fleet (beacon v1 carries up to 128)")
     p.add_argument("--scenario", default=None, choices=sorted(SCENARIOS), help="take the harbour size from this sim scenario (simple, complex)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="K=V", help="scenario override (as the sim was started with), e.g. episode_steps=40")
     p.add_argument("--harbour", type=float, nargs=2, default=(300.0, 300.0), metavar=("W", "H"),
                    help="harbour size in metres (local ENU) when no --scenario is given")  # fmt: skip
     p.add_argument("--map-host", default="127.0.0.1", help="address the viser map binds (0.0.0.0 to share it)")
@@ -34,6 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from protocol.clock import ClockRules
     from protocol.faults import FaultFileError, load_faults
     from services.shore_station.access import Gate, resolve_token
     from services.shore_station.link import LinkParams, link_events
@@ -46,12 +48,17 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"--n-usv {args.n_usv}: the beacon v1 layout carries vessels 0..127")
     w, h = args.harbour
     picture = PictureConfig(harbour_w_m=w, harbour_h_m=h)
+    clock = ClockRules()
     if args.scenario:
-        from services.sim.config import make_config
+        from services.sim.config import make_config, parse_overrides
 
-        cfg = make_config(args.scenario)
+        try:
+            cfg = make_config(args.scenario, **parse_overrides(args.overrides))
+        except ValueError as exc:
+            raise SystemExit(f"shore: {exc}") from exc
         picture = PictureConfig(harbour_w_m=cfg.map_w, harbour_h_m=cfg.map_h, cell_m=cfg.cell_m,
                                 swath_radius_m=cfg.swath_radius)  # fmt: skip
+        clock = ClockRules(dt_s=cfg.dt, max_episode_steps=cfg.episode_steps)
     try:
         Gate(resolve_token()[0])  # a malformed FLEET_API_TOKEN is a clear error before anything starts
         link = LinkParams(bandwidth_bps=args.bandwidth_bps, latency_s=args.latency_s, loss=args.loss).validate()
@@ -61,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     opts = ServiceOptions(
         zenoh=client_settings(args.router),
         run=args.run,
-        station=StationConfig(n_usv=args.n_usv, seed=args.seed, link=link, picture=picture),
+        station=StationConfig(n_usv=args.n_usv, seed=args.seed, link=link, picture=picture, clock=clock),
         faults=faults,
         map_host=args.map_host,
         map_port=None if args.map_port < 0 else args.map_port,

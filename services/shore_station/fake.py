@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from protocol.beacon import Mode
-from protocol.messages import N_KIN, N_TOKENS, EntityFrame
+from protocol.messages import N_KIN, N_TOKENS, Clock, EntityFrame
 from services.policy.onboard import OnboardReporter
 from services.shore_station.link import LinkParams
 from services.shore_station.station import Station, StationConfig
@@ -48,7 +48,7 @@ def fed_station(n_usv: int = 3, t_end: float = 30.0, cuts: dict[int, float] | No
     for k in range(int(t_end / 2) + 1):
         t = 2.0 * k
         wall.t = 1000.0 + t
-        st.on_clock(t, wall.t)
+        st.on_clock(Clock(step=k, stamp_s=t, episode=0, done=False), wall.t)
         for i, rep in enumerate(reps):
             frame = entity_frame(i, t, 40 + 1.5 * t, 40 + 80 * i + 0.3 * t, vx=1.5, vy=0.3)
             for o in rep.step(frame, mode=Mode.COVERAGE, coverage=0.3, bundle=f"ggt-v{i}"):

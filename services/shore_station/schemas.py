@@ -251,7 +251,7 @@ class HealthOut(BaseModel):
     map_url: str | None = Field(description="the map's address, without its token")
     episode: int
     refused: dict[str, int] = Field(default_factory=dict, description="requests refused since start, by reason: "
-                                    "host, no_token, bad_token, origin, bad_body (API and map together)")
+                                    "host, no_token, bad_token, origin, bad_body (API and map together); clock_* and truth: sim ticks and truth snapshots that were not the sim's clock")
     errors: dict[str, int] = Field(default_factory=dict, description="unexpected errors since start, by exception type")
 
 

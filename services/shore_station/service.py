@@ -135,7 +135,7 @@ class ShoreService:
         n = 0
         while (sample := self._clock.try_recv()) is not None:
             try:
-                st.on_clock(decode(sample.payload.to_bytes(), Clock).stamp_s, wall)
+                st.on_clock(decode(sample.payload.to_bytes(), Clock), wall)
             except ProtocolError as exc:
                 self._count(exc)
         while (sample := self._truth.try_recv()) is not None:

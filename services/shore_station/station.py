@@ -8,15 +8,19 @@ HTTP threads and viser callbacks can share one `Station`.
 from __future__ import annotations
 
 import itertools
+import logging
 import math
 import threading
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass, field
 
+from protocol.clock import ClockGuard, ClockRules, Tick
 from protocol.codec import encode
-from protocol.messages import Command, ShoreCommand, Truth
+from protocol.messages import Clock, Command, ShoreCommand, Truth
 from services.shore_station.link import FaultEvent, LinkBank, LinkParams
 from services.shore_station.picture import FleetPicture, PictureConfig
+
+log = logging.getLogger("services.shore_station")
 
 COMMAND_NAMES = {"hold": Command.HOLD, "resume": Command.RESUME, "return": Command.RETURN_TO_START}
 
@@ -33,8 +37,8 @@ class StationConfig:
     picture: PictureConfig = field(default_factory=PictureConfig)
     max_extrapolation_s: float = 2.0
     """How far the station's sim clock runs ahead of the last tick it heard (one decision step)."""
-    episode_reset_s: float = 5.0
-    """A sim clock jumping back more than this is a new episode: the picture starts afresh."""
+    clock: ClockRules = field(default_factory=ClockRules)
+    """Bounds of a legitimate sim clock (`protocol.clock`): a new episode starts the picture afresh, a forged tick is refused."""
 
 
 class SimClock:
@@ -55,9 +59,10 @@ class SimClock:
             self.stamp_s, self.wall_s, self.from_clock = float(stamp_s), float(wall_s), True
         elif self.stamp_s is None:
             self.stamp_s, self.wall_s = float(stamp_s), float(wall_s)
-        elif not self.from_clock or stamp_s > self.now(wall_s):
+        elif not self.from_clock:
             # Without sim ticks, frames are the clock: each one re-anchors the extrapolation (so it
-            # never stalls at the cap while frames flow) and time never runs backwards.
+            # never stalls at the cap while frames flow) and time never runs backwards. With ticks
+            # the sim's clock rules: a late frame of the last episode must not move it.
             self.stamp_s, self.wall_s = max(float(stamp_s), self.now(wall_s)), float(wall_s)
 
     def now(self, wall_s: float) -> float:
@@ -88,6 +93,9 @@ class Station:
         self.delivered_log: deque[tuple[int, float, float]] | None = None
         self.frames_in = 0
         self.episode = 0
+        self.guard = ClockGuard(c.clock)
+        self.refused: Counter[str] = Counter()
+        """Sim ticks and truth snapshots refused as not the sim's clock (`clock_jump`, `clock_backwards`, `truth`, ...)."""
         # Twin infrastructure view (not radio): fleet processes' liveliness and injected faults.
         self.processes: dict[tuple[str, int], dict] = {}
         self.fault_events: deque[dict] = deque(maxlen=200)
@@ -116,16 +124,34 @@ class Station:
             self.frames_in += 1
             self.links.link(usv).up.send(stamp_s, frame)
 
-    def on_clock(self, stamp_s: float, wall_s: float) -> None:
+    def on_clock(self, clock: Clock, wall_s: float) -> Tick:
+        """A sim tick: believed only if it is the sim's clock (`protocol.clock.ClockGuard`); a new episode starts afresh."""
         with self.lock:
-            if self.clock.stamp_s is not None and stamp_s < self.clock.stamp_s - self.config.episode_reset_s:
+            verdict = self.guard.check(clock.episode, clock.step, clock.stamp_s, clock.done)
+            if not verdict.accepted:
+                if verdict is not Tick.REPEAT:
+                    self._refuse(f"clock_{verdict.value}", f"sim clock tick episode {clock.episode} step {clock.step} refused ({verdict.value})")
+                return verdict
+            if verdict in (Tick.NEW_EPISODE, Tick.RESYNC):
                 self._new_episode()
-            self.clock.observe(stamp_s, wall_s, is_clock=True)
+            self.clock.observe(clock.stamp_s, wall_s, is_clock=True)
+            return verdict
 
-    def on_truth(self, truth: Truth, wall_s: float) -> None:
+    def on_truth(self, truth: Truth, wall_s: float) -> bool:
+        """A truth snapshot for the overlay: refused unless it fits the current tick."""
         with self.lock:
+            if self.guard.step is not None and not self.guard.truth_ok(truth.step, truth.stamp_s):
+                self._refuse("truth", f"truth snapshot step {truth.step} does not fit the sim clock (step {self.guard.step})")
+                return False
             self.truth, self.truth_wall_s = truth, wall_s
             self.picture.on_truth(truth)
+            return True
+
+    def _refuse(self, reason: str, what: str) -> None:
+        self.refused[reason] += 1
+        n = self.refused[reason]
+        if str(n).rstrip("0") == "1":  # 1, 10, 100, ...: say so without flooding the log
+            log.warning("shore: %s (%d so far)", what, n)
 
     def on_alive(self, service: str, usv: int, up: bool, wall_s: float) -> None:
         """A fleet process's liveliness token appeared or vanished (restarts are counted)."""
