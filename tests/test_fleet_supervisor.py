@@ -117,3 +117,17 @@ def test_each_child_gets_only_its_own_credentials_file(tmp_path):
     assert seen["policy-1"]["FLEET_ZENOH_CREDENTIALS"] == "/secrets/policy1.cred"
     assert seen["sim"]["FLEET_ZENOH_CREDENTIALS"] == "/secrets/sim.cred"
     assert seen["sim"]["FLEET_PROCESS"] == "sim"
+
+
+def test_a_flooding_child_cannot_fill_the_disk_its_log_rolls_over(tmp_path):
+    from services.fleet.supervisor import RotatingLog
+
+    log = RotatingLog(tmp_path / "shore.log", max_bytes=1000, backups=2)
+    for k in range(100):
+        log.write(f"line {k:03d} ".encode() * 10)  # 90 B a write, 9 kB in all
+    log.close()
+    files = sorted(p.name for p in tmp_path.iterdir())
+    assert files == ["shore.log", "shore.log.1", "shore.log.2"]
+    assert all((tmp_path / f).stat().st_size <= 1000 for f in files)
+    assert b"line 099" in (tmp_path / "shore.log").read_bytes()  # the newest output is kept
+    assert b"line 000" not in b"".join((tmp_path / f).read_bytes() for f in files)  # the oldest is gone

@@ -1,8 +1,9 @@
 """A small process supervisor: start the topology, restart what crashes, stop all cleanly.
 
 Like a systemd unit set in miniature: each child runs in its own process group with its
-log in `<log_dir>/<name>.log`; a child that exits while the fleet is up is restarted with
-exponential back-off (unless its spec says not to: the sim's exit ends the run).
+log in `<log_dir>/<name>.log` (rotated at `LOG_MAX_BYTES`, `LOG_BACKUPS` old files kept, so a
+child flooding its output cannot fill the disk); a child that exits while the fleet is up is
+restarted with exponential back-off (unless its spec says not to: the sim's exit ends the run).
 """
 
 from __future__ import annotations
@@ -37,6 +38,51 @@ DEPENDENT_START_S = 0.5
 """A vessel's processes waiting out a back-off start this soon after their vessel router (re)starts."""
 STOP_GRACE_S = 6.0
 """SIGTERM, then SIGKILL after this long: services close their Zenoh sessions in well under it."""
+LOG_MAX_BYTES = 5_000_000
+"""A child's log rolls over at this size: hours of ordinary output, seconds of a flood."""
+LOG_BACKUPS = 3
+"""Rolled-over logs kept per child (`<name>.log.1` is the newest)."""
+
+
+class RotatingLog:
+    """Append-only byte log that rolls over at `max_bytes` (`name.log` → `name.log.1` → ... → dropped)."""
+
+    def __init__(self, path: Path, max_bytes: int = LOG_MAX_BYTES, backups: int = LOG_BACKUPS) -> None:
+        self.path, self.max_bytes, self.backups = Path(path), int(max_bytes), int(backups)
+        self._f = open(self.path, "ab", buffering=0)
+        self._lock = threading.Lock()
+
+    def write(self, data: bytes) -> None:
+        with self._lock:
+            if self._f.tell() + len(data) > self.max_bytes and self._f.tell() > 0:
+                self._roll()
+            self._f.write(data)
+
+    def _roll(self) -> None:
+        self._f.close()
+        for k in range(self.backups - 1, 0, -1):
+            older = self.path.with_name(f"{self.path.name}.{k}")
+            if older.exists():
+                older.replace(self.path.with_name(f"{self.path.name}.{k + 1}"))
+        if self.backups > 0:
+            self.path.replace(self.path.with_name(f"{self.path.name}.1"))
+        else:
+            self.path.unlink(missing_ok=True)
+        self._f = open(self.path, "ab", buffering=0)
+
+    def close(self) -> None:
+        with self._lock:
+            self._f.close()
+
+
+def _pump(fd: int, log: RotatingLog) -> None:
+    """Copy a child's output into its log until the child closes it (exits)."""
+    try:
+        while chunk := os.read(fd, 65536):
+            log.write(chunk)
+    finally:
+        os.close(fd)
+        log.close()
 
 
 @dataclass
@@ -83,14 +129,22 @@ class Supervisor:
             self._start(child)
 
     def _start(self, child: Child) -> None:
-        log = open(self.log_dir / f"{child.spec.name}.log", "ab", buffering=0)
+        log = RotatingLog(self.log_dir / f"{child.spec.name}.log")
         log.write(f"\n=== start {time.strftime('%H:%M:%S')} (restart {child.restarts}) ===\n".encode())
         env = dict(self.env, FLEET_PROCESS=child.spec.name, **(self.child_env(child.spec) if self.child_env else {}))
-        child.proc = subprocess.Popen(
-            child.spec.argv(self.python), stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            env=env, start_new_session=True, preexec_fn=_die_with_parent,
-        )
-        log.close()
+        read_fd, write_fd = os.pipe()
+        try:
+            child.proc = subprocess.Popen(
+                child.spec.argv(self.python), stdout=write_fd, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                env=env, start_new_session=True, preexec_fn=_die_with_parent,
+            )
+        except BaseException:
+            os.close(read_fd)
+            log.close()
+            raise
+        finally:
+            os.close(write_fd)
+        threading.Thread(target=_pump, args=(read_fd, log), name=f"log-{child.spec.name}", daemon=True).start()
         child.started_at = time.monotonic()
         self._event(child.spec.name, f"started pid {child.proc.pid}")
         if child.spec.kind == "router" and child.spec.usv is not None:
