@@ -251,3 +251,18 @@ def test_an_unexpected_error_is_a_short_500_counted_and_logged_once_per_decade(c
         assert c.get("/health").json()["errors"] == {"RuntimeError": 20}
     assert len([r for r in caplog.records if "a bug" in r.getMessage()]) == 2  # the 1st and the 10th
     assert not any(r.exc_info for r in caplog.records)
+
+
+def test_the_api_docs_need_no_internet():
+    from fastapi.testclient import TestClient
+
+    from services.shore_station.access import Gate
+    from services.shore_station.api import create_app
+    from services.shore_station.station import Station, StationConfig
+
+    with TestClient(create_app(Station(StationConfig(n_usv=1)), gate=Gate("t" * 32)), base_url="http://127.0.0.1") as client:
+        page = client.get("/docs")
+        assert page.status_code == 200
+        assert "cdn" not in page.text.lower() and "https://" not in page.text
+        for src in [s.split('"')[0] for s in page.text.split('src="')[1:]]:
+            assert client.get(src).status_code == 200, src

@@ -22,6 +22,7 @@ from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi_offline import FastAPIOffline
 
 from services.shore_station.access import DecadeLog, Gate
 from services.shore_station.link import FaultEvent
@@ -214,7 +215,8 @@ def create_app(
     map_url: str | None = None,
 ) -> FastAPI:
     """The shore API over `station`, guarded by `gate`; `wall` is the clock the station's sim clock is driven by."""
-    app = FastAPI(
+    # FastAPIOffline serves the Swagger/ReDoc assets from the package: /docs works with no internet.
+    app = FastAPIOffline(
         title="USV fleet shore station",
         version="1",
         description="The fleet as the shore sees it over the emulated beacon link, plus fault injection and commands. "
