@@ -46,8 +46,14 @@ def _f(x, fmt: str = ".1f", unit: str = "") -> str:
     return f"{x:{fmt}}{unit}"
 
 
-def rows() -> list[tuple[str, str, str, str]]:
-    out: list[tuple[str, str, str, str]] = []
+def _met(ok: bool, partly: str | None = None) -> str:
+    """The verdict column: met, partly (and why), or not met."""
+    return "met" if ok else f"partly: {partly}" if partly else "**not met**"
+
+
+def rows() -> list[tuple[str, str, str, str, str]]:
+    """(what, measured, target, met?, source); rows without a target have an empty verdict."""
+    out: list[tuple[str, str, str, str, str]] = []
     sim = _load("sim_throughput.json")
     for sensors, target in ((True, 5000), (False, 100000)):
         row = next((r for r in _get(sim, "rows", default=[]) if r["batch"] == 64 and r["sensors"] is sensors), None)
@@ -56,25 +62,43 @@ def rows() -> list[tuple[str, str, str, str]]:
         out.append((
             f"sim, complex, B=64, sensors {'on' if sensors else 'off'}",
             f"{_f(rate, ',.0f')} agent-steps per CPU-second ({_f(wall, ',.0f')} per wall-second on the shared machine)",
-            f"≥ {target:,}", "sim_throughput.json",
+            f"≥ {target:,}", _met(rate is not None and rate >= target), "sim_throughput.json",
         ))
 
     per = _load("perception.json")
     full = _get(per, "scenarios", "complex", "detection", "full")
     if full:
-        out.append(("perception, complex: obstacle recall / precision ≤ 30 m", f"{_f(full.get('recall'), '.3f')} / {_f(full.get('precision'), '.3f')}", "≥ 0.90 / ≥ 0.95", "perception.json"))
-        out.append(("perception, complex: position / velocity RMSE", f"{_f(full.get('pos_rmse_m'), '.2f')} m / {_f(full.get('vel_rmse_ms'), '.2f')} m/s", "≤ 2.0 m", "perception.json"))
-        lat = full.get("latency_ms", {})
-        out.append(("perception latency per vessel per decision, p50 / p99", f"{_f(lat.get('p50'), '.1f')} / {_f(lat.get('p99'), '.1f')} ms", "p99 ≤ 20 ms", "perception.json"))
+        sub = full.get("submerged", {})
+        rec, prec, srec = full.get("recall"), full.get("precision"), sub.get("recall")
+        out.append((
+            "perception, complex: obstacle recall / submerged recall / precision ≤ 30 m",
+            f"{_f(rec, '.3f')} / {_f(srec, '.3f')} / {_f(prec, '.3f')}", "≥ 0.93 / ≥ 0.85 / ≥ 0.95",
+            _met(rec is not None and srec is not None and prec is not None and rec >= 0.93 and srec >= 0.85 and prec >= 0.95), "perception.json",
+        ))
+        rmse, rad = full.get("pos_rmse_m"), full.get("radius_err_mean_m")
+        out.append((
+            "perception, complex: position / velocity RMSE, mean radius error",
+            f"{_f(rmse, '.2f')} m / {_f(full.get('vel_rmse_ms'), '.2f')} m/s, {_f(rad, '+.2f')} m", "≤ 1.5 m, radius within ±0.5 m",
+            _met(rmse is not None and rad is not None and rmse <= 1.5 and abs(rad) <= 0.5), "perception.json",
+        ))
+    lat = _get(per, "scenarios", "complex", "latency_same_run", "full")
+    if lat:
+        wall, cpu = _get(lat, "wall_ms", "p99"), _get(lat, "cpu_ms", "p99")
+        load = _get(per, "load_average_at_start")
+        out.append((
+            "perception latency per vessel per decision, p99 (CPU time / wall time)",
+            f"{_f(cpu, '.1f')} / {_f(wall, '.1f')} ms (load average {_f(load[0] if isinstance(load, list) else load, '.1f')} at start)",
+            "p99 ≤ 20 ms", _met(wall is not None and wall <= 20.0, "CPU time only" if cpu is not None and cpu <= 20.0 else None), "perception.json",
+        ))
 
     pol = _load("policy_inference.json")
     ggt = _get(pol, "variants", "ggt", "decide_b1")
     mlp = _get(pol, "variants", "mlp", "decide_b1")
     if ggt:
-        out.append(("decision (entity frame → action), GGT / QMIX-MLP, p50", f"{_f(ggt['p50_ms'], '.2f')} / {_f(_get(mlp, 'p50_ms'), '.2f')} ms", "paper: 4.5 / 0.8 ms (RTX 4090)", "policy_inference.json"))
+        out.append(("decision (entity frame → action), GGT / QMIX-MLP, p50", f"{_f(ggt['p50_ms'], '.2f')} / {_f(_get(mlp, 'p50_ms'), '.2f')} ms", "paper: 4.5 / 0.8 ms (RTX 4090)", "", "policy_inference.json"))
     best = _get(pol, "summary", "full_ggt_stack_best")
     if best:
-        out.append(("full GGT stack (encoders + policy), best runtime, p50", f"{_f(best['p50_ms'], '.2f')} ms ({best['runtime']})", "≤ 4.5 ms", "policy_inference.json"))
+        out.append(("full GGT stack (encoders + policy), best runtime, p50", f"{_f(best['p50_ms'], '.2f')} ms ({best['runtime']})", "≤ 4.5 ms", _met(best["p50_ms"] <= 4.5), "policy_inference.json"))
 
     for name in EVAL_ORDER:
         ev = _load(f"eval/{name}.json")
@@ -83,22 +107,31 @@ def rows() -> list[tuple[str, str, str, str]]:
         s = ev["summary"]
         cov, col = s["coverage_rate"], s["collisions"]
         mode = " (deployed: shield + failsafe)" if ev.get("mode", "").startswith("deployed") else ""
+        if ev.get("perception") == "truth":
+            mode += ", ground-truth entity frames"
+        target, verdict = "", ""
+        if name.startswith("ggt"):
+            target = "coverage ≥ 95 %, ≤ 1.0 collisions, ahead of frontier (paper 95.3 %, 0.4)"
+            verdict = _met(cov["mean"] >= 0.95 and col["mean"] <= 1.0)
+        elif name.startswith("mlp"):
+            target = "QMIX paper: 60.3 %, 20.7"
+        elif name == "baseline-frontier-deployed":
+            target, verdict = "coverage ≥ 93 %, ≤ 1.5 collisions", _met(cov["mean"] >= 0.93 and col["mean"] <= 1.5)
         out.append((
-            f"{ev['policy']}{mode}, {len(ev['episodes'])} held-out complex episodes",
+            f"{ev['policy']}{mode}, {len(ev['episodes'])} held-out {ev.get('scenario', 'complex')} episodes",
             f"coverage {cov['mean']:.1%} ± {cov['std']:.1%}, collisions {col['mean']:.2f} ± {col['std']:.2f}",
-            "GGT-QMIX ≥ 90 %, ≤ 1.0 (paper 95.3 %, 0.4)" if name.startswith("ggt") else "QMIX paper: 60.3 %, 20.7" if name.startswith("mlp") else "",
-            f"eval/{name}.json",
+            target, verdict, f"eval/{name}.json",
         ))
 
     shore = _load("shore.json")
     if shore:
-        out.append(("shore uplink per vessel: frames over the emulated radio (IPv4/UDP)", f"{_f(_get(shore, 'bytes', 'radio_bps_ipv4_udp'), ',.0f')} bit/s", "< 5,000 bit/s", "shore.json"))
-        out.append(("shore uplink per vessel: over Zenoh/TCP incl. headers, 1 s lease", f"{_f(_get(shore, 'bytes', 'zenoh', '1000', 'tcp_ip_bps'), ',.0f')} bit/s", "< 5,000 bit/s", "shore.json"))
-        out.append(("beacon → shore picture latency, p50 / p99", f"{_f(_get(shore, 'latency', 'picture_p50_ms'), '.0f')} / {_f(_get(shore, 'latency', 'picture_p99_ms'), '.0f')} ms", "", "shore.json"))
+        out.append(("shore uplink per vessel: frames over the emulated radio (IPv4/UDP)", f"{_f(_get(shore, 'bytes', 'radio_bps_ipv4_udp'), ',.0f')} bit/s", "< 5,000 bit/s", _met((_get(shore, 'bytes', 'radio_bps_ipv4_udp') or 1e9) < 5000), "shore.json"))
+        out.append(("shore uplink per vessel: over Zenoh/TCP incl. headers, 1 s lease", f"{_f(_get(shore, 'bytes', 'zenoh', '1000', 'tcp_ip_bps'), ',.0f')} bit/s", "< 5,000 bit/s", _met((_get(shore, 'bytes', 'zenoh', '1000', 'tcp_ip_bps') or 1e9) < 5000), "shore.json"))
+        out.append(("beacon → shore picture latency, p50 / p99", f"{_f(_get(shore, 'latency', 'picture_p50_ms'), '.0f')} / {_f(_get(shore, 'latency', 'picture_p99_ms'), '.0f')} ms", "", "", "shore.json"))
 
     fleet = _load("fleet.json")
     for r in _get(fleet, "scale", default=[]):
-        out.append((f"whole fleet, {r['n_usv']} vessels ({r['processes']} processes), lockstep", f"{r['lockstep_steps_per_s']:.1f} steps/s, tick p99 {r['tick_p99_ms']:.0f} ms", "real time: 5 steps/s", "fleet.json"))
+        out.append((f"whole fleet, {r['n_usv']} vessels ({r['processes']} processes), lockstep", f"{r['lockstep_steps_per_s']:.1f} steps/s, tick p99 {r['tick_p99_ms']:.0f} ms", "real time: 5 steps/s, tick p99 ≤ 200 ms", _met(r['lockstep_steps_per_s'] >= 5 and r['tick_p99_ms'] <= 200), "fleet.json"))
     soak = _get(_load("fleet_soak.json"), "soak")
     if soak:
         out.append((
@@ -106,14 +139,22 @@ def rows() -> list[tuple[str, str, str, str]]:
             f"RSS {soak['rss_first_half_mean_mb']:,.0f} → {soak['rss_second_half_mean_mb']:,.0f} MB (first → second half), "
             f"{soak['steps_recorded']:,} applied-command records for {soak['clock_ticks_recorded']:,} clock ticks (one per episode start has none), "
             f"{soak['fault_events_recorded']} fault events recorded, longest blind run {soak['longest_blind_run_ticks']} ticks",
-            "no growth, nothing stuck, nothing lost", "fleet_soak.json",
+            "no growth, nothing stuck, longest blind run ≤ 10 ticks", _met(soak["longest_blind_run_ticks"] <= 10), "fleet_soak.json",
+        ))
+    rt = _load("realtime_load.json")
+    if rt:
+        out.append((
+            f"real time under CPU load: {rt['runs']} runs × {rt['episodes_per_run']} episodes, 4 vessels, {rt['burners']} CPU burners beside",
+            f"worst vessel-episode missed {rt['worst_missed']:.1%} of its decisions (mean {rt['mean_missed']:.2%}; no load: {rt['baseline_worst_missed']:.1%}), "
+            f"{rt['vessel_episodes']} of {rt['vessel_episodes_expected']} vessel-episodes recorded",
+            "no vessel-episode misses > 5 %", _met(bool(rt["met"])), "realtime_load.json",
         ))
     return out
 
 
 def table() -> str:
-    lines = ["| what | measured | target | source (benchmarks/results/) |", "|---|---|---|---|"]
-    lines += [f"| {a} | {b} | {c} | `{d}` |" for a, b, c, d in rows()]
+    lines = ["| what | measured | target | met? | source (benchmarks/results/) |", "|---|---|---|---|---|"]
+    lines += [f"| {a} | {b} | {c} | {v} | `{d}` |" for a, b, c, v, d in rows()]
     return "\n".join(lines)
 
 
