@@ -105,3 +105,30 @@ def test_camera_smoothing_averages_recent_frames():
     a = cam.process(np.zeros((64, 64, 3), np.uint8)).image_HW3
     b = cam.process(np.full((64, 64, 3), 200, np.uint8)).image_HW3
     assert a.mean() < b.mean() < 200  # the new frame dominates but the old one still weighs in
+
+
+def frame_with(rel_xy, types, heading_truth: float):
+    """A frame of one vessel at (100, 100) heading `heading_truth`, tokens at `rel_xy`, and its truth."""
+    from protocol.messages import Truth
+    from services.perception.entities import build_entities
+
+    rel = np.asarray(rel_xy, float).reshape(-1, 2)
+    n = len(rel)
+    kin, mask, tok = build_entities(rel, np.zeros((n, 2)), np.full(n, 5.0), np.asarray(types, np.uint8), np.ones(n), np.zeros(2), 2.0)
+    f = EntityFrame(usv=0, seq=1, stamp_s=0.0, feature_spec="enc-test", flags=0, features=np.zeros(4, np.float32), kinematics=kin, mask=mask, types=tok,
+                    nav=np.zeros(len(NAV_COLUMNS), np.float32), coverage_crop=np.zeros((16, 16), np.float32), stream_stamps_s=np.zeros(4))
+    usv = np.array([[100.0, 100.0, heading_truth, 2.5, 0.0, 2.5, 0.0]], np.float32)
+    obstacles = np.array([[100.0, 80.0, 5.0, 0.0, 0.0, 1.0], [100.0, 120.0, 5.0, 0.0, 0.0, 1.0]], np.float32)  # 20 m astern, 20 m ahead
+    truth = Truth(step=0, stamp_s=0.0, scenario="t", seed=0, usv=usv, obstacles=obstacles, coverage=np.zeros((2, 2), np.uint8), collisions=np.zeros(1, np.uint32), coverage_rate=0.0)
+    return f, truth
+
+
+def test_a_remembered_hazard_behind_the_vessel_scores_like_one_ahead():
+    sub = int(TokenType.OBSTACLE_SUBMERGED)
+    both = score_frame(*frame_with([[0.0, -20.5], [0.0, 20.3]], [sub, sub], np.pi / 2))
+    assert (both.tp, both.fn, both.fp) == (2, 0, 0) and both.tp_by_kind == [0, 2]
+    ahead_only = score_frame(*frame_with([[0.0, 20.3]], [sub], np.pi / 2))
+    assert (ahead_only.tp, ahead_only.fn) == (1, 1)  # truth behind the vessel is in the truth set
+    behind_only = score_frame(*frame_with([[0.0, -20.5]], [sub], np.pi / 2))
+    assert (behind_only.tp, behind_only.fn) == (1, 1) and behind_only.matched[0][0] == 0
+    assert behind_only.radius_err_by_kind[1] == [0.0]

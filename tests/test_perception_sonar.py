@@ -5,9 +5,14 @@ import pytest
 
 from services.perception.config import SonarConfig
 from services.perception.sonar import (
+    LAYER_DEEP,
+    LAYER_SHALLOW,
+    LAYER_UNKNOWN,
+    arc_centre,
     body_to_world,
     dbscan_numpy,
     dbscan_open3d,
+    fit_arc,
     fixed_count,
     process_sweep,
     world_to_body,
@@ -96,3 +101,40 @@ def test_nan_points_are_ignored():
     cloud[:5] = np.nan
     res = process_sweep(cloud, POSE)
     assert res.n_raw == len(cloud) - 5 and len(res.clusters_world_K3) == 1
+
+
+def clipped_arc(rng, centre_xy, r, keep_side: float, n=96, z=(-1.5, 0.5), noise=0.3):
+    """Echoes on the sensor-facing arc, of which only one side survives (the fan's edge cuts it)."""
+    pts = arc_target(rng, centre_xy, r, n)
+    pts[:, 2] = rng.uniform(*z, n)
+    c = np.asarray(centre_xy, float)
+    across = (pts[:, :2] - c) @ np.array([-c[1], c[0]]) / np.linalg.norm(c)
+    pts[:, :2] += rng.normal(0, noise, (n, 2))
+    return pts[across * keep_side >= 0]
+
+
+def test_arc_fit_recovers_centre_and_radius_of_a_half_seen_target():
+    rng = np.random.default_rng(4)
+    errs_fit, errs_alg = [], []
+    for _ in range(20):
+        pts = clipped_arc(rng, (30.0, 10.0), 6.0, keep_side=1.0)
+        cx, cy, r = fit_arc(pts[:, :2], (0.0, 0.0))
+        errs_fit.append((np.hypot(cx - 30.0, cy - 10.0), r - 6.0))
+        ax, ay, ar = arc_centre(pts[:, :2], (0.0, 0.0))
+        errs_alg.append((np.hypot(ax - 30.0, ay - 10.0), ar - 6.0))
+    fit, alg = np.array(errs_fit), np.array(errs_alg)
+    assert np.median(fit[:, 0]) < 0.6 and abs(fit[:, 1].mean()) < 0.5
+    assert abs(fit[:, 1].mean()) < abs(alg[:, 1].mean())  # the algebraic fit shrinks a short arc
+
+
+def test_depth_split_separates_debris_floating_over_a_hazard():
+    rng = np.random.default_rng(5)
+    debris = clipped_arc(rng, (25.0, 0.0), 4.0, keep_side=0.0, z=(-1.5, 0.5), noise=0.1)
+    hazard = clipped_arc(rng, (27.0, 2.0), 5.0, keep_side=0.0, z=(-4.0, -1.6), noise=0.1)
+    cloud = np.concatenate([debris, hazard]).astype(np.float32)
+    res = process_sweep(cloud, (0.0, 0.0, 0.0), SonarConfig(backend="numpy"))
+    assert sorted(res.cluster_layer_K.tolist()) == [LAYER_SHALLOW, LAYER_DEEP]
+    deep = res.clusters_world_K3[res.cluster_layer_K == LAYER_DEEP][0]
+    assert np.hypot(deep[0] - 27.0, deep[1] - 2.0) < 1.0 and abs(deep[2] - 5.0) < 1.0
+    one = process_sweep(cloud, (0.0, 0.0, 0.0), SonarConfig(backend="numpy", use_depth_split=False))
+    assert one.cluster_layer_K.tolist() == [LAYER_UNKNOWN]  # without it: one contact between the two

@@ -5,7 +5,8 @@ import numpy as np
 from protocol.messages import N_TOKENS, TokenType
 from services.perception.config import TrackerConfig
 from services.perception.entities import CoverageBelief, build_entities
-from services.perception.tracking import SOURCE_RADAR, SOURCE_SONAR, Contacts, OwnShipFilter, Tracker
+from services.perception.sonar import LAYER_DEEP, LAYER_SHALLOW
+from services.perception.tracking import SOURCE_RADAR, SOURCE_SONAR, Contacts, CurrentEstimator, OwnShipFilter, Tracker
 
 
 def radar(xy, size):
@@ -117,3 +118,37 @@ def test_coverage_crop_is_north_up_with_self_in_the_centre_and_minus_one_outside
     assert crop[11, 8] == 1.0
     edge = cov.crop_at(2.0, 2.0)
     assert (edge[:8] == -1).all() and (edge[:, :8] == -1).all() and (edge[8:, 8:] >= 0).all()
+
+
+def test_current_is_estimated_from_nav_once_headings_differ():
+    rng = np.random.default_rng(2)
+    est, current = CurrentEstimator(), np.array([0.4, -0.3])
+    for k in range(12):  # a lane north, then one east: the crab across each heading gives one component
+        heading = np.pi / 2 if k < 6 else 0.0
+        v_ground = 2.5 * np.array([np.cos(heading), np.sin(heading)]) + current + rng.normal(0, 0.05, 2)
+        est.update(heading + rng.normal(0, 0.02), v_ground)
+        if k == 4:
+            assert not est.valid and not est.current_xy.any()  # one heading only: not yet
+    assert est.valid and np.linalg.norm(est.current_xy - current) < 0.08
+    est.update(float("nan"), np.array([1.0, 0.0]))  # a bad fix changes nothing
+    assert np.isfinite(est.current_xy).all()
+
+
+def test_deep_and_shallow_echoes_on_one_spot_keep_two_tracks():
+    tr = Tracker()
+    for k in range(4):
+        tr.predict(2.0 * k)
+        tr.associate(radar([[20.0, 0.0]], 4.0), np.array([False]))  # debris floating over...
+        tr.associate(Contacts(np.array([[20.5, 1.0], [20.0, 0.2]]), np.array([5.0, 4.0]), SOURCE_SONAR, 1.0, np.array([LAYER_DEEP, LAYER_SHALLOW], np.int8)))  # ...a hazard
+        tr.end_step(np.ones(tr.n, bool))
+    assert tr.n == 2
+    assert sorted(tr.types().tolist()) == [TokenType.OBSTACLE_SURFACE, TokenType.OBSTACLE_SUBMERGED]
+
+
+def test_a_floating_object_track_starts_at_the_current_and_a_deep_one_at_rest():
+    tr = Tracker()
+    tr.current_xy = np.array([0.5, 0.2])
+    tr.predict(0.0)
+    tr.associate(Contacts(np.array([[40.0, 0.0], [0.0, 40.0]]), np.array([4.0, 5.0]), SOURCE_SONAR, 1.5, np.array([LAYER_SHALLOW, LAYER_DEEP], np.int8)))
+    assert np.allclose(tr.X_T4[0, 2:], [0.5, 0.2]) and np.allclose(tr.X_T4[1, 2:], 0.0)
+    assert tr.P_T44[1, 2, 2] < tr.P_T44[0, 2, 2]  # moored: surer of zero than debris of the current

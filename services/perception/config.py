@@ -67,6 +67,26 @@ class SonarConfig:
     """`open3d` or `numpy` (SciPy cKDTree): same results; benchmarks/perception.py times both."""
     use_sor: bool = True
     use_dbscan: bool = True
+    use_depth_split: bool = True
+    """Split each cluster into echoes above and below `deep_z_m`: a shallow part is a hull or
+    floating object, a deep part a submerged hazard (False, ablation: one contact, no layer)."""
+    deep_z_m: float = -1.6
+    """Echo depth (z, m, up positive) below which nothing floating reaches: hulls and debris
+    draw ≤ 1.5 m (0.1 m margin), a submerged hazard's top lies deeper."""
+    use_arc_fit: bool = True
+    """Geometric circle fit per cluster (`sonar.fit_arc`); False (ablation): the algebraic fit with its fallback."""
+    fit_radius_m: tuple[float, float] = (0.5, 12.0)
+    """Radius bounds of the circle fit: a hull is 2 m, obstacles 3–8 m; beyond 12 m an arc is a wall."""
+    fit_radius_prior_m: float = 5.5
+    """Weak prior radius that keeps a short, flat arc's fit plausible: the middle of the 3–8 m obstacles."""
+    fit_radius_prior_std_m: float = 3.0
+    """Spread of that prior: wide, so ~50 echoes on a 60° arc outweigh it."""
+    fit_noise_m: float = 0.3
+    """Echo noise the prior is weighed against: the sonar's range noise."""
+    fit_iterations: int = 12
+    """Levenberg–Marquardt iterations at most (it converges in 3–6 on a clean arc)."""
+    fit_tolerance_m: float = 0.01
+    """The fit stops once a step moves the circle by less than this: a tenth of the echo noise."""
 
 
 @dataclass(frozen=True)
@@ -110,6 +130,57 @@ class TrackerConfig:
     """Initial velocity uncertainty of a sonar-born track (m/s): sonar sees debris, which drifts ≤ 0.5 m/s."""
     init_vel_std: float = 1.5
     """Initial velocity uncertainty of a new track (m/s)."""
+    drift_init_vel_std: float = 0.3
+    """Initial velocity uncertainty of a floating object's track started at the own current
+    estimate (m/s): its own walk ≤ 0.15 m/s, the current varies by ~0.25 m/s across the vortex."""
+    moored_init_vel_std: float = 0.1
+    """Initial velocity uncertainty of a deep (submerged) track (m/s): moored, or creeping ≤ 0.05 m/s."""
+    use_current: bool = True
+    """Estimate the current from nav (`tracking.CurrentEstimator`) and start floating tracks with it."""
+    current_memory: float = 0.95
+    """Forgetting factor of the current estimate per decision: ~20 decisions, ~100 m of track (the
+    vortex changes the current by ~0.25 m/s over 60 m); median error 0.06 m/s on the complex harbour."""
+    current_min_information: float = 2.0
+    """Least eigenvalue of its information matrix (≈ decisions on each of two headings) before it is used."""
+
+
+@dataclass(frozen=True)
+class HazardMapConfig:
+    """Persistent map of moored submerged hazards (`services/perception/hazard_map.py`)."""
+
+    gate_m: float = 4.0
+    """Max distance from an entry to a sighting for them to fuse (plus the entry's radius, up to 6 m)."""
+    confirm_hits: int = 2
+    """Sightings before an entry is reported: a ghost cluster is rarely in one place twice."""
+    max_misses: int = 3
+    """Pings that should have seen a confirmed entry but did not before it is forgotten (10 % of pings miss)."""
+    max_misses_tentative: int = 1
+    """The same for an entry seen once."""
+    tentative_max_s: float = 10.0
+    """An entry seen once and not again within this time was a ghost or a passing echo."""
+    frame_drift_m2_per_s: float = 0.05
+    """Variance growth per second: the vessel's own GPS-filtered frame wanders (~1.5 m over 40 s)."""
+    own_var_floor_m2: float = 0.5
+    """Least own-position variance added to each sighting: its errors are correlated over a minute."""
+    full_confidence_var_m2: float = 2.0
+    """An entry at this position variance or less keeps full confidence; beyond, confidence fades to half."""
+    radius_memory: int = 8
+    """Radius = running mean of the last ~this many sightings' circle fits."""
+    moored_max_speed: float = 0.4
+    """An entry whose sightings move faster than this (m/s) floats: debris rides a 0.3–0.8 m/s current,
+    while the own frame's wander alone shows a moored hazard moving at up to ~0.3 m/s over 8 s."""
+    drift_min_span_s: float = 8.0
+    """Span of sightings before the drift test applies: the own frame wanders ~1.3 m over a few seconds."""
+    drift_min_sightings: int = 3
+    """Sightings before the drift test applies (and before the map reports an entry)."""
+    view_margin_m: float = 4.0
+    """An entry counts as in view when this much inside the sonar's range..."""
+    view_margin_rad: float = 0.12
+    """...and this much inside the fan's edge (arcs at the edge break up)."""
+    min_view_range_m: float = 3.0
+    """Closer than this the sonar sees only part of a big hazard: no misses counted."""
+    max_entries: int = 128
+    """Bounded memory: the harbour holds 15 submerged hazards; ghosts and debris come and go."""
 
 
 @dataclass(frozen=True)
@@ -120,10 +191,18 @@ class PerceptionConfig:
     camera: CameraConfig = field(default_factory=CameraConfig)
     sonar: SonarConfig = field(default_factory=SonarConfig)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    hazard_map: HazardMapConfig = field(default_factory=HazardMapConfig)
+    use_hazard_map: bool = True
+    """Remember moored submerged hazards beyond the sonar fan; False (ablation): tracker only."""
     crop_cells: int = 16
     """Egocentric coverage crop size (docs/contracts.md)."""
     use_tracker: bool = True
     """False (ablation): entities straight from this decision's contacts, no tracks kept."""
+    ownship_motion_noise_m2_per_s: float = 0.02
+    """Own-ship filter: unmodelled motion between fixes (walls, push-outs, stamp jitter) once
+    dead reckoning uses the trapezoid rule; 0.2 without it (turns between fixes)."""
+    ownship_trapezoid: bool = True
+    """Own-ship filter dead-reckons with the mean of the previous and current nav velocity."""
     # The rest describes the vessel and its sensors; `from_scenario` copies it from the sim's config.
     cell_m: float = CELL_M
     swath_m: float = SWATH_RADIUS_M

@@ -2,8 +2,11 @@
 
 An obstacle token matches a true obstacle when their relative positions are within
 `gate_m` (Hungarian assignment). Truth set: the `MAX_OBSTACLES` nearest obstacles whose
-centre is within `ENTITY_RANGE_M` of the vessel. A token that matches neither an obstacle
-nor a teammate within 35 m is a false positive; a token on a teammate is one too.
+centre is within `ENTITY_RANGE_M` of the vessel, in every direction: one behind the vessel
+or outside every sensor's view counts the same as one ahead (a vessel that saw it before
+and remembers it gets the hit). A token that matches neither an obstacle nor a teammate
+within 35 m is a false positive; a token on a teammate is one too. Recall, position and
+radius errors are also split by type (surface, submerged) under the same one matching.
 """
 
 from __future__ import annotations
@@ -29,17 +32,43 @@ class DetectionScore:
     mate_tp: int = 0
     mate_fn: int = 0
     mate_fp: int = 0
+    tp_by_kind: list = field(default_factory=lambda: [0, 0])
+    """True positives per true kind: [surface, submerged]."""
+    n_by_kind: list = field(default_factory=lambda: [0, 0])
+    """Truth obstacles in the truth set per kind: [surface, submerged]."""
+    pos_sq_by_kind: list = field(default_factory=lambda: [[], []])
+    radius_err_by_kind: list = field(default_factory=lambda: [[], []])
+    """Token radius minus true radius (m) per matched pair, per true kind."""
+    matched: list = field(default_factory=list)
+    """(truth obstacle index, distance m) per matched pair of this frame (first-seen ranges)."""
 
     def add(self, other: DetectionScore) -> None:
         for k in ("tp", "fp", "fn", "type_ok", "mate_tp", "mate_fn", "mate_fp"):
             setattr(self, k, getattr(self, k) + getattr(other, k))
         self.pos_sq += other.pos_sq
         self.vel_sq += other.vel_sq
+        for kind in (0, 1):
+            self.tp_by_kind[kind] += other.tp_by_kind[kind]
+            self.n_by_kind[kind] += other.n_by_kind[kind]
+            self.pos_sq_by_kind[kind] += other.pos_sq_by_kind[kind]
+            self.radius_err_by_kind[kind] += other.radius_err_by_kind[kind]
 
     def summary(self) -> dict:
         def rate(a, b):
             return float(a / b) if b else float("nan")
 
+        def stats(kind: int) -> dict:
+            err = np.asarray(self.radius_err_by_kind[kind], float)
+            pos = self.pos_sq_by_kind[kind]
+            return {
+                "recall": rate(self.tp_by_kind[kind], self.n_by_kind[kind]),
+                "n_truth": self.n_by_kind[kind],
+                "pos_rmse_m": float(np.sqrt(np.mean(pos))) if pos else float("nan"),
+                "radius_err_mean_m": float(err.mean()) if len(err) else float("nan"),
+                "radius_err_abs_m": float(np.abs(err).mean()) if len(err) else float("nan"),
+            }
+
+        all_err = np.asarray(self.radius_err_by_kind[0] + self.radius_err_by_kind[1], float)
         return {
             "recall": rate(self.tp, self.tp + self.fn),
             "precision": rate(self.tp, self.tp + self.fp),
@@ -49,6 +78,10 @@ class DetectionScore:
             "teammate_recall": rate(self.mate_tp, self.mate_tp + self.mate_fn),
             "teammate_precision": rate(self.mate_tp, self.mate_tp + self.mate_fp),
             "n_truth": self.tp + self.fn,
+            "radius_err_mean_m": float(all_err.mean()) if len(all_err) else float("nan"),
+            "radius_err_abs_m": float(np.abs(all_err).mean()) if len(all_err) else float("nan"),
+            "surface": stats(0),
+            "submerged": stats(1),
         }
 
 
@@ -81,12 +114,18 @@ def score_frame(frame: EntityFrame, truth: Truth, gate_m: float = 4.0) -> Detect
     pred = kin[is_obs]
     r, c = _match(pred[:, :2], rel_obs[near], gate_m)
     s.tp, s.fn = len(r), len(near) - len(r)
+    kind_near = (obs[near, 5] > 0.5).astype(int)
+    s.n_by_kind = [int((kind_near == 0).sum()), int((kind_near == 1).sum())]
     for pi, ti in zip(r, c):
-        j = near[ti]
+        j, kind = near[ti], int(kind_near[ti])
         s.pos_sq.append(float(np.sum((pred[pi, :2] - rel_obs[j]) ** 2)))
         s.vel_sq.append(float(np.sum((pred[pi, 2:4] - (obs[j, 3:5] - own_v)) ** 2)))
-        want = int(TokenType.OBSTACLE_SUBMERGED) if obs[j, 5] > 0.5 else int(TokenType.OBSTACLE_SURFACE)
+        want = int(TokenType.OBSTACLE_SUBMERGED) if kind else int(TokenType.OBSTACLE_SURFACE)
         s.type_ok += int(pred[pi, 5]) == want
+        s.tp_by_kind[kind] += 1
+        s.pos_sq_by_kind[kind].append(s.pos_sq[-1])
+        s.radius_err_by_kind[kind].append(float(pred[pi, 4] - obs[j, 2]))
+        s.matched.append((int(j), float(d[j])))
     # Unmatched obstacle tokens: false positives unless they sit on some obstacle further out.
     rest = np.setdiff1d(np.arange(len(pred)), r)
     if len(rest):

@@ -1,7 +1,8 @@
 """One vessel's perception step, and the batched path that runs the same code for many.
 
-`PerceptionPipeline.step(t, messages) -> EntityFrame`: sync -> nav filter -> camera ->
-sonar chain -> tracker -> entities -> coverage belief -> encoders. `BatchedPerception`
+`PerceptionPipeline.step(t, messages) -> EntityFrame`: sync -> nav filter and current
+estimate -> camera -> sonar chain -> tracker -> hazard map -> entities -> coverage belief ->
+encoders. `BatchedPerception`
 runs everything but the encoders per vessel and the encoders once for the whole batch.
 """
 
@@ -18,9 +19,10 @@ from services.perception.camera import CameraPreprocessor
 from services.perception.config import PerceptionConfig
 from services.perception.encoders import EncoderBundle, FeatureSpec, load_encoder_bundle, state_vector
 from services.perception.entities import CoverageBelief, build_entities
-from services.perception.sonar import SonarResult, process_sweep
+from services.perception.hazard_map import HazardMap
+from services.perception.sonar import LAYER_DEEP, SonarResult, process_sweep
 from services.perception.sync import SyncBuffer
-from services.perception.tracking import SOURCE_RADAR, SOURCE_SONAR, Contacts, OwnShipFilter, Tracker
+from services.perception.tracking import SOURCE_RADAR, SOURCE_SONAR, Contacts, CurrentEstimator, OwnShipFilter, Tracker
 
 __all__ = ["PerceptionPipeline", "BatchedPerception", "load_encoder_bundle", "Prepared"]
 
@@ -78,6 +80,8 @@ class PerceptionPipeline:
         self.camera = CameraPreprocessor(s.camera)
         self.tracker = Tracker(s.tracker if s.use_tracker else replace(s.tracker, confirm_hits=1, confirm_hits_sonar=1))
         self.coverage = CoverageBelief(s.map_w, s.map_h, s.cell_m, s.swath_m, s.crop_cells)
+        self.hazards = HazardMap(s.hazard_map)
+        self.current = CurrentEstimator(s.tracker.current_memory, s.tracker.current_min_information)
         self.last_sonar: SonarResult | None = None
         self.last_nav: np.ndarray | None = None
         self.last_t = -math.inf
@@ -90,7 +94,7 @@ class PerceptionPipeline:
     def _ownship(self) -> OwnShipFilter:
         s = self.settings
         r = s.usv_radius
-        return OwnShipFilter(s.gps_sigma, s.velocity_sigma, (r, r, s.map_w - r, s.map_h - r))
+        return OwnShipFilter(s.gps_sigma, s.velocity_sigma, (r, r, s.map_w - r, s.map_h - r), s.ownship_motion_noise_m2_per_s, s.ownship_trapezoid)
 
     def reset(self) -> None:
         """New episode: forget buffers, tracks and coverage."""
@@ -100,6 +104,8 @@ class PerceptionPipeline:
         self.camera.reset()
         self.tracker.reset()
         self.coverage.reset()
+        self.hazards.reset()
+        self.current.reset()
         self.last_sonar, self.last_nav, self.last_t, self.seq = None, None, -math.inf, 0
 
     def push(self, messages: dict) -> None:
@@ -128,6 +134,8 @@ class PerceptionPipeline:
             nav = np.array([xy[0], xy[1], nav_msg.heading, nav_msg.speed, v[0], v[1], nav_msg.energy], np.float32)
             nav_t = float(nav_msg.stamp_s)
             self.last_nav = nav
+            if sel.fresh["nav"]:
+                self.current.update(float(nav_msg.heading), v)
         elif self.last_nav is not None:
             nav, nav_t = self.last_nav.copy(), self.ownship.t_s
         else:
@@ -151,6 +159,7 @@ class PerceptionPipeline:
         if not s.use_tracker:
             self.tracker.reset()
         self.tracker.predict(t_s)
+        self.tracker.current_xy = self.current.current_xy if s.tracker.use_current and self.current.valid else None
         if have_pose and radar_msg is not None and sel.fresh["radar"]:
             c = np.asarray(radar_msg.contacts, float).reshape(-1, 3)
             c = c[np.isfinite(c).all(axis=1)]
@@ -161,21 +170,36 @@ class PerceptionPipeline:
         if have_pose and sonar_msg is not None and sel.fresh["sonar"]:
             self.last_sonar = process_sweep(sonar_msg.points, pose_at(float(sonar_msg.stamp_s)), s.sonar)
             cl = self.last_sonar.clusters_world_K3
-            self.tracker.associate(Contacts(cl[:, :2], cl[:, 2], SOURCE_SONAR, sonar_contact_std(cl, self.last_sonar.cluster_sizes_K, own_xy, heading, s)))
+            std = sonar_contact_std(cl, self.last_sonar.cluster_sizes_K, own_xy, heading, s)
+            layer = self.last_sonar.cluster_layer_K
+            track = self.tracker.associate(Contacts(cl[:, :2], cl[:, 2], SOURCE_SONAR, std, layer))
+            if s.use_hazard_map:
+                # A submerged hazard: deep echoes, or (depth split off) a track radar never hit; larger than a hull.
+                tr = self.tracker
+                below = (layer == LAYER_DEEP) if s.sonar.use_depth_split else (tr.radar_hits_T[track] == 0)
+                # A fit at the radius bound is no single circle (two hazards' arcs in one cluster).
+                plausible = (cl[:, 2] > s.tracker.teammate_size_m[1] + 0.1) & (cl[:, 2] < s.sonar.fit_radius_m[1] - 0.5)
+                eligible = below & plausible & (tr.size_T[track] > s.tracker.teammate_size_m[1] + 0.1)
+                self.hazards.update(t_s, cl[eligible, :2], cl[eligible, 2], std[eligible], own_xy, heading, self.ownship.var, s.sonar_fov_rad, s.sonar_range_m)
         elif sonar_msg is None:
             self.last_sonar = None
         if have_pose:
             self.tracker.confirm_by_camera(own_xy, heading, detections, s.camera.fov_rad)
         self.tracker.end_step(self._observable(own_xy, heading, sel.fresh["radar"], sel.fresh["sonar"]))
 
-        # Entities from confirmed tracks.
+        # Entities from confirmed tracks and remembered hazards.
         tr = self.tracker
         conf = tr.confirmed()
-        rel = tr.X_T4[conf, :2] - own_xy if have_pose else np.zeros((0, 2))
-        relv = tr.X_T4[conf, 2:] - nav[4:6] if have_pose else np.zeros((0, 2))
-        types = tr.types()[conf] if have_pose else np.zeros(0, np.uint8)
-        size = tr.size_T[conf] if have_pose else np.zeros(0)
-        kin, mask, tok_types = build_entities(rel, relv, size, types, tr.confidence()[conf][: len(rel)], np.nan_to_num(nav[4:6]), s.usv_radius)
+        xy, vel, size, types, confidence = tr.X_T4[conf, :2], tr.X_T4[conf, 2:], tr.size_T[conf], tr.types()[conf], tr.confidence()[conf]
+        if s.use_hazard_map:
+            surface = (tr.radar_hits_T >= 2) & (tr.types() == int(TokenType.OBSTACLE_SURFACE))
+            self.hazards.drop_near(tr.X_T4[surface, :2], tr.size_T[surface])
+            xy, vel, size, types, confidence = self._with_hazards(xy, vel, size, types, confidence)
+        if have_pose:
+            rel, relv = xy - own_xy, vel - nav[4:6]
+        else:
+            rel, relv, size, types, confidence = np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.uint8), np.zeros(0)
+        kin, mask, tok_types = build_entities(rel, relv, size, types, confidence, np.nan_to_num(nav[4:6]), s.usv_radius)
 
         # Coverage belief: own position and observed teammates.
         if have_pose:
@@ -201,13 +225,39 @@ class PerceptionPipeline:
             stamps_s=np.asarray(sel.stamps_s, np.float64),
         )
 
+    def _with_hazards(self, xy, vel, size, types, confidence):
+        """Confirmed map entries replace the sonar-only tracks on them (the map averages every
+        sighting of a hazard that does not move); the rest of the tracks stay. "On" = within
+        the map's gate or the smaller of the two radii (a track inside the entry's hazard is that
+        hazard; a good track beside an entry fitted too large to two touching hazards stays)."""
+        hz = self.hazards
+        keep_e = hz.confirmed()
+        if not keep_e.any():
+            return xy, vel, size, types, confidence
+        exy = hz.xy_E2[keep_e]
+        sub = types == int(TokenType.OBSTACLE_SUBMERGED)
+        if len(xy) and sub.any():
+            d = np.linalg.norm(xy[:, None] - exy[None], axis=2)
+            reach = np.maximum(np.minimum(hz.radius_E[keep_e][None], size[:, None]), self.settings.hazard_map.gate_m)
+            on_entry = (d < reach).any(axis=1)
+            drop = sub & on_entry
+            xy, vel, size, types, confidence = xy[~drop], vel[~drop], size[~drop], types[~drop], confidence[~drop]
+        n = len(exy)
+        return (
+            np.concatenate([xy, exy]),
+            np.concatenate([vel, np.zeros((n, 2))]),
+            np.concatenate([size, hz.radius_E[keep_e]]),
+            np.concatenate([types, np.full(n, int(TokenType.OBSTACLE_SUBMERGED), np.uint8)]),
+            np.concatenate([confidence, hz.confidence()[keep_e]]),
+        )
+
     def _observable(self, own_xy: np.ndarray, heading: float, radar_fresh: bool, sonar_fresh: bool) -> np.ndarray:
         s, tr = self.settings, self.tracker
         if tr.n == 0:
             return np.zeros(0, bool)
         rel = tr.X_T4[:, :2] - own_xy
         dist = np.linalg.norm(rel, axis=1)
-        surface = tr.radar_hits_T > 0
+        surface = (tr.radar_hits_T > 0) | ((tr.shallow_hits_T > 0) & (tr.deep_hits_T == 0))  # shallow echoes: radar sees it too
         by_radar = radar_fresh & surface & (dist < s.radar_range_m - 2.0)
         bearing = np.angle(np.exp(1j * (np.arctan2(rel[:, 1], rel[:, 0]) - heading)))
         by_sonar = sonar_fresh & (dist < s.sonar_range_m - 3.0) & (np.abs(bearing) < s.sonar_fov_rad / 2 - 0.1)

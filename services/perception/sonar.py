@@ -1,6 +1,7 @@
 """Sonar point-cloud chain: motion compensation, SOR, DBSCAN clutter filter, fixed-count cloud.
 
-Pure logic. Two interchangeable backends with the same definitions: `open3d` (Open3D's
+Pure logic. Each kept cluster becomes a contact by a geometric circle fit to its visible
+arc (`fit_arc`). Two interchangeable backends with the same definitions: `open3d` (Open3D's
 `remove_statistical_outlier`, `cluster_dbscan`, `voxel_down_sample`) and `numpy` (SciPy
 cKDTree). `benchmarks/perception.py` measures both; the config picks the faster.
 """
@@ -25,11 +26,17 @@ class SonarResult:
     """Per kept cluster: centroid x, y (world) and horizontal radius (m)."""
     cluster_sizes_K: np.ndarray
     """Points per kept cluster."""
+    cluster_layer_K: np.ndarray
+    """Depth layer per kept cluster: LAYER_SHALLOW (a hull or floating object), LAYER_DEEP (below
+    every hull: a submerged hazard) or LAYER_UNKNOWN (depth split off)."""
     cloud_body_N3: np.ndarray
     """Fixed-count filtered cloud in the vessel frame (x forward, y left, z up), for the PointNet."""
     n_raw: int
     n_after_sor: int
     n_after_dbscan: int
+
+
+LAYER_UNKNOWN, LAYER_SHALLOW, LAYER_DEEP = -1, 0, 1
 
 
 def body_to_world(points_N3: np.ndarray, x: float, y: float, heading: float) -> np.ndarray:
@@ -148,14 +155,10 @@ def arc_centre(xy_K2: np.ndarray, sensor_xy: tuple[float, float]) -> tuple[float
     """Centre and radius of a round target from echoes on the arc that faces the sensor.
 
     Algebraic (Kåsa) circle fit; when the fit is implausible (too flat an arc, centre on the
-    sensor's side) the centre is put one half-width behind the echoes' centroid.
+    sensor's side) the centre is put one half-width behind the echoes' centroid. Biased on
+    arcs cut short by the fan's edge or the range (radii ~1 m small); `fit_arc` is the default.
     """
-    centroid = xy_K2.mean(axis=0)
-    los = centroid - np.asarray(sensor_xy, float)
-    d = float(np.linalg.norm(los))
-    u = los / d if d > 1e-6 else np.array([1.0, 0.0])
-    across = (xy_K2 - centroid) @ np.array([-u[1], u[0]])
-    half = max(0.5, float(np.percentile(across, 97) - np.percentile(across, 3)) / 2) if len(xy_K2) >= 3 else 0.5
+    centroid, u, half = _arc_frame(xy_K2, sensor_xy)
     if len(xy_K2) >= 8:
         p = xy_K2 - centroid
         A = np.c_[2 * p, np.ones(len(p))]
@@ -168,6 +171,72 @@ def arc_centre(xy_K2: np.ndarray, sensor_xy: tuple[float, float]) -> tuple[float
             return float(centre[0]), float(centre[1]), r
     centre = centroid + u * half * 0.6
     return float(centre[0]), float(centre[1]), half
+
+
+def _arc_frame(xy_K2: np.ndarray, sensor_xy: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, float]:
+    """(centroid, unit line of sight sensor -> centroid, half the arc's width across that line)."""
+    centroid = xy_K2.mean(axis=0)
+    los = centroid - np.asarray(sensor_xy, float)
+    d = float(np.linalg.norm(los))
+    u = los / d if d > 1e-6 else np.array([1.0, 0.0])
+    across = (xy_K2 - centroid) @ np.array([-u[1], u[0]])
+    if len(xy_K2) >= 3:
+        lo, hi = np.quantile(across, (0.03, 0.97))
+        half = max(0.5, float(hi - lo) / 2)
+    else:
+        half = 0.5
+    return centroid, u, half
+
+
+def fit_arc(xy_K2: np.ndarray, sensor_xy: tuple[float, float], cfg: SonarConfig | None = None) -> tuple[float, float, float]:
+    """Centre and radius of a round target by a geometric circle fit to its visible arc.
+
+    Levenberg–Marquardt on the echoes' distances to the circle (|p − c| − r), started one
+    half-width behind the centroid, with a weak prior on the radius so a short, flat arc
+    stays plausible. A forward sonar sees only the near face; this fit is unbiased on such
+    arcs where the algebraic one shrinks them. Falls back like `arc_centre` when the
+    centre lands on the sensor's side.
+    """
+    cfg = cfg or SonarConfig()
+    p = np.asarray(xy_K2, float)
+    centroid, u, half = _arc_frame(p, sensor_xy)
+    if len(p) < 8:
+        c = centroid + u * half * 0.6
+        return float(c[0]), float(c[1]), half
+    r_lo, r_hi = cfg.fit_radius_m
+    x = np.array([*(centroid + u * max(half, 1.0) * 0.6), max(half, 1.0)])
+    w2 = (cfg.fit_noise_m / cfg.fit_radius_prior_std_m) ** 2
+
+    def cost(v: np.ndarray) -> float:
+        ex, ey = p[:, 0] - v[0], p[:, 1] - v[1]
+        e = np.sqrt(ex * ex + ey * ey) - v[2]
+        return float(e @ e + w2 * (v[2] - cfg.fit_radius_prior_m) ** 2)
+
+    c_now, lam = cost(x), 1e-2
+    J = np.empty((len(p), 3))
+    J[:, 2] = -1.0
+    for _ in range(cfg.fit_iterations):
+        dx, dy = p[:, 0] - x[0], p[:, 1] - x[1]
+        rho = np.maximum(np.sqrt(dx * dx + dy * dy), 1e-9)
+        J[:, 0], J[:, 1] = -dx / rho, -dy / rho
+        JTJ, g = J.T @ J, J.T @ (rho - x[2])
+        JTJ[2, 2] += w2
+        g[2] += w2 * (x[2] - cfg.fit_radius_prior_m)
+        while lam <= 1e6:
+            step = np.linalg.solve(JTJ + lam * np.diag(np.diag(JTJ) + 1e-9), -g)
+            xn = x + step
+            xn[2] = min(max(xn[2], r_lo), r_hi)
+            cn = cost(xn)
+            if cn < c_now:
+                x, c_now, lam = xn, cn, lam * 0.3
+                break
+            lam *= 10
+        if lam > 1e6 or np.abs(step).max() < cfg.fit_tolerance_m:
+            break
+    if (x[:2] - centroid) @ u <= 0:
+        c = centroid + u * half * 0.6
+        return float(c[0]), float(c[1]), half
+    return float(x[0]), float(x[1]), float(x[2])
 
 
 def fixed_count(points_N3: np.ndarray, n: int) -> np.ndarray:
@@ -190,6 +259,10 @@ def process_sweep(
     """Run the chain on one sweep given the vessel pose (x, y, heading) at the sweep's stamp."""
     cfg = cfg or SonarConfig()
     sor, dbscan, voxel = BACKENDS[cfg.backend]
+
+    def fit(xy_K2: np.ndarray, sensor_xy: tuple[float, float]) -> tuple[float, float, float]:
+        return fit_arc(xy_K2, sensor_xy, cfg) if cfg.use_arc_fit else arc_centre(xy_K2, sensor_xy)
+
     pts = np.asarray(points_N3, np.float64).reshape(-1, 3)
     pts = pts[np.isfinite(pts).all(axis=1)]
     n_raw = len(pts)
@@ -197,17 +270,26 @@ def process_sweep(
     if cfg.use_sor and len(world):
         world = world[sor(world, cfg.sor_neighbors, cfg.sor_std_ratio)]
     n_sor = len(world)
-    clusters, sizes = [], []
+    clusters, sizes, layers = [], [], []
     if cfg.use_dbscan and len(world):
         labels = dbscan(world, cfg.dbscan_eps_m, cfg.dbscan_min_points)
         keep = np.zeros(len(world), bool)
+        deep = world[:, 2] < cfg.deep_z_m
         for lab in range(int(labels.max(initial=-1)) + 1):
             sel = labels == lab
             if sel.sum() < cfg.min_cluster_points:
                 continue
             keep |= sel
-            clusters.append(arc_centre(world[sel, :2], pose_xyh[:2]))
-            sizes.append(int(sel.sum()))
+            # Debris floating over a moored hazard echoes as one cluster: split it by depth.
+            parts = [(sel & ~deep, LAYER_SHALLOW), (sel & deep, LAYER_DEEP)] if cfg.use_depth_split else []
+            parts = [(m, layer) for m, layer in parts if m.sum() >= cfg.min_cluster_points]
+            if not parts:
+                layer = LAYER_UNKNOWN if not cfg.use_depth_split else (LAYER_DEEP if (sel & deep).sum() > (sel & ~deep).sum() else LAYER_SHALLOW)
+                parts = [(sel, layer)]
+            for m, layer in parts:
+                clusters.append(fit(world[m, :2], pose_xyh[:2]))
+                sizes.append(int(m.sum()))
+                layers.append(layer)
         world = world[keep]
     elif len(world):
         # Without DBSCAN, contacts come from a coarse grid over every surviving point.
@@ -216,14 +298,16 @@ def process_sweep(
         inv = inv.ravel()
         for lab in range(int(inv.max()) + 1):
             c = world[inv == lab, :2]
-            clusters.append(arc_centre(c, pose_xyh[:2]))
+            clusters.append(fit(c, pose_xyh[:2]))
             sizes.append(len(c))
+            layers.append(LAYER_UNKNOWN)
     n_db = len(world)
     down = voxel(world, cfg.voxel_m) if len(world) else world
     body = world_to_body(down, *pose_xyh) if len(down) else np.zeros((0, 3), np.float32)
     return SonarResult(
         clusters_world_K3=np.asarray(clusters, np.float64).reshape(-1, 3),
         cluster_sizes_K=np.asarray(sizes, np.int64),
+        cluster_layer_K=np.asarray(layers, np.int8),
         cloud_body_N3=fixed_count(body, cfg.n_points),
         n_raw=n_raw,
         n_after_sor=n_sor,

@@ -15,32 +15,51 @@ from scipy.optimize import linear_sum_assignment
 
 from protocol.messages import TokenType
 from services.perception.config import TrackerConfig
+from services.perception.sonar import LAYER_DEEP, LAYER_SHALLOW, LAYER_UNKNOWN
 
 SOURCE_RADAR, SOURCE_SONAR = 0, 1
 
 
 class OwnShipFilter:
-    """Per-axis Kalman filter of own position: dead-reckon with nav velocity, correct with GPS."""
+    """Per-axis Kalman filter of own position: dead-reckon with nav velocity, correct with GPS.
 
-    def __init__(self, gps_sigma_m: float = 1.0, velocity_sigma: float = 0.05, bounds_xy: tuple[float, float, float, float] | None = None) -> None:
+    Dead reckoning integrates the mean of the previous and the current nav velocity (the
+    trapezoid rule: a turn between two fixes no longer throws the prediction off), so the
+    unmodelled-motion noise can be small and the estimate smooth: what stays put in the
+    world (a moored hazard) stays put relative to it.
+    """
+
+    def __init__(
+        self,
+        gps_sigma_m: float = 1.0,
+        velocity_sigma: float = 0.05,
+        bounds_xy: tuple[float, float, float, float] | None = None,
+        motion_noise_m2_per_s: float = 0.02,
+        trapezoid: bool = True,
+    ) -> None:
         self.bounds = bounds_xy
         """(x_min, y_min, x_max, y_max) the hull can reach: the quay walls stop a vessel (its reported velocity may not)."""
         self.r = gps_sigma_m**2
-        self.q_per_s = velocity_sigma**2 + 0.2
-        """Velocity noise plus unmodelled motion (stamp jitter, turns, walls, push-outs) (m²/s)."""
+        self.q_per_s = velocity_sigma**2 + motion_noise_m2_per_s
+        """Velocity noise plus unmodelled motion (stamp jitter, walls, push-outs) (m²/s)."""
+        self.trapezoid = trapezoid
         self.jump_sigmas = 3.0
         """An innovation beyond this many sigmas is a real jump (a collision push-out): re-anchor on GPS."""
         self.xy = np.full(2, np.nan)
         self.var = np.inf
         self.t_s = np.nan
+        self.v_prev = np.full(2, np.nan)
 
     def update(self, t_s: float, gps_xy: np.ndarray, v_xy: np.ndarray, gps_valid: bool) -> np.ndarray:
+        v_now = np.asarray(v_xy, float)
+        v = 0.5 * (v_now + self.v_prev) if self.trapezoid and np.isfinite(self.v_prev).all() else v_now
+        self.v_prev = v_now.copy()
         if not np.isfinite(self.xy).all():
             if gps_valid:
                 self.xy, self.var, self.t_s = np.asarray(gps_xy, float).copy(), self.r, t_s
             return self.xy
         dt = max(0.0, t_s - self.t_s)
-        self.xy = self.xy + np.asarray(v_xy, float) * dt
+        self.xy = self.xy + v * dt
         self.var += self.q_per_s * dt * max(dt, 1.0)
         self.t_s = t_s
         if gps_valid:
@@ -55,6 +74,44 @@ class OwnShipFilter:
         return self.xy
 
 
+class CurrentEstimator:
+    """The water's velocity where the vessel is, from its own nav alone.
+
+    The hull moves through the water along its heading, so the ground velocity's component
+    across the heading is the current's: nᵀ·v_ground = nᵀ·c with n ⟂ heading. Recursive least
+    squares over the decisions (forgetting factor `memory`) solves for c once the headings
+    have differed enough; until then `valid` is False.
+    """
+
+    def __init__(self, memory: float = 0.95, min_information: float = 2.0) -> None:
+        self.memory = memory
+        """Weight of the past per update: ~1 / (1 − memory) decisions of track."""
+        self.min_information = min_information
+        """Least eigenvalue of the information matrix (≈ decisions across two headings) before c is trusted."""
+        self.reset()
+
+    def reset(self) -> None:
+        self.A_22 = np.eye(2) * 1e-3
+        self.b_2 = np.zeros(2)
+
+    def update(self, heading: float, v_ground_xy: np.ndarray) -> None:
+        v = np.asarray(v_ground_xy, float)
+        if not (np.isfinite(heading) and np.isfinite(v).all()):
+            return
+        n = np.array([-np.sin(heading), np.cos(heading)])
+        self.A_22 = self.memory * self.A_22 + np.outer(n, n)
+        self.b_2 = self.memory * self.b_2 + n * float(n @ v)
+
+    @property
+    def valid(self) -> bool:
+        return bool(np.linalg.eigvalsh(self.A_22)[0] >= self.min_information)
+
+    @property
+    def current_xy(self) -> np.ndarray:
+        """(2,) current estimate (m/s); zeros while not `valid`."""
+        return np.linalg.solve(self.A_22, self.b_2) if self.valid else np.zeros(2)
+
+
 @dataclass
 class Contacts:
     """One sensor's contacts this decision, in the navigation frame."""
@@ -65,6 +122,8 @@ class Contacts:
     source: int
     std_m: float | np.ndarray
     """Position noise (m): one for all contacts, or one per contact."""
+    layer_M: np.ndarray | None = None
+    """Sonar depth layer per contact (`sonar.LAYER_*`); None = unknown. Radar contacts are shallow."""
 
     @property
     def std_M(self) -> np.ndarray:
@@ -85,12 +144,16 @@ class Tracker:
         self.misses_T = np.zeros(0)
         self.radar_hits_T = np.zeros(0)
         self.sonar_hits_T = np.zeros(0)
+        self.deep_hits_T = np.zeros(0)
+        self.shallow_hits_T = np.zeros(0)
         self.camera_hits_T = np.zeros(0)
         self.size_T = np.zeros(0)
         self.mate_votes_T = np.zeros(0)
         self.last_hit_T = np.zeros(0)
         self.t_s = np.nan
         self.hit_now_T = np.zeros(0, bool)
+        self.current_xy: np.ndarray | None = None
+        """The vessel's own current estimate (m/s), or None: floating debris drifts with it."""
 
     @property
     def n(self) -> int:
@@ -129,16 +192,23 @@ class Tracker:
         self.P_T44[idx] = P - K @ P[:, :2, :]
 
     # ------------------------------------------------------------------ association
-    def associate(self, c: Contacts, teammate_flags_M: np.ndarray | None = None) -> None:
-        """Match contacts to tracks, update matched tracks, start tracks for the rest."""
+    def associate(self, c: Contacts, teammate_flags_M: np.ndarray | None = None) -> np.ndarray:
+        """Match contacts to tracks, update matched tracks, start tracks for the rest.
+
+        Returns the track index each contact went to (valid until `end_step` prunes)."""
         m = len(c.xy_M2)
+        track_M = np.full(m, -1, np.int64)
         if m == 0:
-            return
+            return track_M
         matched = np.zeros(m, bool)
         if self.n:
             cost = np.linalg.norm(self.X_T4[None, :, :2] - c.xy_M2[:, None, :], axis=2)
             # A contact may sit anywhere on a large object: the gate grows with the track's size.
             big = cost > self.cfg.gate_m + np.minimum(self.size_T, 6.0)[None, :]
+            # Depth layers never share a track: a hazard's deep echo is not the debris above it.
+            layer = self._layers(c)
+            deep_track, shallow_track = self.deep_hits_T > 0, (self.shallow_hits_T > 0) | (self.radar_hits_T > 0)
+            big |= ((layer == LAYER_DEEP)[:, None] & shallow_track[None]) | ((layer == LAYER_SHALLOW)[:, None] & deep_track[None])
             rows, cols = linear_sum_assignment(np.where(big, 1e6, cost))
             ok = ~big[rows, cols]
             rows, cols = rows[ok], cols[ok]
@@ -159,30 +229,51 @@ class Tracker:
                         self.mate_votes_T[cols] += np.where(teammate_flags_M[rows], 1.0, -1.0)
                 else:
                     self.sonar_hits_T[cols] += 1
+                self.deep_hits_T[cols] += layer[rows] == LAYER_DEEP
+                self.shallow_hits_T[cols] += (layer[rows] == LAYER_SHALLOW) & (c.source == SOURCE_SONAR)
                 matched[rows] = True
+                track_M[rows] = cols
         new = np.flatnonzero(~matched)
         if len(new):
             k = len(new)
+            track_M[new] = self.n + np.arange(k)
             X = np.zeros((k, 4))
             X[:, :2] = c.xy_M2[new]
             P = np.zeros((k, 4, 4))
             P[:, 0, 0] = P[:, 1, 1] = c.std_M[new] ** 2
             radar = c.source == SOURCE_RADAR
-            P[:, 2, 2] = P[:, 3, 3] = (self.cfg.init_vel_std if radar else self.cfg.obstacle_init_vel_std) ** 2
+            vel_std = np.full(k, self.cfg.init_vel_std if radar else self.cfg.obstacle_init_vel_std)
+            layer = self._layers(c)[new]
             votes = np.zeros(k)
             if radar and teammate_flags_M is not None:
                 votes = np.where(teammate_flags_M[new], 1.0, -1.0)
+            # Floating debris starts at the current's velocity, a moored hazard at rest.
+            drifting = (layer == LAYER_SHALLOW) & (votes <= 0)
+            if self.current_xy is not None and drifting.any():
+                X[drifting, 2:] = self.current_xy
+                vel_std[drifting] = self.cfg.drift_init_vel_std
+            vel_std[layer == LAYER_DEEP] = self.cfg.moored_init_vel_std
+            P[:, 2, 2] = P[:, 3, 3] = vel_std**2
             self.X_T4 = np.concatenate([self.X_T4, X])
             self.P_T44 = np.concatenate([self.P_T44, P])
             self.hits_T = np.concatenate([self.hits_T, np.ones(k)])
             self.misses_T = np.concatenate([self.misses_T, np.zeros(k)])
             self.radar_hits_T = np.concatenate([self.radar_hits_T, np.full(k, float(radar))])
             self.sonar_hits_T = np.concatenate([self.sonar_hits_T, np.full(k, float(not radar))])
+            self.deep_hits_T = np.concatenate([self.deep_hits_T, (layer == LAYER_DEEP).astype(float)])
+            self.shallow_hits_T = np.concatenate([self.shallow_hits_T, ((layer == LAYER_SHALLOW) & (not radar)).astype(float)])
             self.camera_hits_T = np.concatenate([self.camera_hits_T, np.zeros(k)])
             self.size_T = np.concatenate([self.size_T, c.size_M[new]])
             self.mate_votes_T = np.concatenate([self.mate_votes_T, votes])
             self.hit_now_T = np.concatenate([self.hit_now_T, np.ones(k, bool)])
             self.last_hit_T = np.concatenate([self.last_hit_T, np.full(k, self.t_s)])
+        return track_M
+
+    @staticmethod
+    def _layers(c: Contacts) -> np.ndarray:
+        if c.source == SOURCE_RADAR:
+            return np.full(len(c.xy_M2), LAYER_SHALLOW, np.int8)
+        return np.full(len(c.xy_M2), LAYER_UNKNOWN, np.int8) if c.layer_M is None else np.asarray(c.layer_M, np.int8)
 
     def confirm_by_camera(self, own_xy: np.ndarray, heading: float, detections_D3: np.ndarray, fov_rad: float) -> None:
         """Count camera confirmations: a track whose bearing lies inside a detection's width."""
@@ -208,6 +299,8 @@ class Tracker:
             d = np.linalg.norm(xy[:, None] - xy[None], axis=2)
             # Centres inside the larger one's radius: one object (obstacles do not overlap).
             near = d < np.maximum(self.cfg.gate_m * 0.4, self.cfg.merge_frac * np.maximum(self.size_T[:, None], self.size_T[None, :]))
+            deep, shallow = self.deep_hits_T > 0, (self.shallow_hits_T > 0) | (self.radar_hits_T > 0)
+            near &= ~((deep[:, None] & shallow[None]) | (shallow[:, None] & deep[None]))  # a hazard under debris is two objects
             rank = self.hits_T + 100.0 * (self.radar_hits_T > 0)  # radar places surface objects best
             for i, j in zip(*np.nonzero(np.triu(near, 1))):
                 if keep[i] and keep[j]:
@@ -215,7 +308,7 @@ class Tracker:
         self._select(keep)
 
     def _select(self, keep: np.ndarray) -> None:
-        for name in ("X_T4", "P_T44", "hits_T", "misses_T", "radar_hits_T", "sonar_hits_T", "camera_hits_T", "size_T", "mate_votes_T", "hit_now_T", "last_hit_T"):
+        for name in ("X_T4", "P_T44", "hits_T", "misses_T", "radar_hits_T", "sonar_hits_T", "deep_hits_T", "shallow_hits_T", "camera_hits_T", "size_T", "mate_votes_T", "hit_now_T", "last_hit_T"):
             setattr(self, name, getattr(self, name)[keep])
 
     # ------------------------------------------------------------------ outputs
@@ -225,6 +318,8 @@ class Tracker:
         c = self.cfg
         need = np.where(self.radar_hits_T > 0, c.confirm_hits, c.confirm_hits_sonar)
         speed = np.linalg.norm(self.X_T4[:, 2:], axis=1)
+        if self.current_xy is not None:  # drifting with the current is slow relative to the water
+            speed = np.minimum(speed, np.linalg.norm(self.X_T4[:, 2:] - self.current_xy, axis=1))
         recent = self.misses_T <= 1.0
         coasting = (self.hits_T >= c.coast_min_hits) & (speed <= c.coast_max_speed) & (self.t_s - self.last_hit_T <= c.coast_max_s)
         # A hull-sized echo that radar never saw is a teammate beyond radar range, not debris.
@@ -233,9 +328,9 @@ class Tracker:
 
     def types(self) -> np.ndarray:
         """TokenType per track: teammate by radar size votes or by a hull-sized track moving faster
-        than any debris drifts; surface when radar saw it; else submerged."""
+        than any debris drifts; surface when radar saw it or its echoes are shallow; else submerged."""
         t = np.full(self.n, int(TokenType.OBSTACLE_SUBMERGED), np.uint8)
-        t[self.radar_hits_T > 0] = int(TokenType.OBSTACLE_SURFACE)
+        t[(self.radar_hits_T > 0) | ((self.shallow_hits_T > 0) & (self.deep_hits_T == 0))] = int(TokenType.OBSTACLE_SURFACE)
         speed = np.linalg.norm(self.X_T4[:, 2:], axis=1)
         fast = (speed > self.cfg.teammate_min_speed) & (self.size_T <= self.cfg.teammate_size_m[1] + 1.0) & (self.hits_T >= 3)
         t[((self.radar_hits_T > 0) & (self.mate_votes_T > 0)) | fast] = int(TokenType.TEAMMATE)
