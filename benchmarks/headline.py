@@ -20,7 +20,7 @@ README = ROOT / "README.md"
 BEGIN, END = "<!-- headline:begin -->", "<!-- headline:end -->"
 EVAL_ORDER = (
     "ggt-qmix-complex", "ggt-qmix-complex-deployed", "transformer-qmix-complex", "mlp-qmix-complex",
-    "baseline-frontier", "baseline-frontier-deployed", "baseline-boustrophedon",
+    "baseline-frontier", "baseline-frontier-deployed", "baseline-frontier-deployed-truth", "baseline-boustrophedon",
 )
 
 
@@ -117,6 +117,8 @@ def rows() -> list[tuple[str, str, str, str, str]]:
             target = "QMIX paper: 60.3 %, 20.7"
         elif name == "baseline-frontier-deployed":
             target, verdict = "coverage ≥ 93 %, ≤ 1.5 collisions", _met(cov["mean"] >= 0.93 and col["mean"] <= 1.5)
+        elif name == "baseline-frontier-deployed-truth":
+            target = "the bound perfect perception gives (same seeds)"
         out.append((
             f"{ev['policy']}{mode}, {len(ev['episodes'])} held-out {ev.get('scenario', 'complex')} episodes",
             f"coverage {cov['mean']:.1%} ± {cov['std']:.1%}, collisions {col['mean']:.2f} ± {col['std']:.2f}",

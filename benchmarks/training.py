@@ -11,7 +11,10 @@ Measured, each against a baseline from the same run:
 4. a simple-scenario GGT-QMIX run under a fixed wall budget: wall time at which the
    moving mean (5 episodes) of training-episode coverage first reaches 80 % and 90 %, or
    the best coverage reached within the budget; against the boustrophedon baseline's
-   coverage on the same scenario.
+   coverage on the same scenario;
+5. the fast lane (`task.lane=fast`: sensors off, the perception-error model, GGT acting) in
+   complex env-steps per CPU-second and per wall-second, against today's collector (complex,
+   E = 4) in the same run, with where its CPU time goes (`--only-collection`: just this, ~2 min).
 Prints a table and writes benchmarks/results/training.json.
 """
 
@@ -19,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import shutil
 import sys
@@ -61,10 +65,10 @@ def bench_collection(scenario: str, n_envs: int, steps: int, encoders, agent_ove
     rng = np.random.default_rng(0)
     col.begin(0)
     col.step(agent, 1.0, rng)  # warm-up (lazy encoder runtime, allocations)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(steps):
         col.step(agent, 0.5, rng)
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     col.close()
     sim = BatchedSim(cfg, batch=n_envs, seed=0, sensors=False)
     t1 = time.perf_counter()
@@ -78,7 +82,77 @@ def bench_collection(scenario: str, n_envs: int, steps: int, encoders, agent_ove
         "n_usv": cfg.n_usv,
         "agent_steps_per_s": agent_steps / dt,
         "env_steps_per_s": steps * n_envs / dt,
+        "env_steps_per_cpu_s": steps * n_envs / cpu,
         "baseline_bare_sim_agent_steps_per_s": agent_steps / dt_sim,
+    }
+
+
+class _Timers:
+    """CPU seconds spent inside a few named callables (wrapped in place), for the fast lane's profile."""
+
+    def __init__(self) -> None:
+        self.cpu: dict[str, float] = {}
+
+    def wrap(self, obj, attr: str, name: str) -> None:
+        fn = getattr(obj, attr)
+
+        def timed(*a, **k):
+            c = time.process_time()
+            try:
+                return fn(*a, **k)
+            finally:
+                self.cpu[name] = self.cpu.get(name, 0.0) + time.process_time() - c
+
+        setattr(obj, attr, timed)
+
+
+def bench_fast_collection(scenario: str, n_envs: int, steps: int, encoders, agent_overrides: dict, error_model, shard_dir: Path | None) -> dict:
+    """The fast lane (`task.lane=fast`): BatchedSim(sensors=False) + the error model + GGT acting (state slice, trimmed tokens)."""
+    from services.mixer_trainer.fast_collector import FastCollector
+
+    cfg = make_config(scenario)
+    col = FastCollector(cfg, n_envs, encoders, error_model, shard_dir=shard_dir, shard_records=10_000, trim_tokens=True)
+    agent = build_agent("ggt", AgentConfig(feature_dims=dict(col.feature_spec.dims), **{**agent_overrides, "modalities": ("state",)})).eval()
+    rng = np.random.default_rng(0)
+    col.begin(0)
+    for _ in range(2):
+        col.step(agent, 1.0, rng)  # warm-up
+    timers = _Timers()
+    timers.wrap(col.perception, "step", "error model (frames + state encoder)")
+    timers.wrap(col, "_q_values", "agent (GGT, trimmed tokens)")
+    timers.wrap(col.sim, "step", "sim step")
+    timers.wrap(col.sim, "global_state", "global state")
+    timers.wrap(col, "_write_shards", "shards (encode + write)")
+    t0, c0 = time.perf_counter(), time.process_time()
+    for _ in range(steps):
+        out = col.step(agent, 0.5, rng)
+        if out.all_done:
+            col.begin(1)
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+    col.close()
+    profile = {k: round(v / cpu, 3) for k, v in sorted(timers.cpu.items(), key=lambda kv: -kv[1])}
+    profile["rest (step columns, ε-greedy, episode bookkeeping)"] = round(1 - sum(profile.values()), 3)
+    return {
+        "scenario": scenario, "n_envs": n_envs, "n_usv": cfg.n_usv, "lane": "fast", "shards": shard_dir is not None,
+        "env_steps_per_cpu_s": steps * n_envs / cpu, "env_steps_per_s": steps * n_envs / dt,
+        "agent_steps_per_s": steps * n_envs * cfg.n_usv / dt, "cpu_share": profile,
+    }
+
+
+def bench_lanes(encoders, agent_overrides: dict, real_steps: int, fast_steps: int, tmp: Path) -> dict:
+    """Today's collector (complex, E = 4, sensors + perception) and the fast lane, measured in the same run."""
+    from services.perception.error_model import load_error_model
+
+    model = load_error_model("complex")
+    load = os.getloadavg()
+    real = bench_collection("complex", 4, real_steps, encoders, agent_overrides, tmp / "shards-real")
+    fast = [bench_fast_collection("complex", e, fast_steps, encoders, agent_overrides, model, None) for e in (16, 64)]
+    fast.append(bench_fast_collection("complex", 64, fast_steps, encoders, agent_overrides, model, tmp / "shards-fast"))
+    best = max(f["env_steps_per_cpu_s"] for f in fast)
+    return {
+        "baseline_real_lane": real, "fast_lane": fast, "speedup_cpu": best / real["env_steps_per_cpu_s"],
+        "load_average_1_5_15": [round(x, 2) for x in (*load, *os.getloadavg())],
+        "error_model": model.source.get("calibrated_utc", "?"),
     }
 
 
@@ -188,6 +262,17 @@ def time_to_coverage_from_run(run_dir: Path) -> dict:
     return out
 
 
+def print_lanes(lanes: dict) -> None:
+    r = lanes["baseline_real_lane"]
+    print(f"\n{'collection, complex, GGT acting':<40}{'env-steps/CPU-s':>16}{'env-steps/s':>13}")
+    print(f"{'real lane (today), E=' + str(r['n_envs']):<40}{r['env_steps_per_cpu_s']:>16.1f}{r['env_steps_per_s']:>13.1f}")
+    for f in lanes["fast_lane"]:
+        name = f"fast lane, E={f['n_envs']}" + (", shards" if f["shards"] else "")
+        print(f"{name:<40}{f['env_steps_per_cpu_s']:>16.1f}{f['env_steps_per_s']:>13.1f}")
+    print(f"speed-up (CPU time): {lanes['speedup_cpu']:.0f}x; load average {lanes['load_average_1_5_15']}")
+    print("fast lane CPU share (E=64, no shards): " + ", ".join(f"{k} {v:.0%}" for k, v in lanes["fast_lane"][1]["cpu_share"].items()))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="few steps per measurement (smoke)")
@@ -198,6 +283,7 @@ def main() -> int:
     ap.add_argument("--recipe", default="dqfd", help="recipe of the simple-scenario time-to-coverage run (services.mixer_trainer.config.RECIPES)")
     ap.add_argument("--only-time-to-coverage", action="store_true", help="run only the time-to-coverage measurement; keep the rest of training.json")
     ap.add_argument("--only-from-run", action="store_true", help="with --from-run: measure nothing else, update that entry of training.json")
+    ap.add_argument("--only-collection", action="store_true", help="only today's collector against the fast lane (complex, GGT acting; ~2 min); keep the rest of training.json")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     out = ROOT / "benchmarks" / "results" / "training.json"
@@ -219,6 +305,15 @@ def main() -> int:
     encoders, enc_note = load_encoders(args.encoders)
     # simple: 4 worlds × 300 steps a round; the demo phase is 2 rounds and 500 pretraining updates, so it fits the wall budget
     ttc_recipe = RECIPES[args.recipe] + (["task.demo_steps=2400", "algorithm.pretrain_updates=500"] if args.recipe == "dqfd" else [])
+    if args.only_collection:
+        results = json.loads(out.read_text()) if out.exists() else {}
+        tmp = Path(tempfile.mkdtemp(prefix="bench-training-"))
+        results["lanes"] = lanes = bench_lanes(encoders, recipe_overrides, 3 if args.quick else 8, 10 if args.quick else 40, tmp)
+        shutil.rmtree(tmp, ignore_errors=True)
+        print_lanes(lanes)
+        out.write_text(json.dumps(results, indent=2) + "\n")
+        print(f"wrote {out}")
+        return 0
     if args.only_time_to_coverage:
         results = json.loads(out.read_text()) if out.exists() else {}
         tmp = Path(tempfile.mkdtemp(prefix="bench-training-"))
@@ -236,12 +331,13 @@ def main() -> int:
         return 0
     tmp = Path(tempfile.mkdtemp(prefix="bench-training-"))
     steps = 3 if args.quick else 15
-    results: dict = {"machine": {"cpus": __import__("os").cpu_count(), "torch_threads": args.threads, "python": platform.python_version()}, "encoders": enc_note}
+    results: dict = {"machine": {"cpus": os.cpu_count(), "torch_threads": args.threads, "python": platform.python_version()}, "encoders": enc_note}
     results["collection"] = [
         bench_collection(s, e, steps, encoders, recipe_overrides, tmp / f"shards-{s}-{e}")
         for s, e in (("simple", 4), ("complex", 1), ("complex", 2), ("complex", 4))
     ]
     results["shards"] = bench_shards(tmp)
+    results["lanes"] = bench_lanes(encoders, recipe_overrides, steps, 10 if args.quick else 40, tmp / "lanes")
     feature_dims = dict(encoders.spec.dims)
     n_up = 3 if args.quick else 10
     state_dims = {n: BatchedSim(make_config(s), 1, 0, False).state_dim for s, n in (("simple", 4), ("complex", 8))}
@@ -261,6 +357,7 @@ def main() -> int:
     print(f"\n{'learner (batch 32)':<22}{'N':>4}{'updates/s':>12}{'params':>10}")
     for r in results["learner"]:
         print(f"{r['agent']:<22}{r['n_agents']:>4}{r['updates_per_s']:>12.2f}{r['params']:>10}")
+    print_lanes(results["lanes"])
     s = results["shards"]
     print(f"\nshards: {s['transitions_per_s']:.0f} transitions/s read ({s['mb_per_s']:.1f} MB/s, {s['bytes_per_record_on_disk']:.0f} B/record); decode-only baseline {s['baseline_decode_only_per_s']:.0f}/s")
     if "time_to_coverage_simple" in results:

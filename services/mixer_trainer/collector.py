@@ -6,6 +6,9 @@ for all E·N vessels) → entity frames → the policy agent (one call) → ε-g
 written as `TransitionRecord` shards and handed to the learner's replay. Transitions store
 the entity-frame features, so the learner never re-encodes.
 
+This is the real lane (`task.lane="real"`); `fast_collector.FastCollector` (`task.lane="fast"`)
+keeps this step and these shards and swaps the sensors and perception for an error model.
+
 Episodes run in lockstep: `begin(seed)` resets every world; a world that finishes early
 waits (its steps are ignored) until all have finished. This keeps the collector's whole
 state at an episode boundary a single seed, which is what makes checkpoints exact.
@@ -68,6 +71,8 @@ class Collector:
         self.sim = BatchedSim(scenario_cfg, batch=n_envs, seed=0, sensors=True)
         self.perception = BatchedPerception(self.n_agents, n_envs, scenario_cfg, encoders, perception_settings)
         self.feature_spec = self.perception.feature_spec
+        self.crop_cells = self.perception.pipes[0].settings.crop_cells
+        self.lane = "real"
         self.state_dim = int(self.sim.state_dim)
         self.shard_dir = Path(shard_dir) if shard_dir is not None else None
         self.shard_records = shard_records
@@ -83,12 +88,15 @@ class Collector:
     def begin(self, seed: int) -> None:
         """New episode in every world (seeded), fresh perception, first frames."""
         self.sim.reset(seed=seed)
-        self.perception.reset()
+        self._reset_perception(seed)
         self.live_E = np.ones(self.n_envs, dtype=bool)
         self.returns_E = np.zeros(self.n_envs)
         self.obs = self._observe()
         self.episode_ids = self.episode_id + np.arange(self.n_envs)
         self.episode_id += self.n_envs
+
+    def _reset_perception(self, seed: int) -> None:
+        self.perception.reset()
 
     def _observe(self) -> dict[str, np.ndarray]:
         msgs = [m for b in range(self.n_envs) for m in self.sim.sensor_messages_batch(b)]
@@ -101,8 +109,7 @@ class Collector:
         `actions_EN` (E, N), when given, is what a demonstrator chose: `q_fn` and ε are not used."""
         obs = self.obs
         if actions_EN is None:
-            with torch.no_grad():
-                q = q_fn(agent_batch(obs)).numpy()
+            q = self._q_values(q_fn, obs)
             actions_EN = epsilon_greedy(q, epsilon, rng).reshape(self.n_envs, self.n_agents)
         res = self.sim.step(actions_EN.astype(np.int64))
         nxt = self._observe()
@@ -120,6 +127,15 @@ class Collector:
         self.obs = nxt
         return StepOut(tr, live, finished, all_done=not self.live_E.any())
 
+    def _q_values(self, q_fn: QFunction, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """Q (E·N, 9) of every vessel's frame."""
+        with torch.no_grad():
+            return q_fn(agent_batch(obs)).numpy()
+
+    def demo_actions(self, demonstrator) -> np.ndarray:
+        """(E, N) actions of a classical planner (`services.policy.baselines`) from what each vessel knows now."""
+        return demonstrator.act_sim(self.sim)
+
     # ------------------------------------------------------------------ shards
     def _write_shards(self, obs, nxt, tr, live) -> None:
         for e in np.flatnonzero(live):
@@ -127,7 +143,7 @@ class Collector:
                 self.close()
                 self._writer = ShardWriter(
                     self.shard_path(self.shard_index),
-                    metadata={"scenario": self.cfg.name, "n_usv": str(self.n_agents), "feature_spec": self.feature_spec.id},
+                    metadata={"scenario": self.cfg.name, "n_usv": str(self.n_agents), "feature_spec": self.feature_spec.id, "lane": self.lane},
                 )
                 self.shard_index += 1
             self._writer.write(

@@ -87,6 +87,11 @@ class TaskConfig:
     """Baseline (`services.policy.baselines`, e.g. `frontier`) that acts for the first `demo_steps`; empty: no demos."""
     demo_steps: int = 0
     """Environment steps the demonstrator collects first (whole rounds), flagged `demo` in the replay; part of the budget."""
+    lane: str = "real"
+    """`real`: rendered sensors + the real perception pipeline; `fast`: no sensors, the calibrated perception-error model
+    (~50x the env steps per CPU-second; the agent then reads only the state slice of the Self feature, docs/training.md)."""
+    error_model: str = ""
+    """Fast lane: the error model's JSON; empty means models/perception_error/<scenario>.json (made by its `calibrate`)."""
 
 
 @dataclass

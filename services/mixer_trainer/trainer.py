@@ -12,6 +12,10 @@ the learner adds DQfD's large-margin term on those rows. After the demo rounds t
 makes `algorithm.pretrain_updates` updates on the demonstrations alone, then collection
 goes on ε-greedy with ε annealed over the rest of the budget.
 
+`task.lane` picks the collector: `real` (sensors + perception, `collector.Collector`) or `fast`
+(no sensors, the calibrated perception-error model, `fast_collector.FastCollector`; the agent then
+reads only the state slice of the Self feature, docs/training.md "Fast lane").
+
 Checkpoints are taken at episode-round boundaries (all E worlds reset together, see
 `collector`), where the whole collector state is one seed. A checkpoint holds the learner
 (online + target nets, optimiser), the replay's priorities and ring position, the RNG
@@ -35,7 +39,7 @@ from services.mixer_trainer.learner import Learner, beta_at, epsilon_at
 from services.mixer_trainer.replay import NStepAccumulator, ReplayBuffer
 from services.mixer_trainer.shards import read_shard, read_shards
 from services.mixer_trainer.transitions import DEMO_BUNDLE_PREFIX, ShardReport, TransitionShape, record_to_step
-from services.policy.model import AgentConfig
+from services.policy.model import AgentConfig, AttentionAgent
 
 CHECKPOINT = "checkpoint.pt"
 
@@ -43,6 +47,17 @@ CHECKPOINT = "checkpoint.pt"
 def round_seed(seed: int, round_index: int) -> int:
     """The simulator seed of episode round k of a run seeded `seed`, in [2**20, 2**31): never a held-out seed like 1000."""
     return 2**20 + int(np.random.SeedSequence([seed, round_index]).generate_state(1)[0] % (2**31 - 2**20))
+
+
+def fast_lane_modalities(agent: str, agent_overrides: dict) -> tuple[str, ...]:
+    """The Self-feature slices a fast-lane agent reads: only `state` (the lane renders no camera or sonar)."""
+    mods = tuple(agent_overrides.get("modalities", ("state",)))
+    if agent in ("vision_only", "sonar_only") or set(mods) != {"state"}:
+        raise ValueError(
+            f"task.lane=fast renders no camera or sonar, so the agent must read only the state slice of the Self feature; "
+            f"got agent {agent!r} with modalities {list(mods)} (leave model.agent_overrides.modalities unset, or use task.lane=real)"
+        )
+    return ("state",)
 
 
 class Trainer:
@@ -63,20 +78,31 @@ class Trainer:
             encoders = load_encoder_bundle()
         overrides = parse_overrides([f"{k}={v}" for k, v in cfg.task.overrides.items()])
         self.scenario = make_config(cfg.task.scenario, **overrides)
-        self.collector = Collector(
-            self.scenario,
-            cfg.task.n_envs,
-            encoders,
-            perception_settings,
-            shard_dir=self.out / "shards" if cfg.task.shards else None,
-            shard_records=cfg.task.shard_records,
-            bundle_tag=f"training:{self.out.name}",
-        )
+        shard_dir = self.out / "shards" if cfg.task.shards else None
+        agent_overrides = dict(cfg.model.agent_overrides)
+        if cfg.task.lane == "real":
+            self.collector = Collector(
+                self.scenario, cfg.task.n_envs, encoders, perception_settings, shard_dir=shard_dir,
+                shard_records=cfg.task.shard_records, bundle_tag=f"training:{self.out.name}",
+            )
+        elif cfg.task.lane == "fast":
+            from services.mixer_trainer.fast_collector import FastCollector
+            from services.perception.error_model import load_error_model
+
+            agent_overrides["modalities"] = fast_lane_modalities(cfg.model.agent, agent_overrides)
+            self.collector = FastCollector(
+                self.scenario, cfg.task.n_envs, encoders, load_error_model(cfg.task.scenario, cfg.task.error_model or None),
+                shard_dir=shard_dir, shard_records=cfg.task.shard_records, bundle_tag=f"training:{self.out.name}",
+            )
+        else:
+            raise ValueError(f"task.lane={cfg.task.lane!r} must be 'real' (sensors + perception) or 'fast' (perception-error model)")
         spec = self.collector.feature_spec
-        crop = self.collector.perception.pipes[0].settings.crop_cells
-        self.agent_cfg = AgentConfig(feature_dims=dict(spec.dims), feature_spec=spec.id, crop_size=crop, **cfg.model.agent_overrides)
+        crop = self.collector.crop_cells
+        self.agent_cfg = AgentConfig(feature_dims=dict(spec.dims), feature_spec=spec.id, crop_size=crop, **agent_overrides)
         n, s = self.collector.n_agents, self.collector.state_dim
         self.learner = Learner(alg, cfg.model.agent, self.agent_cfg, n, s)
+        if cfg.task.lane == "fast":
+            self.collector.trim_tokens = isinstance(self.learner.agent, AttentionAgent)  # exact for them, see fast_collector.trimmed_q
         self.shape = TransitionShape(n_agents=n, feature_dim=spec.total, state_dim=s, crop_size=crop)
         self.replay = ReplayBuffer(self.shape, alg.buffer_capacity, alg.per_alpha, alg.per_eps, disk_dir=self.out / "replay")
         self.nstep = NStepAccumulator(cfg.task.n_envs, alg.n_step, alg.gamma)
@@ -116,7 +142,7 @@ class Trainer:
                 self.in_round = True
             if self.round_is_demo:
                 eps = float("nan")
-                out = self.collector.step(None, 0.0, self.rng, actions_EN=self.demonstrator.act_sim(self.collector.sim))
+                out = self.collector.step(None, 0.0, self.rng, actions_EN=self.collector.demo_actions(self.demonstrator))
             else:
                 eps = epsilon_at(self.env_steps - demo_steps, ex.budget_steps - demo_steps, alg)
                 out = self.collector.step(self.learner.act_q, eps, self.rng)

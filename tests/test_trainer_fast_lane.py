@@ -1,0 +1,150 @@
+"""The training fast lane (`task.lane = "fast"`): error-model frames, the real lane's transitions, exact trimmed acting."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from services.mixer_trainer.collector import Collector
+from services.mixer_trainer.config import TrainConfig
+from services.mixer_trainer.fast_collector import FastCollector, trimmed_q
+from services.mixer_trainer.learner import agent_batch
+from services.mixer_trainer.shards import read_shards
+from services.mixer_trainer.trainer import Trainer
+from services.perception.encoders import random_bundle
+from services.perception.error_model import ErrorModelConfig
+from services.policy.model import AgentConfig, build_agent
+from services.sim.config import make_config
+
+TINY = [
+    'task.overrides={"episode_steps": 6}',
+    "task.n_envs=2",
+    "task.shard_records=5",
+    'task.lane="fast"',
+    "experiment.budget_steps=36",  # 3 rounds of 2 worlds × 6 steps
+    "experiment.checkpoint_every=1000000",
+    "experiment.eval_episodes=0",
+    "algorithm.learning_starts=6",
+    "algorithm.batch_size=8",
+    'model.agent="ggt"',
+    'model.agent_overrides={"n_layers": 1, "d_model": 32, "ff_dim": 64, "q_hidden": 32}',
+]
+
+
+@pytest.fixture(scope="module")
+def encoders():
+    return random_bundle(0)
+
+
+@pytest.fixture(scope="module")
+def model_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("pem") / "model.json"
+    ErrorModelConfig(fp_per_frame=0.3).save(path)
+    return path
+
+
+def tiny(model_file, *extra: str) -> TrainConfig:
+    return TrainConfig().with_overrides(TINY + [f'task.error_model="{model_file}"', *extra])
+
+
+def random_frames(m: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+    """M frames in the perception layout: Self, then 0..15 valid tokens contiguous, padding after."""
+    n_valid = rng.integers(0, 16, m)
+    mask = np.arange(16)[None] <= n_valid[:, None]
+    kin = np.zeros((m, 16, 7), np.float32)
+    kin[..., :2] = rng.uniform(-30, 30, (m, 16, 2))
+    kin[..., 2:4] = rng.normal(0, 1.5, (m, 16, 2))
+    kin[..., 4] = rng.uniform(2, 8, (m, 16))
+    kin[..., 5] = rng.integers(1, 4, (m, 16))
+    kin[:, 0, :2], kin[:, 0, 5] = 0.0, 0
+    kin[..., 6] = 1.0
+    crop = rng.choice([-1.0, 0.0, 1.0], (m, 16, 16)).astype(np.float32)
+    cols = {"features": rng.normal(size=(m, 1, 224)).astype(np.float32), "kinematics": kin[:, None], "mask": mask[:, None], "crop": crop[:, None]}
+    return agent_batch(cols)
+
+
+@pytest.mark.parametrize("variant", ["ggt", "transformer"])
+def test_trimmed_acting_equals_the_full_call(variant):
+    torch.manual_seed(0)
+    agent = build_agent(variant, AgentConfig(n_layers=2, d_model=32, ff_dim=64, q_hidden=32)).eval()
+    batch = random_frames(200, np.random.default_rng(1))
+    with torch.no_grad():
+        full = agent(batch)
+        cut = trimmed_q(agent, batch)
+    assert torch.allclose(full, cut, atol=1e-5), (full - cut).abs().max()
+    assert (full.argmax(1) == cut.argmax(1)).float().mean() > 0.99
+
+
+def test_fast_collector_steps_have_the_real_collectors_columns(encoders):
+    cfg = make_config("simple", episode_steps=4)
+    real = Collector(cfg, 2, encoders)
+    fast = FastCollector(cfg, 2, encoders, ErrorModelConfig())
+    agent = build_agent("ggt", AgentConfig(feature_dims=dict(encoders.spec.dims), n_layers=1, d_model=32, ff_dim=64, q_hidden=32)).eval()
+    outs = []
+    for col in (real, fast):
+        col.begin(3)
+        outs.append(col.step(agent, 0.5, np.random.default_rng(0)))
+    a, b = (o.transitions for o in outs)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert a[k].shape == b[k].shape and a[k].dtype == b[k].dtype, k
+    assert fast.feature_spec.id == real.feature_spec.id == encoders.spec.id
+    lo = encoders.spec.dims["vision"] + encoders.spec.dims["sonar"]
+    assert not b["features"][..., :lo].any()  # nothing rendered: vision and sonar slices are zeros
+    assert np.abs(b["features"][..., lo:]).sum() > 0  # the state encoder ran
+    np.testing.assert_array_equal(a["state"], b["state"])  # same seed, same world: the mixer's state agrees
+
+
+def test_fast_lane_agent_reads_only_the_state_slice(encoders, model_file, tmp_path):
+    t = Trainer(tiny(model_file), tmp_path / "run", encoders=encoders)
+    assert t.agent_cfg.modalities == ("state",) and t.collector.trim_tokens
+    t.collector.begin(0)
+    obs = t.collector.obs
+    noisy = dict(obs, features=obs["features"].copy())
+    lo = encoders.spec.dims["vision"] + encoders.spec.dims["sonar"]
+    noisy["features"][..., :lo] = np.random.default_rng(0).normal(size=noisy["features"][..., :lo].shape)
+    with torch.no_grad():
+        assert torch.equal(t.learner.act_q(agent_batch(obs)), t.learner.act_q(agent_batch(noisy)))
+
+
+def test_fast_lane_refuses_an_agent_that_reads_vision(encoders, model_file, tmp_path):
+    cfg = tiny(model_file, 'model.agent_overrides={"n_layers": 1, "d_model": 32, "ff_dim": 64, "q_hidden": 32, "modalities": ["vision", "state"]}')
+    with pytest.raises(ValueError, match="state slice"):
+        Trainer(cfg, tmp_path / "run", encoders=encoders)
+
+
+def test_unknown_lane_is_refused(encoders, model_file, tmp_path):
+    with pytest.raises(ValueError, match="task.lane"):
+        Trainer(tiny(model_file, 'task.lane="quick"'), tmp_path / "run", encoders=encoders)
+
+
+def test_missing_error_model_says_how_to_make_one(encoders, tmp_path):
+    cfg = TrainConfig().with_overrides(TINY + [f'task.error_model="{tmp_path / "none.json"}"'])
+    with pytest.raises(FileNotFoundError, match="calibrate"):
+        Trainer(cfg, tmp_path / "run", encoders=encoders)
+
+
+def test_fast_lane_run_is_deterministic_and_resumes_exactly(encoders, model_file, tmp_path):
+    a = Trainer(tiny(model_file), tmp_path / "a", encoders=encoders)
+    a.train()
+    b = Trainer(tiny(model_file), tmp_path / "b", encoders=encoders)
+    b.train(stop_after_rounds=1)
+    c = Trainer(tiny(model_file), tmp_path / "b", encoders=encoders)
+    assert c.resume()
+    c.train()
+    assert a.env_steps == c.env_steps == 36 and a.learner.updates == c.learner.updates > 0
+    assert a.history == c.history
+    for (k, va), vc in zip(a.learner.agent.state_dict().items(), c.learner.agent.state_dict().values()):
+        assert torch.equal(va, vc), k
+    recs = list(read_shards([tmp_path / "a" / "shards"]))
+    assert len(recs) == 36 and {r.feature_spec for r in recs} == {encoders.spec.id}
+
+
+def test_fast_lane_demonstrations_act_on_the_lanes_frames(encoders, model_file, tmp_path):
+    t = Trainer(tiny(model_file, 'task.demo_policy="frontier"', "task.demo_steps=12"), tmp_path / "run", encoders=encoders)
+    t.train(stop_after_rounds=1)
+    assert t.env_steps == 12 and t.episodes and t.episodes[0]["demo"]
+    recs = list(read_shards([tmp_path / "run" / "shards"]))
+    assert {r.bundle for r in recs} == {"baseline:frontier"}
+    assert len({tuple(r.actions) for r in recs}) > 1  # the planner moved the vessels
