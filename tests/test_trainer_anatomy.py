@@ -74,3 +74,19 @@ def test_an_obstacle_drifting_into_a_holding_vessel_is_its_doing():
     _drive(sim, lambda s: truth.step_truth(s, 0), anatomy, [HOLD] * 12)
     (ev,) = anatomy.events
     assert ev.obstacle_into_slow_vessel and ev.vessel_speed_m_s < 0.3
+
+
+def test_the_anatomy_accounts_for_every_collision_the_sim_counts():
+    cfg = make_config("complex", n_obstacles=80)
+    sim = BatchedSim(cfg, batch=1, seed=4, sensors=False)
+    truth, anatomy = TruthPerception(cfg), CollisionAnatomy()
+    rng = np.random.default_rng(0)
+    anatomy.episode_start(4, sim)
+    counted = 0
+    for _ in range(120):
+        frames = truth.step_truth(sim, 0)
+        anatomy.before_step(sim, frames)
+        counted += int(sim.step(rng.integers(0, 9, size=(1, cfg.n_usv))).collisions_B[0])
+        anatomy.after_step(sim)
+    assert counted > 5  # random headings among 80 obstacles collide
+    assert len(anatomy.events) == counted

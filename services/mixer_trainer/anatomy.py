@@ -67,44 +67,46 @@ class CollisionAnatomy:
         self._last_usv = np.full((n, n), -(10**9))
 
     def before_step(self, sim, frames: list[EntityFrame]) -> None:
-        """Note which objects each vessel's frame shows, and the contacts standing before the step."""
+        """Note which objects each vessel's frame shows."""
         w, b = sim.w, self.b
-        self._prev_obs = w.contact_obs_BNM[b].copy()
-        self._prev_usv = w.contact_usv_BNN[b].copy()
         for i, f in enumerate(frames):
             seen_o, seen_u = _matches(f, w.pos_BN2[b, i], w.obs_pos_BM2[b], w.obs_r_BM[b], w.pos_BN2[b], i, self.cfg.match_m)
             self._streak_obs[i] = np.where(seen_o, self._streak_obs[i] + 1, 0)
             self._streak_usv[i] = np.where(seen_u, self._streak_usv[i] + 1, 0)
 
     def after_step(self, sim) -> None:
-        """Classify the contacts the step began."""
+        """Classify the contact events of the step (the sim's own, sub-step by sub-step: `BatchedSim.step_events`)."""
         w, b, c = sim.w, self.b, self.cfg
         step = int(sim.step_index)
         speed = np.linalg.norm(w.vel_BN2[b], axis=-1)
         x, y = w.pos_BN2[b, :, 0], w.pos_BN2[b, :, 1]
         quay = np.minimum(np.minimum(x, sim.cfg.map_w - x), np.minimum(y, sim.cfg.map_h - y)) < c.quay_m
-        for i, m in zip(*np.nonzero(w.contact_obs_BNM[b] & ~self._prev_obs), strict=True):
-            obs_speed = float(np.linalg.norm(w.obs_vel_BM2[b, m]))
-            self.events.append(
-                CollisionEvent(
-                    seed=self._seed, step=step, usv=int(i), kind="submerged" if w.obs_sub_BM[b, m] else "surface", other=int(m),
-                    seen_prev=bool(self._streak_obs[i, m] > 0), seen_frames=int(self._streak_obs[i, m]), near_quay=bool(quay[i]),
-                    obstacle_into_slow_vessel=bool(speed[i] < c.slow_m_s and obs_speed > 0.1), repeat=bool(step - self._last_obs[i, m] <= c.repeat_steps),
-                    vessel_speed_m_s=float(speed[i]),
-                )  # fmt: skip
-            )
-            self._last_obs[i, m] = step
-        new_u = w.contact_usv_BNN[b] & ~self._prev_usv
-        for i, j in zip(*np.nonzero(np.triu(new_u, 1)), strict=True):
-            streak = max(self._streak_usv[i, j], self._streak_usv[j, i])
-            self.events.append(
-                CollisionEvent(
-                    seed=self._seed, step=step, usv=int(i), kind="vessel", other=int(j), seen_prev=bool(streak > 0), seen_frames=int(streak),
-                    near_quay=bool(quay[i] or quay[j]), obstacle_into_slow_vessel=False,
-                    repeat=bool(step - self._last_usv[i, j] <= c.repeat_steps), vessel_speed_m_s=float(speed[i]),
-                )  # fmt: skip
-            )
-            self._last_usv[i, j] = step
+        for world, i, what, other in sim.step_events:
+            if world != b:
+                continue
+            if what == "obstacle":
+                m = other
+                obs_speed = float(np.linalg.norm(w.obs_vel_BM2[b, m]))
+                self.events.append(
+                    CollisionEvent(
+                        seed=self._seed, step=step, usv=i, kind="submerged" if w.obs_sub_BM[b, m] else "surface", other=m,
+                        seen_prev=bool(self._streak_obs[i, m] > 0), seen_frames=int(self._streak_obs[i, m]), near_quay=bool(quay[i]),
+                        obstacle_into_slow_vessel=bool(speed[i] < c.slow_m_s and obs_speed > 0.1), repeat=bool(step - self._last_obs[i, m] <= c.repeat_steps),
+                        vessel_speed_m_s=float(speed[i]),
+                    )  # fmt: skip
+                )
+                self._last_obs[i, m] = step
+            else:
+                j = other
+                streak = max(self._streak_usv[i, j], self._streak_usv[j, i])
+                self.events.append(
+                    CollisionEvent(
+                        seed=self._seed, step=step, usv=i, kind="vessel", other=j, seen_prev=bool(streak > 0), seen_frames=int(streak),
+                        near_quay=bool(quay[i] or quay[j]), obstacle_into_slow_vessel=False,
+                        repeat=bool(step - self._last_usv[i, j] <= c.repeat_steps), vessel_speed_m_s=float(speed[i]),
+                    )  # fmt: skip
+                )
+                self._last_usv[i, j] = step
 
     def table(self, episodes: int) -> dict:
         """Counts per episode by class, and the events themselves."""

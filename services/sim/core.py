@@ -132,11 +132,13 @@ class BatchedSim:
         coll = np.zeros(self.batch, dtype=np.int64)
         energy = np.zeros((self.batch, self.n_usv))
         near = NearPairs(cfg, w)
-        # Obstacles (<= 0.5 m/s) move once per step, by at most 1 m; vessels are integrated finely.
+        # Obstacles (≤ ~1 m/s with the current) move once per step, by at most ~2 m; vessels are integrated finely.
         move_obstacles(cfg, w, cfg.dt, self._rng)
+        self.step_events: list[tuple[int, int, str, int]] = []
+        """This step's contact events: (world, vessel, "obstacle" | "vessel", obstacle or other vessel)."""
         for s in range(cfg.substeps):
             integrate(cfg, w, h, near)
-            coll += contact_events(cfg, w, near)
+            coll += contact_events(cfg, w, near, self.step_events)
             if s % 2 == 1 or s == cfg.substeps - 1:
                 # Every second sub-step: marks <= 4 m apart, far inside the 7.5 m swath radius.
                 self.stencil.mark(w.cover_BHW, w.pos_BN2)

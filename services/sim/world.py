@@ -254,11 +254,12 @@ def move_obstacles(cfg: ScenarioConfig, w: World, h: float, rng: np.random.Gener
     w.obs_vel_BM2 = vel
 
 
-def contact_events(cfg: ScenarioConfig, w: World, near: NearPairs) -> np.ndarray:
+def contact_events(cfg: ScenarioConfig, w: World, near: NearPairs, log: list | None = None) -> np.ndarray:
     """Update contact states; return new contact events per world (B,) (rising edges only).
 
     A vessel–obstacle event counts once; a vessel–vessel event counts once for the pair
-    (and once in each vessel's own tally).
+    (and once in each vessel's own tally). With `log`, each event is appended as
+    `(world, vessel, "obstacle", m)` or `(world, vessel i, "vessel", j)` with i < j.
     """
     B, N = w.pos_BN2.shape[:2]
     margin = cfg.safety_margin
@@ -272,6 +273,8 @@ def contact_events(cfg: ScenarioConfig, w: World, near: NearPairs) -> np.ndarray
     if new_o.any():
         np.add.at(w.collisions_BN, (near.b[new_o], near.i[new_o]), 1)
         events += np.bincount(near.b[new_o], minlength=B)
+        if log is not None:
+            log.extend((int(b), int(i), "obstacle", int(m)) for b, i, m in zip(near.b[new_o], near.i[new_o], near.m[new_o], strict=True))
     rel = w.pos_BN2[:, :, None, :] - w.pos_BN2[:, None, :, :]
     c_u = (rel[..., 0] ** 2 + rel[..., 1] ** 2) < (2 * cfg.usv_radius + margin) ** 2
     c_u &= ~np.eye(N, dtype=bool)[None]
@@ -280,6 +283,8 @@ def contact_events(cfg: ScenarioConfig, w: World, near: NearPairs) -> np.ndarray
     if new_u.any():
         w.collisions_BN += new_u.sum(axis=2)
         events += np.triu(new_u, 1).sum(axis=(1, 2))
+        if log is not None:
+            log.extend((int(b), int(i), "vessel", int(j)) for b, i, j in zip(*np.nonzero(np.triu(new_u, 1)), strict=True))
     return events
 
 
