@@ -51,6 +51,8 @@ class ShieldConfig:
     """The chart: quays at y = 0 and y = harbour_h_m (0 = no quays known)."""
     quay_clearance_m: float = 3.0
     """Predicted hull-to-quay distance below this is unsafe: the GPS fix is a few metres off (complex σ 2.5 m)."""
+    quay_horizon_s: float = 2.0
+    """Quays do not move: an action is judged over one decision step, then the hull must still be able to stop clear."""
     uncertainty_m: float = 2.0
     """A contact's radius grows by this times (1 − track confidence): a coasting track has drifted from its echo."""
     contact_m: float = 1.0
@@ -133,15 +135,28 @@ def shield_margins(kin_BTK: torch.Tensor, valid_BT: torch.Tensor, cfg: ShieldCon
 
 
 def quay_margins(kin_BTK: torch.Tensor, own_xy_B2: np.ndarray, cfg: ShieldConfig) -> np.ndarray:
-    """(B, 9) worst predicted hull-to-quay distance under each action (+inf: no quay known or none approached)."""
+    """(B, 9) worst predicted hull-to-quay distance under each action (+inf: no quay known or none approached).
+
+    The action is held for `quay_horizon_s` (one decision step); the distance at the end is
+    what is left after braking at `max_accel_m_s2` from the speed towards each quay then.
+    """
     B = kin_BTK.shape[0]
     if cfg.harbour_w_m <= 0 or cfg.harbour_h_m <= 0:
         return np.full((B, N_ACTIONS), np.inf)
-    own, _ = own_track(kin_BTK, cfg)
+    step = replace(cfg, horizon_s=max(cfg.quay_horizon_s, cfg.sample_s))
+    own, t = own_track(kin_BTK, step)
     p = own.numpy().astype(np.float64) + own_xy_B2[:, None, None, :]  # (B, A, S, 2) predicted positions
     size = np.array([cfg.harbour_w_m, cfg.harbour_h_m])
     radius = kin_BTK[:, 0, COL["radius"]].numpy()[:, None, None]
-    wall = np.minimum(p, size - p).min(-1) - radius  # (B, A, S) to the nearest quay
+    # velocity at the end of the step (the ramp towards the action's velocity), braking distance towards each quay
+    v0 = kin_BTK[:, 0, 2:4].numpy().astype(np.float64)[:, None]  # (B, 1, 2)
+    dv = action_velocities(cfg.cruise_speed_m_s).numpy()[None] - v0  # (B, A, 2)
+    frac = np.clip(float(t[-1]) * cfg.max_accel_m_s2 / np.maximum(np.linalg.norm(dv, axis=-1, keepdims=True), 1e-6), 0.0, 1.0)
+    v_end = v0 + dv * frac
+    brake = np.maximum(np.concatenate([-v_end, v_end], axis=-1), 0.0) ** 2 / (2 * cfg.max_accel_m_s2)  # (B, A, 4): towards x=0, y=0, x=W, y=H
+    end = p[:, :, -1]
+    gaps = np.concatenate([end, size - end], axis=-1) - brake - radius[..., 0:1]  # (B, A, 4)
+    wall = np.concatenate([np.minimum(p, size - p).min(-1) - radius, gaps.min(-1, keepdims=True)], axis=-1)  # (B, A, S+1)
     now = (np.minimum(own_xy_B2, size - own_xy_B2).min(-1) - kin_BTK[:, 0, COL["radius"]].numpy())[:, None]  # (B, 1)
     worst = wall.min(-1)
     return np.where(worst < now - 1e-3, worst, np.inf)
