@@ -109,6 +109,8 @@ def rows() -> list[tuple[str, str, str, str, str]]:
         mode = " (deployed: shield + failsafe)" if ev.get("mode", "").startswith("deployed") else ""
         if ev.get("perception") == "truth":
             mode += ", ground-truth entity frames"
+        if "perception" not in ev:  # written before `./fleet eval` recorded its perception: the world before #12
+            mode += ", measured in the world before the #12 change (debris riding the current, moored hazards, quay-aware shield)"
         target, verdict = "", ""
         if name.startswith("ggt"):
             target = "coverage ≥ 95 %, ≤ 1.0 collisions, ahead of frontier (paper 95.3 %, 0.4)"

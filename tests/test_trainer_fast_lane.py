@@ -16,20 +16,10 @@ from services.perception.encoders import random_bundle
 from services.perception.error_model import ErrorModelConfig
 from services.policy.model import AgentConfig, build_agent
 from services.sim.config import make_config
+from tests.test_trainer_run import TINY as RUN_TINY
 
-TINY = [
-    'task.overrides={"episode_steps": 6}',
-    "task.n_envs=2",
-    "task.shard_records=5",
-    'task.lane="fast"',
-    "experiment.budget_steps=36",  # 3 rounds of 2 worlds × 6 steps
-    "experiment.checkpoint_every=1000000",
-    "experiment.eval_episodes=0",
-    "algorithm.learning_starts=6",
-    "algorithm.batch_size=8",
-    'model.agent="ggt"',
-    'model.agent_overrides={"n_layers": 1, "d_model": 32, "ff_dim": 64, "q_hidden": 32}',
-]
+TINY = [*RUN_TINY, 'task.lane="fast"']
+"""The trainer tests' tiny run, in the fast lane."""
 
 
 @pytest.fixture(scope="module")
