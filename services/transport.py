@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -36,6 +37,10 @@ ordinary-priority traffic cannot queue a decision behind it; express = no batchi
 never dropped on a full queue (these frames are small; losing one is a missed decision)."""
 LEASE_MS = 1000
 """Transport lease: a lost process is noticed (liveliness token dropped) within ~1-2 s."""
+ENV_HEARTBEAT = "FLEET_HEARTBEAT_FILE"
+"""Path of a file a service touches on each unit of work (set by compose; the container health check reads its age)."""
+HEARTBEAT_MIN_PERIOD_S = 1.0
+"""At most one touch a second: health checks look at ages of ~10 s, and a decision loop should not do file I/O per step."""
 
 
 @dataclass(frozen=True)
@@ -136,6 +141,24 @@ def parse_process_zid(zid: str) -> str | None:
     k, usv = int(zid[2], 16), int(zid[3:7], 16)
     kind = _KINDS[k] if k < len(_KINDS) else "other"
     return kind if usv == 0xFFFF else f"{kind}-{usv}"
+
+
+_last_beat: dict[str, float] = {}
+
+
+def heartbeat() -> None:
+    """One unit of work done (a frame, a decision, a tick, a beacon heard): touch `FLEET_HEARTBEAT_FILE`, if set."""
+    path = os.environ.get(ENV_HEARTBEAT)
+    if not path:
+        return
+    now = time.monotonic()
+    if path in _last_beat and now - _last_beat[path] < HEARTBEAT_MIN_PERIOD_S:
+        return
+    _last_beat[path] = now
+    try:
+        Path(path).touch()
+    except OSError:
+        pass  # a health file that cannot be written must never stop the work; the check then reports it stale
 
 
 def open_session(settings: ZenohSettings) -> zenoh.Session:

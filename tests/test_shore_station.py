@@ -48,3 +48,23 @@ def test_forged_ticks_and_truth_neither_reset_nor_stall_the_picture():
                   coverage=np.zeros((2, 2), np.uint8), collisions=np.zeros(2, np.uint32), coverage_rate=0.0)  # fmt: skip
     assert not st.on_truth(truth, 12.0) and st.truth is None
     assert st.refused["clock_backwards"] == 1 and st.refused["clock_absurd"] == 1 and st.refused["truth"] == 1
+
+
+def test_a_late_beacon_of_the_last_episode_does_not_jam_the_new_episodes_link():
+    from protocol.beacon import Mode
+    from services.policy.onboard import OnboardReporter
+    from services.shore_station.fake import entity_frame
+
+    st = Station(StationConfig(n_usv=1))
+    st.on_clock(Clock(step=299, stamp_s=598.0, episode=0, done=True), 1.0)
+    st.on_clock(Clock(step=0, stamp_s=0.0, episode=1, done=False), 2.0)
+    late = OnboardReporter(0).step(entity_frame(0, 598.0, 50, 50), mode=Mode.COVERAGE, coverage=0.1, bundle="b")[0]
+    st.on_uplink(0, late.frame, late.stamp_s, 2.0)  # the old episode's last beacon, arriving now
+    assert st.refused["frame_from_last_episode"] == 1
+    rep = OnboardReporter(0)
+    for k in range(1, 10):
+        st.on_clock(Clock(step=k, stamp_s=2.0 * k, episode=1, done=False), 2.0 + k)
+        for o in rep.step(entity_frame(0, 2.0 * k, 50 + k, 50), mode=Mode.COVERAGE, coverage=0.1, bundle="b"):
+            st.on_uplink(0, o.frame, o.stamp_s, 2.0 + k)
+        st.tick(2.0 + k)
+    assert st.picture.vessel(0, 2.0 + 9).state == "live"

@@ -14,6 +14,7 @@ import sys
 # name -> (module, one-line help). Order is the order `--help` shows.
 COMMANDS: dict[str, tuple[str, str]] = {
     "up": ("services.fleet.up", "start the whole twin on this machine (router, sim, per-vessel processes, shore station)"),
+    "compose": ("services.fleet.compose_check", "prove docker compose runs the fleet: set up Docker, build, up, check, train, down"),
     "test": ("services.fleet.testcmd", "run the test suite (default: everything not marked slow)"),
     "sim": ("services.policy.sim_cli", "run episodes of the batched simulator with a policy; print metrics, save plots"),
     "perception": ("services.perception.cli", "perception tools: pretrain the encoders, inspect frames"),

@@ -18,10 +18,16 @@ from pathlib import Path
 import yaml
 
 from services.fleet.acl import API_TOKEN, DICTIONARY, grants, router_config
+from services.fleet.health import HealthConfig
 from services.fleet.topology import FleetOptions, ProcessSpec, fleet_topology
 from services.sim.config import add_scenario_arguments
+from services.transport import ENV_HEARTBEAT, ENV_PROCESS
 
 IMAGE = "usv-fleet-twin:latest"
+PROJECT = "usv-fleet-twin"
+"""Compose project name (volumes are `usv-fleet-twin_fleet-secrets`, ...): `.env` sets it, as Compose v1 has no `name:` key."""
+HEARTBEAT = "/tmp/fleet-heartbeat"
+"""Each service container's heartbeat file (`services.transport.heartbeat`; the health check reads its age)."""
 ROUTER = "tcp/router:7447"
 SECRETS = "/run/fleet-secrets"
 """Where the `fleet-secrets` volume is mounted: the router's dictionary, `<identity>.cred` each, the API token."""
@@ -37,12 +43,17 @@ def compose_options(n_usv: int = 8, scenario: str = "complex") -> FleetOptions:
     )
 
 
-def _healthcheck(spec: ProcessSpec) -> dict:
-    test = ["CMD", "python", "-m", "services.fleet.health", spec.kind if spec.kind != "shore" else "shore"]
+HEALTH = HealthConfig()
+
+
+def _healthcheck(spec: ProcessSpec, k: int, cfg: HealthConfig = HEALTH) -> dict:
+    """Healthy while the process does its job (its heartbeat is fresh), not merely while it is connected; `k` staggers it."""
+    test = ["CMD", "python", "-m", "services.fleet.health", spec.kind]
     if spec.usv is not None:
         test.append(str(spec.usv))
-    test += ["--router", ROUTER]
-    return {"test": test, "interval": "10s", "timeout": "5s", "retries": 3, "start_period": "30s"}
+    test += ["--heartbeat", HEARTBEAT, "--max-age-s", f"{cfg.max_age_s:g}"]
+    interval = f"{cfg.interval_ms + k * cfg.stagger_ms}ms"
+    return {"test": test, "interval": interval, "timeout": "5s", "retries": cfg.retries, "start_period": f"{cfg.start_period_s}s"}
 
 
 def router_deploy_config(n_usv: int = 8, scenario: str = "complex") -> dict:
@@ -65,6 +76,7 @@ def render_compose(n_usv: int = 8, scenario: str = "complex", publish_host: str 
             "command": ["python", "-m", "services.fleet.acl", "--n-usv", str(n_usv), "--out", SECRETS],
             "volumes": [f"fleet-secrets:{SECRETS}"],
             "restart": "no",
+            "init": True,
         },
         "router": {
             "image": IMAGE,
@@ -73,16 +85,22 @@ def render_compose(n_usv: int = 8, scenario: str = "complex", publish_host: str 
             "volumes": [secrets, "fleet-data:/data"],
             "depends_on": ready(),
             "restart": "unless-stopped",
+            "init": True,
         },
     }
-    for spec in fleet_topology(opts):
+    for k, spec in enumerate(fleet_topology(opts)):
         svc: dict = {
             "image": IMAGE,
             "command": ["python", "-m", spec.module, *spec.args],
             "depends_on": {"router": {"condition": "service_started"}, **ready()},
             "restart": "unless-stopped" if spec.restart else "no",
-            "healthcheck": _healthcheck(spec),
-            "environment": {"OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1", "FLEET_ZENOH_CREDENTIALS": f"{SECRETS}/{spec.identity}.cred"},
+            "init": True,  # tini as PID 1: signals reach Python, exited health-check processes are reaped
+            "healthcheck": _healthcheck(spec, k),
+            "environment": {
+                "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1", "FLEET_ZENOH_CREDENTIALS": f"{SECRETS}/{spec.identity}.cred",
+                ENV_HEARTBEAT: HEARTBEAT,
+                ENV_PROCESS: spec.name,  # a Zenoh id naming the process: the trainer checks who published a recorded frame
+            },
             "volumes": [secrets],
         }
         if spec.kind == "sim":
@@ -94,10 +112,14 @@ def render_compose(n_usv: int = 8, scenario: str = "complex", publish_host: str 
     services["trainer"] = {  # reads shards from the volume; it never joins the Zenoh network
         "image": IMAGE,
         "profiles": ["train"],
-        "command": ["python", "-m", "services.fleet", "train", "--scenario", scenario, "--agent", "ggt", "--mixer", "qmix", "--shards", "/data"],
+        "command": [
+            "python", "-m", "services.fleet", "train", "--scenario", scenario, "--agent", "ggt", "--mixer", "qmix",
+            "--shards", "/data/fleet.mcap", "--out", "/data/train",
+        ],
         "volumes": ["fleet-data:/data", "./models:/app/models"],
+        "init": True,
     }
-    return {"name": "usv-fleet-twin", "services": services, "volumes": {"fleet-data": {}, "fleet-secrets": {}}}
+    return {"services": services, "volumes": {"fleet-data": {}, "fleet-secrets": {}}}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -36,7 +36,7 @@ from protocol import ProtocolError, decode, encode
 from protocol.clock import ClockGuard, ClockRules, Tick
 from protocol.keys import SENSOR_STREAMS, Keys
 from protocol.messages import Camera, Clock, Nav, Radar, Sonar
-from services.transport import DECISION_QOS, ZenohSettings, open_session
+from services.transport import DECISION_QOS, ZenohSettings, heartbeat, open_session
 
 log = logging.getLogger("perception")
 STREAM_TYPES = {"nav": Nav, "camera": Camera, "sonar": Sonar, "radar": Radar}
@@ -229,6 +229,7 @@ class PerceptionService:
         # Who published it rides with the frame (the recorder writes it; the trainer checks it).
         self._pub.put(encode(frame), source_info=zenoh.SourceInfo(self._pub.id, self._sn))
         self.counters["frames"] += 1
+        heartbeat()  # the container is healthy while frames go out (services.fleet.health)
 
 
 __all__ = ["PerceptionService", "PerceptionServiceConfig", "SENSOR_STREAMS"]

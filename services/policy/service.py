@@ -33,7 +33,7 @@ from protocol.messages import ActionFlag, EntityFrame, ShoreCommand
 from services.policy.bundle import DEFAULT_ROOT, BundleError, Registry
 from services.policy.decide import BaselinePolicy, Decider, DeciderConfig, LearnedPolicy, Policy
 from services.policy.onboard import OnboardReporter, mode_from_action_flags
-from services.transport import DECISION_QOS, ZenohSettings, open_session
+from services.transport import DECISION_QOS, ZenohSettings, heartbeat, open_session
 
 log = logging.getLogger("policy")
 BASELINE_PREFIX = "baseline:"
@@ -169,6 +169,7 @@ class PolicyService:
             self._sn += 1
             # Who published it rides with the action (the recorder writes it; the trainer checks it).
             self._pub_action.put(encode(action), source_info=zenoh.SourceInfo(self._pub_action.id, self._sn))
+            heartbeat()  # the container is healthy while it decides (services.fleet.health)
             if self.reporter is not None:
                 try:
                     self._report(frame, action)

@@ -37,6 +37,8 @@ class StationConfig:
     picture: PictureConfig = field(default_factory=PictureConfig)
     max_extrapolation_s: float = 2.0
     """How far the station's sim clock runs ahead of the last tick it heard (one decision step)."""
+    frame_ahead_s: float = 20.0
+    """A frame stamped this far ahead of the sim clock is a late one of the last episode (ten steps: never a live one)."""
     clock: ClockRules = field(default_factory=ClockRules)
     """Bounds of a legitimate sim clock (`protocol.clock`): a new episode starts the picture afresh, a forged tick is refused."""
 
@@ -119,6 +121,11 @@ class Station:
                 return
             if stamp_s is None or not math.isfinite(stamp_s):
                 stamp_s = self.clock.now(wall_s)
+            elif self.clock.from_clock and stamp_s > self.clock.now(wall_s) + self.config.frame_ahead_s:
+                # A late frame of the last episode: into the new episode's link it would hold the
+                # queue until sim time caught up with it, and every newer beacon would be dropped.
+                self._refuse("frame_from_last_episode", f"usv {usv} frame stamped {stamp_s:.0f} s, the sim clock is at {self.clock.now(wall_s):.0f} s")
+                return
             else:
                 self.clock.observe(stamp_s, wall_s, is_clock=False)
             self.frames_in += 1

@@ -49,7 +49,7 @@ from services.sim.recording import (
     scene_update,
     source_name,
 )
-from services.transport import DECISION_QOS, ZenohSettings, open_session
+from services.transport import DECISION_QOS, ZenohSettings, heartbeat, open_session
 
 log = logging.getLogger("sim")
 POLL_S = 0.002
@@ -240,6 +240,7 @@ class SimService:
         truth = sim.truth(0)
         self._put(self._pub_truth, encode(truth))
         self._put(self._pub_clock, encode(Clock(step=sim.step_index, stamp_s=t, episode=self.episode, done=done)))
+        heartbeat()  # the container is healthy while its clock advances (services.fleet.health)
         if self.recorder is not None:
             t_rec = self._record_time(t)
             self.recorder.write_json(SCENE_TOPIC, "foxglove.SceneUpdate", SCENE_UPDATE_SCHEMA, scene_update(truth, t_rec, self.scenario.usv_radius), t_rec)
