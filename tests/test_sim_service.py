@@ -91,6 +91,9 @@ def test_missing_actions_hit_the_deadline_and_failsafe(zenoh_router, run_name, t
         schemas = set()
         for schema, channel, message in reader.iter_messages():
             topics[channel.topic] = topics.get(channel.topic, 0) + 1
+            if channel.message_encoding == "protobuf":  # a Foxglove view: tests/test_recording_foxglove.py checks those
+                schemas.add(schema.name)
+                continue
             obj = json.loads(message.data)
             if schema is not None:
                 assert schema.encoding == "jsonschema" and channel.message_encoding == "json"

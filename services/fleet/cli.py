@@ -19,9 +19,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("services.policy.sim_cli", "run episodes of the batched simulator with a policy; print metrics, save plots"),
     "perception": ("services.perception.cli", "perception tools: pretrain the encoders, inspect frames"),
     "policy": ("services.policy.cli", "policy bundles: list, inspect, live swap and rollback on a running fleet"),
+    "explain": ("services.policy.explain", "why a vessel chose what it chose: re-run a recorded decision, draw its graph, attention, Q-values and shield"),
     "train": ("services.mixer_trainer.cli", "train a policy with centralised QMIX/VDN/IQL"),
     "eval": ("services.mixer_trainer.eval_cli", "evaluate a policy bundle or a classical baseline on held-out episodes"),
     "shore": ("services.shore_station.cli", "run the shore station alone (map + API) against a running fleet"),
+    "replay": ("services.shore_station.replay", "play a ./fleet up --record recording into the shore station's map and API (1x/10x/max, pause, seek; same or another link)"),
 }
 
 EPILOG = """\

@@ -31,6 +31,21 @@ def _die_with_parent() -> None:
     except OSError:
         pass
 
+
+def _child_setup(nice: int | None) -> Callable[[], None]:
+    """The child's pre-exec: die with the parent, then take its scheduling priority (`nice`; None = the parent's)."""
+
+    def setup() -> None:
+        _die_with_parent()
+        if nice is not None:
+            try:
+                os.setpriority(os.PRIO_PROCESS, 0, nice)
+            except OSError:
+                pass  # not permitted (no CAP_SYS_NICE): the child runs at the default; `Supervisor` says so
+
+    return setup
+
+
 RESTART_BACKOFF_S = (0.5, 1.0, 2.0, 4.0, 8.0)
 """Delays before restart 1, 2, 3, ...; a child that stayed up for `HEALTHY_S` resets it."""
 HEALTHY_S = 20.0
@@ -108,6 +123,7 @@ class Supervisor:
         env: dict[str, str] | None = None,
         on_event: Callable[[str], None] = print,
         child_env: Callable[[ProcessSpec], dict[str, str]] | None = None,
+        nice: dict[str, int] | None = None,
     ) -> None:
         self.children = {s.name: Child(s) for s in specs}
         self.python = python
@@ -119,6 +135,8 @@ class Supervisor:
         self.on_event = on_event
         self.child_env = child_env
         """Extra variables per child (its own credentials file: each process gets only its own)."""
+        self.nice = dict(nice or {})
+        """Scheduling priority per process kind (`ProcessSpec.kind` -> nice); a kind not named keeps the supervisor's."""
         self.stopping = threading.Event()
         self.events: list[tuple[float, str, str]] = []
         self._lock = threading.Lock()
@@ -135,8 +153,13 @@ class Supervisor:
         read_fd, write_fd = os.pipe()
         try:
             child.proc = subprocess.Popen(
-                child.spec.argv(self.python), stdout=write_fd, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                env=env, start_new_session=True, preexec_fn=_die_with_parent,
+                child.spec.argv(self.python),
+                stdout=write_fd,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                env=env,
+                start_new_session=True,
+                preexec_fn=_child_setup(self.nice.get(child.spec.kind)),
             )
         except BaseException:
             os.close(read_fd)
@@ -160,7 +183,10 @@ class Supervisor:
             if other.proc is None and other.spec.usv == usv and other.spec.kind != "router" and not other.suspended:
                 if other.next_start_at > now + DEPENDENT_START_S:
                     other.next_start_at = now + DEPENDENT_START_S
-                    self._event(other.spec.name, f"router-{usv} is back: restarting in {DEPENDENT_START_S:.1f} s, back-off reset")
+                    self._event(
+                        other.spec.name,
+                        f"router-{usv} is back: restarting in {DEPENDENT_START_S:.1f} s, back-off reset",
+                    )
                 other.restarts_in_row = 0
 
     def _event(self, name: str, what: str) -> None:
@@ -194,7 +220,9 @@ class Supervisor:
             child.restarts_in_row += 1
             child.restarts += 1
             child.next_start_at = now + delay
-            self._event(child.spec.name, f"exited with code {code}; restarting in {delay:.1f} s (restart #{child.restarts})")
+            self._event(
+                child.spec.name, f"exited with code {code}; restarting in {delay:.1f} s (restart #{child.restarts})"
+            )
         return ended
 
     def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
@@ -255,6 +283,10 @@ class Supervisor:
 
     def summary(self) -> dict[str, dict]:
         return {
-            name: {"restarts": c.restarts, "exit_codes": c.exit_codes, "running": c.proc is not None and c.proc.poll() is None}
+            name: {
+                "restarts": c.restarts,
+                "exit_codes": c.exit_codes,
+                "running": c.proc is not None and c.proc.poll() is None,
+            }
             for name, c in self.children.items()
         }

@@ -5,5 +5,6 @@ Public seam: `decide.Decider` (frame → `Action`, with failsafe, shore commands
 `bundle.Registry` (versioned policy bundles in `models/`), `baselines.make_policy` (classical
 planners), `onboard.OnboardReporter` (the vessel side of the shore link), and the service
 (`python -m services.policy --usv I`): it hears `usv/<I>/entities` and `shore/cmd/<I>`, puts
-`usv/<I>/action`, `usv/<I>/beacon`, `usv/<I>/status`. `sim_cli.py` is `./fleet sim`.
+`usv/<I>/action`, `usv/<I>/beacon`, `usv/<I>/status`. `sim_cli.py` is `./fleet sim`; `explain.py` is
+`./fleet explain` (a recorded decision re-run and drawn).
 """

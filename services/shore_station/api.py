@@ -13,6 +13,8 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import socket
+import threading
 import time
 from collections.abc import Callable
 from typing import Annotated, Any
@@ -30,6 +32,7 @@ from services.shore_station.schemas import (
     CommandIn,
     CommandOut,
     CoverageOut,
+    CoverageStepsOut,
     ErrorOut,
     FaultIn,
     FaultOut,
@@ -39,6 +42,9 @@ from services.shore_station.schemas import (
     LinkOut,
     LinkParamsOut,
     ProcessOut,
+    ReplayOut,
+    ReplaySeekIn,
+    ReplaySpeedIn,
     VesselLinkOut,
     VesselOut,
 )
@@ -176,6 +182,60 @@ def post_fault(usv: UsvPath, body: FaultIn, station: StationDep, wall: WallDep) 
     return FaultOut(usv=usv, at_s=ev.at_s, direction=ev.direction, set=ev.set, cut_s=ev.cut_s, restore=ev.restore)
 
 
+coverage = APIRouter(prefix="/coverage", tags=["coverage"])
+
+
+@coverage.get("/steps", response_model=CoverageStepsOut, summary="The shore's coverage estimate at every sim step heard")
+def get_coverage_steps(station: StationDep, episode: int | None = None) -> CoverageStepsOut:
+    rows = station.coverage_steps()
+    return CoverageStepsOut(steps=[r for r in rows if episode is None or r["episode"] == episode])
+
+
+replay_routes = APIRouter(prefix="/replay", tags=["replay"])
+"""Only in `./fleet replay`: the player (`services.shore_station.replay.ReplayPlayer`) is `app.state.replay`."""
+
+
+def get_replay(request: Request):
+    return request.app.state.replay
+
+
+ReplayDep = Annotated[Any, Depends(get_replay)]
+BAD_SEEK = {422: {"description": "outside the recording, or not a valid seek"}}
+
+
+@replay_routes.get("", response_model=ReplayOut, summary="Where the replay is")
+def get_replay_state(player: ReplayDep) -> ReplayOut:
+    return ReplayOut(**player.state())
+
+
+@replay_routes.post("/pause", response_model=ReplayOut, responses=NEEDS_TOKEN, dependencies=WriteAccess, summary="Pause the replay")
+def post_pause(player: ReplayDep) -> ReplayOut:
+    return ReplayOut(**player.pause())
+
+
+@replay_routes.post("/resume", response_model=ReplayOut, responses=NEEDS_TOKEN, dependencies=WriteAccess, summary="Resume the replay")
+def post_resume(player: ReplayDep) -> ReplayOut:
+    return ReplayOut(**player.resume())
+
+
+@replay_routes.post("/seek", response_model=ReplayOut, responses={**NEEDS_TOKEN, **BAD_BODY, **BAD_SEEK}, dependencies=WriteAccess,
+             summary="Jump to a replay time or to an episode's step (the picture is rebuilt from the recording)")  # fmt: skip
+def post_seek(body: ReplaySeekIn, player: ReplayDep) -> ReplayOut:
+    try:
+        return ReplayOut(**player.seek(t_s=body.t_s, episode=body.episode, step=body.step))
+    except ValueError as exc:
+        raise _unprocessable(str(exc)) from exc
+
+
+@replay_routes.post("/speed", response_model=ReplayOut, responses={**NEEDS_TOKEN, **BAD_BODY}, dependencies=WriteAccess,
+             summary="Play at 1x, 10x or as fast as possible (max)")  # fmt: skip
+def post_speed(body: ReplaySpeedIn, player: ReplayDep) -> ReplayOut:
+    try:
+        return ReplayOut(**player.set_speed(body.speed))
+    except ValueError as exc:
+        raise _unprocessable(str(exc)) from exc
+
+
 health = APIRouter(prefix="/health", tags=["health"])
 
 
@@ -213,8 +273,11 @@ def create_app(
     wall: Callable[[], float] = time.monotonic,
     zenoh_ok: Callable[[], bool] = lambda: False,
     map_url: str | None = None,
+    replay: Any = None,
 ) -> FastAPI:
-    """The shore API over `station`, guarded by `gate`; `wall` is the clock the station's sim clock is driven by."""
+    """The shore API over `station`, guarded by `gate`; `wall` is the clock the station's sim clock is driven by.
+
+    `replay`: the player of `./fleet replay`, which adds the `/replay` routes."""
     # FastAPIOffline serves the Swagger/ReDoc assets from the package: /docs works with no internet.
     app = FastAPIOffline(
         title="USV fleet shore station",
@@ -234,7 +297,11 @@ def create_app(
     app.include_router(fleet, dependencies=reads)
     app.include_router(vessels, dependencies=reads)
     app.include_router(link, dependencies=reads)
+    app.include_router(coverage, dependencies=reads)
     app.include_router(health, dependencies=reads)
+    if replay is not None:
+        app.state.replay = replay
+        app.include_router(replay_routes, dependencies=reads)
 
     @app.middleware("http")
     async def check_host(request: Request, call_next):
@@ -257,6 +324,25 @@ def create_app(
         return JSONResponse({"detail": f"internal error ({type(exc).__name__}); counted in GET /health"}, status_code=500)
 
     return _Contained(app)
+
+
+def serve_in_thread(app: Any, host: str, port: int) -> tuple[Any, threading.Thread, str]:
+    """Serve `app` with uvicorn on (host, port) from a daemon thread: (server, thread, URL); OSError if the port is taken.
+
+    Set `server.should_exit = True` and join the thread to stop it."""
+    import uvicorn
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind((host, port))
+    bound, bound_port = sock.getsockname()[:2]
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="off", access_log=False))
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 10
+    while not server.started and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return server, thread, f"http://{bound}:{bound_port}"
 
 
 class _Contained:

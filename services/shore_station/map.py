@@ -67,6 +67,13 @@ new MutationObserver(() => {
 
 COMMAND_BUTTONS = {"Hold": "hold", "Resume": "resume", "Return": "return"}
 """Button label -> `Station.command` name."""
+REPLAY_BUTTONS = ("Pause", "Resume")
+REPLAY_SPEEDS = {"1x": "1", "10x": "10", "max": "max"}
+"""Speed menu label -> `ReplayPlayer.set_speed` value."""
+
+
+def _speed_label(speed: float) -> str:
+    return next((label for label, v in REPLAY_SPEEDS.items() if v == ("max" if math.isinf(speed) else f"{speed:g}")), "10x")
 
 
 @dataclass(frozen=True)
@@ -217,6 +224,7 @@ class ShoreMap:
         self._episode = station.episode
         self._shown: dict[int, tuple] = {}
         self._fix_shown: dict[int, float | None] = {}
+        self._replay = None
         self._build_scene()
         self._build_gui()
 
@@ -322,6 +330,33 @@ class ShoreMap:
             self.md_cmd = g.add_markdown("")
         with g.add_folder("Alarms (newest first)"):
             self.html_alarms = g.add_html("")
+
+    def add_replay_controls(self, player) -> None:
+        """The `./fleet replay` panel, at the top: pause / resume, speed, seek to an episode's step.
+
+        `player` is the replay's `services.shore_station.replay.ReplayPlayer` (pause, resume,
+        set_speed, seek, describe); its calls run in viser's thread, the player locks itself."""
+        g = self.server.gui
+        self._replay = player
+        with g.add_folder("Replay", order=-1.0):
+            self.md_replay = g.add_markdown(player.describe())
+            play = g.add_button_group("Play", REPLAY_BUTTONS)
+            play.on_click(lambda e: player.pause() if e.target.value == "Pause" else player.resume())
+            speed = g.add_dropdown("Speed", tuple(REPLAY_SPEEDS), initial_value=_speed_label(player.speed))
+            speed.on_update(lambda _e: player.set_speed(REPLAY_SPEEDS[speed.value]))
+            episode = g.add_number("Episode", 0, min=0, step=1)
+            step = g.add_number("Step", 0, min=0, step=1)
+            seek = g.add_button("Seek to episode / step")
+            self.md_seek = g.add_markdown("")
+            seek.on_click(lambda _e: self._seek(int(episode.value), int(step.value)))
+
+    def _seek(self, episode: int, step: int) -> None:
+        try:
+            self._replay.seek(episode=episode, step=step)
+            self.md_seek.content = f"at episode {episode} step {step}"
+        except ValueError as exc:
+            self.md_seek.content = html.escape(str(exc))
+        self._last_scene = -math.inf
 
     def select(self, usv: int) -> None:
         """Make `usv` the vessel the command buttons act on (a click on its hull)."""
@@ -443,6 +478,8 @@ class ShoreMap:
         sel = next((v for v in views if v.usv == self.selected), None)
         self.md_detail.content = "" if sel is None else vessel_detail_md(sel, procs.get(sel.usv, {}))
         self.html_alarms.content = alarms_html(list(self.alarms.entries))
+        if self._replay is not None:
+            self.md_replay.content = self._replay.describe()
 
 
 # ---------------------------------------------------------------- panel text (pure)

@@ -147,6 +147,8 @@ class FleetPicture:
         self._cov = CoverageGrid(c.harbour_w_m, c.harbour_h_m, c.cell_m, c.swath_radius_m)
         self.rows, self.cols = self._cov.shape
         self.grid = np.zeros((self.rows, self.cols), dtype=bool)
+        self.covered_at_s = np.full((self.rows, self.cols), np.inf)
+        """(rows, cols) sim time each cell was first swept by a beacon that had arrived (inf: not yet); `coverage_at`."""
         self.tracks: dict[int, _Track] = {}
         self.truth: Truth | None = None
         self.last_error: str | None = None
@@ -194,17 +196,17 @@ class FleetPicture:
         tr.seen.append(t_fix)
         tr.counters.received += 1
         if tr.fix is None:
-            self._sweep(None, (b.x, b.y))
+            self._sweep(None, (b.x, b.y), t_rx)
         elif t_fix > tr.fix_s:
             gap = int(round((t_fix - tr.fix_s) / BEACON_PERIOD_S)) - 1
             tr.counters.lost += max(0, gap)
             joined = t_fix - tr.fix_s <= self.config.trail_gap_s
-            self._sweep((tr.fix.x, tr.fix.y) if joined else None, (b.x, b.y))
+            self._sweep((tr.fix.x, tr.fix.y) if joined else None, (b.x, b.y), t_rx)
         else:
             # A late frame filling a gap already counted lost: it was reordered, not lost.
             tr.counters.lost = max(0, tr.counters.lost - 1)
             tr.counters.reordered += 1
-            self._sweep(None, (b.x, b.y))
+            self._sweep(None, (b.x, b.y), t_rx)
             return
         tr.fix, tr.fix_s, tr.rx_s = b, t_fix, t_rx
         tr.trail.append((t_fix, b.x, b.y))
@@ -212,7 +214,7 @@ class FleetPicture:
     def on_truth(self, truth: Truth) -> None:
         self.truth = truth
 
-    def _sweep(self, a: tuple[float, float] | None, b: tuple[float, float]) -> None:
+    def _sweep(self, a: tuple[float, float] | None, b: tuple[float, float], t_rx: float) -> None:
         c = self.config
         if a is None:
             points = [b]
@@ -222,6 +224,8 @@ class FleetPicture:
         for px, py in points:
             rows, cols, covered = self._cov.disc(px, py)
             self.grid[rows, cols] |= covered
+            at = self.covered_at_s[rows, cols]
+            at[covered] = np.minimum(at[covered], t_rx)
 
     # ---------------------------------------------------------------- output
     def vessel(self, usv: int, t_s: float, with_trail: bool = False) -> VesselView:
@@ -268,6 +272,13 @@ class FleetPicture:
 
     def vessels(self, t_s: float, with_trail: bool = False) -> list[VesselView]:
         return [self.vessel(u, t_s, with_trail) for u in sorted(self.tracks)]
+
+    def coverage_at(self, t_s: float) -> int:
+        """Cells covered by the beacons that had arrived by sim time `t_s`: the shore's estimate as of then.
+
+        Depends only on which beacons arrived when, not on when the station got round to them, so a
+        replay of the same frames gives the same number for every step (docs/replay.md)."""
+        return int((self.covered_at_s <= t_s).sum())
 
     def coverage(self) -> CoverageView:
         covered = int(self.grid.sum())

@@ -257,3 +257,70 @@ class HealthOut(BaseModel):
 
 class ErrorOut(BaseModel):
     detail: str
+
+
+class CoverageStepOut(BaseModel):
+    """The shore's coverage estimate at one sim step: cells swept by the beacons that had arrived by then."""
+
+    episode: int = Field(description="the sim's episode number")
+    step: int
+    t_s: float = Field(description="the step's sim time")
+    cells_covered: int
+    cells: int
+    rate: float
+
+
+class CoverageStepsOut(BaseModel):
+    steps: list[CoverageStepOut] = Field(description="oldest first: the finished episodes kept, then the current one "
+                                         "(its latest step may still grow as that step's beacons arrive)")
+
+
+class ReplayOut(BaseModel):
+    """Where a replay is (`./fleet replay`)."""
+
+    recording: str
+    t_s: float = Field(description="replay time: the recording's sim time with its episodes laid end to end")
+    end_s: float
+    episode: int | None = Field(description="sim episode of the last tick played")
+    step: int | None = Field(description="sim step of the last tick played")
+    speed: float | Literal["max"] = Field(description="sim seconds per wall second")
+    paused: bool
+    finished: bool
+    events_fed: int
+    events: int
+    seeks: int
+
+
+SEEK_ONE_WAY = {
+    "anyOf": [
+        {"required": ["t_s"], "not": {"anyOf": [{"required": ["step"]}, {"required": ["episode"]}]}},
+        {"required": ["step"], "not": {"required": ["t_s"]}},
+    ]
+}
+"""A seek names a replay time or a step (of an episode), never both: in the schema, as `DOES_SOMETHING` does for faults."""
+
+
+class ReplaySeekIn(BaseModel):
+    """Where to go: replay time `t_s`, or the tick of `step` in `episode` (default the recording's first)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra=SEEK_ONE_WAY)
+
+    t_s: float = Field(default=None, ge=0.0, le=1e9, allow_inf_nan=False)
+    episode: WholeNumber = Field(default=None, ge=0, le=2**31)
+    step: WholeNumber = Field(default=None, ge=0, le=2**31)
+
+    @model_validator(mode="after")
+    def _somewhere(self) -> ReplaySeekIn:
+        if self.t_s is None and self.step is None:
+            raise ValueError("seek needs 't_s' (replay seconds) or 'step' (and 'episode')")
+        if self.t_s is not None and (self.step is not None or self.episode is not None):
+            raise ValueError("seek to 't_s' or to 'episode'/'step', not both")
+        return self
+
+
+class ReplaySpeedIn(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    speed: Literal["1", "10", "max"] | Annotated[float, Field(gt=0.0, le=1e6, allow_inf_nan=False)] = Field(
+        description="1, 10 or max (as fast as possible), or sim seconds per wall second"
+    )

@@ -14,6 +14,8 @@ import threading
 from collections import Counter, deque
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from protocol.clock import ClockGuard, ClockRules, Tick
 from protocol.codec import encode
 from protocol.messages import Clock, Command, ShoreCommand, Truth
@@ -41,6 +43,8 @@ class StationConfig:
     """A frame stamped this far ahead of the sim clock is a late one of the last episode (ten steps: never a live one)."""
     clock: ClockRules = field(default_factory=ClockRules)
     """Bounds of a legitimate sim clock (`protocol.clock`): a new episode starts the picture afresh, a forged tick is refused."""
+    coverage_episodes_kept: int = 20
+    """Finished episodes whose per-step coverage estimate `coverage_steps` keeps (400 small rows each at most)."""
 
 
 class SimClock:
@@ -82,8 +86,17 @@ class Station:
     """Links + picture + clock + command counter behind one lock."""
 
     def __init__(self, config: StationConfig | None = None) -> None:
-        self.config = c = config or StationConfig()
+        self.config = config or StationConfig()
         self.lock = threading.RLock()
+        self._fresh()
+
+    def reset(self) -> None:
+        """Forget everything heard, as if just started (a replay seeking backwards); the lock and config stay."""
+        with self.lock:
+            self._fresh()
+
+    def _fresh(self) -> None:
+        c = self.config
         self.clock = SimClock(c.max_extrapolation_s)
         self.links = LinkBank(c.n_usv, c.link, c.seed)
         self.picture = FleetPicture(c.picture, c.n_usv)
@@ -101,6 +114,10 @@ class Station:
         # Twin infrastructure view (not radio): fleet processes' liveliness and injected faults.
         self.processes: dict[tuple[str, int], dict] = {}
         self.fault_events: deque[dict] = deque(maxlen=200)
+        self.ticks: list[tuple[int, int, float]] = []
+        """(sim episode, step, stamp_s) of every tick accepted since the picture last started afresh."""
+        self.coverage_log: deque[dict] = deque(maxlen=c.coverage_episodes_kept * 401)
+        """Per-step coverage estimates of finished episodes (`coverage_steps`)."""
 
     @property
     def n_usv(self) -> int:
@@ -142,6 +159,7 @@ class Station:
             if verdict in (Tick.NEW_EPISODE, Tick.RESYNC):
                 self._new_episode()
             self.clock.observe(clock.stamp_s, wall_s, is_clock=True)
+            self.ticks.append((int(clock.episode), int(clock.step), float(clock.stamp_s)))
             return verdict
 
     def on_truth(self, truth: Truth, wall_s: float) -> bool:
@@ -184,6 +202,7 @@ class Station:
             self.fault_events.append(event)
 
     def _new_episode(self) -> None:
+        self._close_coverage_log()
         self.episode += 1
         self.clock = SimClock(self.config.max_extrapolation_s)
         self.picture = FleetPicture(self.config.picture, self.config.n_usv)
@@ -192,6 +211,36 @@ class Station:
         for u, vl in old.links.items():  # faults set by the operator outlive the episode
             for name in ("up", "down"):
                 getattr(self.links.link(u), name).params = getattr(vl, name).params
+
+    def _close_coverage_log(self) -> None:
+        """Log the ending picture's per-step coverage, after what its links had delivered by its last tick.
+
+        That flush only touches the links and picture about to be dropped, so the new episode is as
+        before; it makes the log independent of how often the loop happened to poll."""
+        if self.ticks:
+            last_s = max(t for _, _, t in self.ticks)
+            for usv, vl in self.links.links.items():
+                for d in vl.up.poll(last_s):
+                    self.picture.on_frame(usv, d.arrive_s, d.frame)
+        self.coverage_log.extend(self._coverage_rows())
+        self.ticks = []
+
+    def _coverage_rows(self) -> list[dict]:
+        cells = int(self.picture.grid.size)
+        at = np.sort(self.picture.covered_at_s, axis=None)
+        rows = []
+        for episode, step, stamp_s in self.ticks:
+            n = int(np.searchsorted(at, stamp_s, side="right"))
+            rows.append({"episode": episode, "step": step, "t_s": stamp_s, "cells_covered": n, "cells": cells, "rate": n / cells})
+        return rows
+
+    def coverage_steps(self) -> list[dict]:
+        """The shore's coverage estimate at every sim step heard, oldest first: finished episodes, then this one.
+
+        A step's row counts the cells swept by beacons that had arrived by that step's sim time
+        (`FleetPicture.coverage_at`); this episode's latest step may still grow as its frames arrive."""
+        with self.lock:
+            return [*self.coverage_log, *self._coverage_rows()]
 
     # ---------------------------------------------------------------- loop
     def tick(self, wall_s: float) -> list[tuple[int, bytes]]:

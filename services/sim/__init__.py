@@ -13,6 +13,7 @@ metrics.py    synergy, path efficiency (docs/metrics.md)
 core.py       BatchedSim: the batched core every other part uses
 env.py        PettingZoo ParallelEnv over one world
 lockstep.py   the service's tick logic: action book and failsafe, injected sensor faults
-recording.py  MCAP recording with JSON schemas and Foxglove views
+recording.py  MCAP recording: our channels with JSON schemas, plus the Foxglove views (docs/recording.md)
+foxglove.py   the Foxglove views in Foxglove's published protobuf schemas; local metres -> latitude/longitude
 service.py    Zenoh wiring (`python -m services.sim`); `./fleet sim` is services/policy/sim_cli.py
 """

@@ -29,6 +29,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=1, help="episodes to run (0 = until stopped)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--record", default=None, metavar="FILE.mcap", help="record every channel to MCAP")
+    p.add_argument("--record-no-images", action="store_true",
+                   help="with --record: leave the Foxglove camera images out (a lighter recording; docs/recording.md)")
     return p
 
 
@@ -45,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     cfg = SimServiceConfig(
         run=args.run, mode=args.mode, rate=args.rate, deadline_s=args.deadline_s,
-        episodes=args.episodes, seed=args.seed, record=args.record,
+        episodes=args.episodes, seed=args.seed, record=args.record, record_images=not args.record_no_images,
         fleet_wait_s=args.fleet_wait_s, wait_for_lost=args.wait_for_lost,
     )
     stop = threading.Event()

@@ -37,6 +37,15 @@ class ScenarioConfig:
     done_coverage: float = 0.99
     """Coverage rate at which an episode terminates early (task complete)."""
 
+    # --- geodetic origin (where the local frame's (0, 0) lies on Earth, for maps) ----------
+    geo_origin_lat_deg: float = 63.434322
+    """WGS-84 latitude of local (0, 0): Trondheim harbour at the Ravnkloa-Brattøra crossing, NTNU's
+    autonomous-ferry test water (a real harbour where USVs are trialled); the harbour itself is synthetic."""
+    geo_origin_lon_deg: float = 10.392677
+    """WGS-84 longitude of local (0, 0), degrees east (with `geo_origin_lat_deg`)."""
+    geo_origin_alt_m: float = 0.0
+    """Altitude of local (0, 0) above the WGS-84 ellipsoid, metres: the sea surface, to a few tens of metres."""
+
     # --- fleet ----------------------------------------------------------------------------
     n_usv: int = 4
     """Vessels in the fleet."""
@@ -214,6 +223,12 @@ class ScenarioConfig:
             problems.append(f"submerged_motion={self.submerged_motion!r} must be one of {SUBMERGED_MOTIONS}")
         if self.obstacle_drift_max < 0 or self.submerged_drift_max < 0 or self.surface_current_factor < 0:
             problems.append("obstacle_drift_max, submerged_drift_max and surface_current_factor must be >= 0")
+        if not -89.0 <= self.geo_origin_lat_deg <= 89.0:  # the local tangent plane degenerates at the poles
+            problems.append(f"geo_origin_lat_deg={self.geo_origin_lat_deg} must be in [-89, 89] degrees")
+        if not -180.0 <= self.geo_origin_lon_deg <= 180.0:
+            problems.append(f"geo_origin_lon_deg={self.geo_origin_lon_deg} must be in [-180, 180] degrees")
+        if not -500.0 <= self.geo_origin_alt_m <= 9000.0:
+            problems.append(f"geo_origin_alt_m={self.geo_origin_alt_m} must be in [-500, 9000] metres")
         if problems:
             raise ValueError(f"scenario {self.name!r}: " + "; ".join(problems))
 

@@ -1,43 +1,60 @@
-"""MCAP recording of a fleet run: every bus sample as JSON with its schema, plus Foxglove views.
+"""MCAP recording of a fleet run: every bus sample as JSON with its schema, plus Foxglove-native views.
 
 Fleet messages (binary frames of `protocol.codec`) are written as `json` with their
 `jsonschema` (`protocol.codec.json_schema` / `to_json`), one channel per key; JSON payloads
-(fault events) go schemaless; anything else (bit-packed beacons) raw. The world also goes out
-as `foxglove.SceneUpdate` on `/foxglove/scene` (vessels, obstacles, in frame `map`) and the
-coverage as `foxglove.Grid` on `/foxglove/coverage`, and the
-mixer's global state on `sim/state`, so a recording opens meaningfully in Foxglove and
-carries what a trainer needs.
+(fault events) go schemaless; anything else (bit-packed beacons) raw. These channels are the
+training input and stay as they are. Beside them go views in Foxglove's published schemas
+(`foxglove-schemas-protobuf`, schema encoding `protobuf`, so Foxglove opens them natively): the
+world as `foxglove.SceneUpdate` on `/foxglove/scene` and the coverage as `foxglove.Grid` on
+`/foxglove/coverage` (written by the sim), and, made here from what the bus carries
+(`services.sim.foxglove.FoxgloveViews`), per vessel its camera image, sonar point cloud in the
+hull frame, map -> hull transform, `LocationFix` of the vessel and of its beacon as the shore
+hears it, and entity tokens, plus `/foxglove/log` for service events and faults. The mixer's
+global state goes on `sim/state`. Channel list: docs/recording.md.
 
 Every channel says who published its messages: channel metadata `source` (`SOURCE_KEY`) is
 the fleet process named by the sample's Zenoh source id (`sim`, `perception-3`, `policy-3`,
 see `services.transport.process_zid`), `unknown` for an id that names no fleet process, `none`
 for a sample without source info; `zid` holds the raw id. A topic heard from two publishers
-gets two channels, so a forged sample never hides among the real ones. What the recorder
-writes itself (`sim/applied`, `sim/state`, the Foxglove views) is `source` `sim`.
+gets two channels, so a forged sample never hides among the real ones; a view carries the
+`source` of the sample it was made from, and per-vessel views are made only from the process
+that owns the key. What the recorder writes itself (`sim/applied`, `sim/state`, the scene,
+coverage and log) is `source` `sim`.
 """
 
 from __future__ import annotations
 
-import base64
 import json
-import math
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+from foxglove_schemas_protobuf.Grid_pb2 import Grid
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from google.protobuf.message import Message
 from mcap.writer import Writer
 
 from protocol.codec import REGISTRY, decode, json_schema, peek, to_json
 from protocol.errors import ProtocolError
-from protocol.messages import Truth
+from services.sim.config import ScenarioConfig
+from services.sim.foxglove import (
+    LOG_TOPIC,
+    SCHEMA_ENCODING,
+    FoxgloveConfig,
+    FoxgloveViews,
+    View,
+    coverage_grid,
+    scene_update,
+    schema_data,
+)
 from services.transport import parse_process_zid
+
+__all__ = ["McapRecorder", "coverage_grid", "record_time_s", "scene_update", "source_name"]
 
 MAX_RAW_BYTES = 1024
 """Bit-packed beacons and status frames are <= 100 B; anything bigger that is not a fleet frame is junk."""
 SCENE_TOPIC = "/foxglove/scene"
 COVERAGE_TOPIC = "/foxglove/coverage"
 STATE_TOPIC = "sim/state"
-MAP_FRAME = "map"
 SOURCE_KEY = "source"
 """Channel metadata key: the fleet process that published the channel's messages."""
 ZID_KEY = "zid"
@@ -48,58 +65,10 @@ NO_SOURCE = "none"
 UNKNOWN_SOURCE = "unknown"
 """`source` of samples whose Zenoh id names no fleet process."""
 
-_VEC3 = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
-_QUAT = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
-_COLOR = {"type": "object", "properties": {k: {"type": "number"} for k in "rgba"}}
-_POSE = {"type": "object", "properties": {"position": _VEC3, "orientation": _QUAT}}
-_TIME = {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
-_PRIM = {"type": "object", "properties": {"pose": _POSE, "size": _VEC3, "color": _COLOR}}
-SCENE_UPDATE_SCHEMA: dict[str, Any] = {
-    "title": "foxglove.SceneUpdate",
-    "description": "An update to the entities displayed in a 3D scene (subset of Foxglove's schema that we fill).",
-    "type": "object",
-    "properties": {
-        "deletions": {"type": "array", "items": {"type": "object"}},
-        "entities": {
-            "type": "array",
-            "items": {
-                "type": "object",
-                "properties": {
-                    "timestamp": _TIME,
-                    "frame_id": {"type": "string"},
-                    "id": {"type": "string"},
-                    "lifetime": _TIME,
-                    "frame_locked": {"type": "boolean"},
-                    "metadata": {"type": "array", "items": {"type": "object"}},
-                    "arrows": {"type": "array", "items": {"type": "object"}},
-                    "cubes": {"type": "array", "items": _PRIM},
-                    "spheres": {"type": "array", "items": _PRIM},
-                    "cylinders": {"type": "array", "items": _PRIM},
-                    "lines": {"type": "array", "items": {"type": "object"}},
-                    "triangles": {"type": "array", "items": {"type": "object"}},
-                    "texts": {"type": "array", "items": {"type": "object"}},
-                    "models": {"type": "array", "items": {"type": "object"}},
-                },
-            },
-        },
-    },
-}
-GRID_SCHEMA: dict[str, Any] = {
-    "title": "foxglove.Grid",
-    "description": "A 2D grid of data (Foxglove's schema; the coverage grid, 1 = covered).",
-    "type": "object",
-    "properties": {
-        "timestamp": _TIME,
-        "frame_id": {"type": "string"},
-        "pose": _POSE,
-        "column_count": {"type": "integer"},
-        "cell_size": {"type": "object", "properties": {"x": {"type": "number"}, "y": {"type": "number"}}},
-        "row_stride": {"type": "integer"},
-        "cell_stride": {"type": "integer"},
-        "fields": {"type": "array", "items": {"type": "object", "properties": {"name": {"type": "string"}, "offset": {"type": "integer"}, "type": {"type": "integer"}}}},
-        "data": {"type": "string", "contentEncoding": "base64"},
-    },
-}
+SCENE_UPDATE_SCHEMA = SceneUpdate
+"""The scene's schema: Foxglove's published `foxglove.SceneUpdate` (the channel is protobuf-encoded)."""
+GRID_SCHEMA = Grid
+"""The coverage's schema: Foxglove's published `foxglove.Grid`."""
 APPLIED_TOPIC = "sim/applied"
 APPLIED_SCHEMA: dict[str, Any] = {
     "title": "usv_fleet.applied_commands",
@@ -130,66 +99,34 @@ def source_name(zid: str) -> str:
     return parse_process_zid(zid) or UNKNOWN_SOURCE
 
 
-def _time(t_s: float) -> dict[str, int]:
-    sec = int(math.floor(t_s))
-    return {"sec": sec, "nsec": int(round((t_s - sec) * 1e9)) % 1_000_000_000}
+def record_time_s(scenario: ScenarioConfig, episode: int, t_s: float) -> float:
+    """Recording time of sim time `t_s` in `episode`: episodes laid end to end (one spare step between), so the log never runs backwards."""
+    return episode * episode_length_s(scenario) + t_s
 
 
-def _quat_z(yaw: float) -> dict[str, float]:
-    return {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2), "w": math.cos(yaw / 2)}
-
-
-def _entity(t_s: float, ident: str, **prims: list) -> dict[str, Any]:
-    base = {k: [] for k in ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models")}
-    base.update(prims)
-    return {
-        "timestamp": _time(t_s), "frame_id": MAP_FRAME, "id": ident, "lifetime": {"sec": 0, "nsec": 0},
-        "frame_locked": False, "metadata": [], **base,
-    }
-
-
-def scene_update(truth: Truth, t_s: float, usv_radius: float = 2.0) -> dict[str, Any]:
-    """Foxglove SceneUpdate of the world: a cube + label per vessel, a cylinder per obstacle."""
-    entities = []
-    for i, (x, y, hdg, *_rest) in enumerate(np.asarray(truth.usv, dtype=float)):
-        pose = {"position": {"x": x, "y": y, "z": 0.5}, "orientation": _quat_z(hdg)}
-        cube = {"pose": pose, "size": {"x": 2 * usv_radius, "y": usv_radius, "z": 1.0}, "color": {"r": 0.95, "g": 0.95, "b": 1.0, "a": 1.0}}
-        text = {
-            "pose": {"position": {"x": x, "y": y, "z": 3.0}, "orientation": _quat_z(0.0)}, "billboard": True,
-            "font_size": 14.0, "scale_invariant": True, "color": {"r": 1, "g": 1, "b": 1, "a": 1}, "text": f"usv {i}",
-        }
-        entities.append(_entity(t_s, f"usv/{i}", cubes=[cube], texts=[text]))
-    cyl = []
-    for x, y, r, _vx, _vy, sub in np.asarray(truth.obstacles, dtype=float):
-        colour = {"r": 0.4, "g": 0.3, "b": 0.8, "a": 0.5} if sub else {"r": 0.6, "g": 0.35, "b": 0.15, "a": 0.9}
-        z = -1.5 if sub else 0.5
-        cyl.append({
-            "pose": {"position": {"x": x, "y": y, "z": z}, "orientation": _quat_z(0.0)},
-            "size": {"x": 2 * r, "y": 2 * r, "z": 1.0}, "bottom_scale": 1.0, "top_scale": 1.0, "color": colour,
-        })
-    entities.append(_entity(t_s, "obstacles", cylinders=cyl))
-    return {"deletions": [], "entities": entities}
-
-
-def coverage_grid(truth: Truth, t_s: float, cell_m: float) -> dict[str, Any]:
-    """Foxglove Grid of the coverage (row 0 = south, column 0 = west; one uint8 per cell)."""
-    cov = np.ascontiguousarray(truth.coverage, dtype=np.uint8)
-    rows, cols = cov.shape
-    return {
-        "timestamp": _time(t_s), "frame_id": MAP_FRAME,
-        "pose": {"position": {"x": 0.0, "y": 0.0, "z": -0.1}, "orientation": _quat_z(0.0)},
-        "column_count": cols, "cell_size": {"x": cell_m, "y": cell_m}, "row_stride": cols, "cell_stride": 1,
-        "fields": [{"name": "covered", "offset": 0, "type": 1}],  # 1 = UINT8
-        "data": base64.b64encode(cov.tobytes()).decode(),
-    }
+def episode_length_s(scenario: ScenarioConfig) -> float:
+    """Recording time one episode spans: its steps plus the final tick, at `dt` each."""
+    return (scenario.episode_steps + 1) * scenario.dt
 
 
 class McapRecorder:
-    """Writes bus samples and Foxglove views to one MCAP file; `close()` writes the index."""
+    """Writes bus samples, the sim's own records and the Foxglove views to one MCAP file; `close()` writes the index.
 
-    def __init__(self, path: str | Path) -> None:
+    `scenario`: the run's scenario (geodetic origin, episode length for the views' timestamps; default:
+    `ScenarioConfig()`'s). `foxglove`: which views to write (`FoxgloveConfig`; default all, camera as JPEG).
+    """
+
+    def __init__(self, path: str | Path, scenario: ScenarioConfig | None = None, foxglove: FoxgloveConfig | None = None) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        scenario = scenario if scenario is not None else ScenarioConfig()
+        self.foxglove = foxglove if foxglove is not None else FoxgloveConfig()
+        self.views = FoxgloveViews(
+            self.foxglove,
+            origin=(scenario.geo_origin_lat_deg, scenario.geo_origin_lon_deg, scenario.geo_origin_alt_m),
+            episode_length_s=episode_length_s(scenario),
+            dt_s=scenario.dt,
+        )
         self._file = self.path.open("wb")
         self._writer = Writer(self._file)
         self._writer.start(profile="", library="usv-fleet-twin sim")
@@ -201,14 +138,17 @@ class McapRecorder:
         """Undecodable payloads over `MAX_RAW_BYTES` per topic: counted, not written (a flood of junk
         must not slow the sim's loop or fill the disk)."""
 
-    def _schema(self, name: str, schema: dict | None) -> int:
+    def _schema(self, name: str, schema: dict | type[Message] | None) -> int:
         if schema is None:
             return 0
         if name not in self._schemas:
-            self._schemas[name] = self._writer.register_schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())
+            if isinstance(schema, dict):
+                self._schemas[name] = self._writer.register_schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())
+            else:
+                self._schemas[name] = self._writer.register_schema(name=name, encoding=SCHEMA_ENCODING, data=schema_data(schema))
         return self._schemas[name]
 
-    def _channel(self, topic: str, encoding: str, schema_name: str, schema: dict | None, source: str, zid: str | None) -> int:
+    def _channel(self, topic: str, encoding: str, schema_name: str, schema: dict | type[Message] | None, source: str, zid: str | None) -> int:
         key = (topic, schema_name, source, zid or "")
         if key not in self._channels:
             meta = {SOURCE_KEY: source} | ({ZID_KEY: zid} if zid else {})
@@ -224,15 +164,36 @@ class McapRecorder:
         self.count += 1
 
     def write_json(
-        self, topic: str, schema_name: str, schema: dict | None, obj: Any, t_s: float, source: str = SIM_SOURCE, zid: str | None = None
+        self, topic: str, schema_name: str, schema: dict | type[Message] | None, obj: Any, t_s: float, source: str = SIM_SOURCE, zid: str | None = None
     ) -> None:
-        """One JSON message; `source`/`zid`: who published it (default: the sim, for what the recorder writes itself)."""
+        """One message the recorder writes itself; `source`/`zid`: who published it (default: the sim).
+
+        `schema` a JSON Schema (or None): `obj` goes out as JSON. `schema` a Foxglove protobuf class
+        (`SCENE_UPDATE_SCHEMA`, `GRID_SCHEMA`): `obj` must be an instance and goes out protobuf-encoded."""
+        if isinstance(schema, type) and issubclass(schema, Message):
+            if not isinstance(obj, schema):
+                raise TypeError(f"{topic}: a {schema.DESCRIPTOR.full_name} channel needs a {schema.__name__} message, got {type(obj).__name__}")
+            self.write_foxglove(topic, obj, t_s, source, zid)
+            return
         self._write(self._channel(topic, "json", schema_name, schema, source, zid), t_s, json.dumps(obj).encode())
+        if topic == APPLIED_TOPIC and self.foxglove.enabled:
+            self._write_views(self.views.applied(obj, t_s), source, zid)
+
+    def write_foxglove(self, topic: str, msg: Message, t_s: float, source: str = SIM_SOURCE, zid: str | None = None) -> None:
+        """One message of Foxglove's published schemas (`foxglove-schemas-protobuf`), protobuf-encoded."""
+        cls = type(msg)
+        self._write(self._channel(topic, SCHEMA_ENCODING, cls.DESCRIPTOR.full_name, cls, source, zid), t_s, msg.SerializeToString())
+
+    def log(self, t_s: float, level: str, name: str, message: str) -> None:
+        """A line on `/foxglove/log` (level DEBUG / INFO / WARNING / ERROR; `name`: the process it is about)."""
+        if self.foxglove.enabled:
+            self._write_views([self.views.log(t_s, level, name, message)], SIM_SOURCE, None)
 
     def write_sample(self, topic: str, payload: bytes, t_s: float, source: str = NO_SOURCE, zid: str | None = None) -> None:
-        """One bus sample: a fleet frame as JSON with its schema, JSON text schemaless, else raw bytes.
+        """One bus sample: a fleet frame as JSON with its schema, JSON text schemaless, else raw bytes; then its Foxglove views.
 
         `source` / `zid`: its publisher (`source_name` of the sample's Zenoh source id)."""
+        msg = None
         try:
             type_id, _ = peek(payload)
             cls = REGISTRY[type_id]
@@ -243,12 +204,21 @@ class McapRecorder:
             except (ValueError, UnicodeDecodeError):
                 if len(payload) > MAX_RAW_BYTES:
                     self.dropped[topic] = self.dropped.get(topic, 0) + 1
-                    return
-                self._write(self._channel(topic, "application/octet-stream", "", None, source, zid), t_s, bytes(payload))
-                return
-            self.write_json(topic, "", None, obj, t_s, source, zid)
-            return
-        self.write_json(topic, f"usv_fleet.{cls.SPEC.name}", json_schema(cls), to_json(msg), t_s, source, zid)
+                    if self.dropped[topic] == 1:
+                        self.log(t_s, "WARNING", "recorder", f"undecodable samples over {MAX_RAW_BYTES} B on {topic} from {source}: counted, not recorded")
+                else:
+                    self._write(self._channel(topic, "application/octet-stream", "", None, source, zid), t_s, bytes(payload))
+            else:
+                self._write(self._channel(topic, "json", "", None, source, zid), t_s, json.dumps(obj).encode())
+        else:
+            self.write_json(topic, f"usv_fleet.{cls.SPEC.name}", json_schema(cls), to_json(msg), t_s, source, zid)
+        if self.foxglove.enabled:
+            self._write_views(self.views.sample(topic, msg, bytes(payload), t_s, source, zid), source, zid)
+
+    def _write_views(self, views: list[View], source: str, zid: str | None) -> None:
+        for topic, msg, t_s in views:
+            # the log is the recorder's own channel; a view of a sample keeps the sample's publisher
+            self.write_foxglove(topic, msg, t_s, *((SIM_SOURCE, None) if topic == LOG_TOPIC else (source, zid)))
 
     def close(self) -> None:
         if self._file.closed:

@@ -8,8 +8,8 @@ Reads   Keys.all_actions()  Action of every vessel; `seq` = the step it is for (
         Keys.alive_all()    liveliness: once policies announce themselves, lockstep stops waiting for lost ones
 Token   Keys.alive("sim")
 Records (--record FILE.mcap) every sample under fleet/<run>/ with its publisher's identity (Zenoh source
-        info: the process its Zenoh id names, `services.transport.process_zid`), plus /foxglove/scene,
-        /foxglove/coverage and sim/state.
+        info: the process its Zenoh id names, `services.transport.process_zid`), plus sim/applied, sim/state,
+        /foxglove/scene, /foxglove/coverage, the per-vessel Foxglove views and /foxglove/log (docs/recording.md).
 
 Every sample the sim publishes carries Zenoh source info (its publisher's id), so a recording (and any
 subscriber) can tell the sim's clock, truth and sensor samples from anyone else's on the same keys.
@@ -33,6 +33,7 @@ from protocol.keys import SENSOR_STREAMS, Keys
 from protocol.messages import Action, Clock
 from services.sim.config import ScenarioConfig
 from services.sim.core import BatchedSim
+from services.sim.foxglove import FoxgloveConfig
 from services.sim.lockstep import ActionBook, SensorFaults
 from services.sim.recording import (
     APPLIED_SCHEMA,
@@ -46,6 +47,7 @@ from services.sim.recording import (
     STATE_TOPIC,
     McapRecorder,
     coverage_grid,
+    record_time_s,
     scene_update,
     source_name,
 )
@@ -76,6 +78,8 @@ class SimServiceConfig:
     seed: int = 0
     record: str | None = None
     """MCAP file to record to."""
+    record_images: bool = True
+    """With `record`: also write each vessel's camera as a Foxglove image (off: a lighter recording; our camera channel stays)."""
 
 
 class SimService:
@@ -92,7 +96,7 @@ class SimService:
         self._settings = zenoh_settings
         self._inbox: queue.Queue = queue.Queue()
         self._rec_q: queue.Queue = queue.Queue()
-        self.recorder = McapRecorder(cfg.record) if cfg.record else None
+        self.recorder = McapRecorder(cfg.record, scenario, FoxgloveConfig(camera_images=cfg.record_images)) if cfg.record else None
         self.episode = 0
         self.failsafe_holds = 0
         self._session = None
@@ -228,6 +232,9 @@ class SimService:
                 (self._perception_alive.add if up else self._perception_alive.discard)(int(index))
             if service != "sim":
                 log.info("sim: %s %s %s", service, index, "up" if up else "lost")
+                if self.recorder is not None:
+                    name = service if service == "shore" else f"{service}-{index}"
+                    self.recorder.log(self._record_time(self.sim.time_s), "INFO" if up else "WARNING", name, f"{name} {'up' if up else 'lost'} (liveliness)")
 
     def _publish(self, done: bool) -> None:
         sim, t = self.sim, self.sim.time_s
@@ -272,7 +279,7 @@ class SimService:
 
     def _record_time(self, t_s: float) -> float:
         """Recording time: sim time, episodes laid end to end so the log never runs backwards."""
-        return self.episode * (self.scenario.episode_steps + 1) * self.scenario.dt + t_s
+        return record_time_s(self.scenario, self.episode, t_s)
 
     def _settle_recording(self, quiet_s: float = 0.25, max_s: float = 3.0) -> None:
         """Drain the recording until nothing has arrived for `quiet_s` (at most `max_s`).
