@@ -189,7 +189,29 @@ def vessel_router_config(rules: dict[str, Grant], usv: int, listen: str, upstrea
     link to the main router (known by its Zenoh id) may carry anything, since the main router's own
     ACL already limits this router (as `router<i>`) to its vessel's keys."""
     mine = (identity("perception", usv), identity("policy", usv))
-    conf = router_config(rules, listen, dictionary_file, connect=(upstream,), only=mine)
+    return carrier_router_config(rules, mine, listen, upstream, upstream_zid, dictionary_file)
+
+
+def host_identity(name: str) -> str:
+    """The Zenoh username of another host's router joining the fleet (`host-b`; docs/security.md)."""
+    return f"host-{name}"
+
+
+def carrier_grant(rules: dict[str, Grant], carried: tuple[str, ...]) -> Grant:
+    """What a router that carries these identities' processes to the main router may do: what they may, together."""
+    out = Grant()
+    for who in carried:
+        out |= rules[who]
+    return out
+
+
+def carrier_router_config(
+    rules: dict[str, Grant], carried: tuple[str, ...], listen: str, upstream: str, upstream_zid: str, dictionary_file: str,
+) -> dict:
+    """The config of a router in front of some of the fleet's processes (a vessel router, another host's
+    router): they log in here under their own rules; the link upstream (known by its Zenoh id) may carry
+    anything, since the upstream router's own ACL holds this router to `carrier_grant(rules, carried)`."""
+    conf = router_config(rules, listen, dictionary_file, connect=(upstream,), only=carried)
     acl = conf["access_control"]
     acl["rules"].append({"id": "upstream", "permission": "allow", "flows": ["ingress", "egress"], "messages": list(ACL_MESSAGES), "key_exprs": ["**"]})
     acl["subjects"].append({"id": "upstream", "zids": [upstream_zid]})

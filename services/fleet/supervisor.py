@@ -170,22 +170,24 @@ class Supervisor:
         threading.Thread(target=_pump, args=(read_fd, log), name=f"log-{child.spec.name}", daemon=True).start()
         child.started_at = time.monotonic()
         self._event(child.spec.name, f"started pid {child.proc.pid}")
-        if child.spec.kind == "router" and child.spec.usv is not None:
-            self._wake_dependents(child.spec.usv, child.started_at)
+        if child.spec.kind == "router":
+            self._wake_dependents(child.spec.name, child.spec.usv, child.started_at)
 
-    def _wake_dependents(self, usv: int, now: float) -> None:
-        """The vessel's router is back: its processes that failed while it was down restart now, back-off reset.
+    def _wake_dependents(self, router: str, usv: int | None, now: float) -> None:
+        """A router is back: the processes behind it (its vessel's; all of them for a host router, `usv` None)
+        that failed while it was down restart now, back-off reset.
 
         Without this a process killed during a router outage fails every retry (nothing to
         connect to), climbs the back-off ladder to 8 s, and stays down that long after the
         router returns (the soak's longest blind runs)."""
         for other in self.children.values():
-            if other.proc is None and other.spec.usv == usv and other.spec.kind != "router" and not other.suspended:
+            behind = usv is None or other.spec.usv == usv
+            if other.proc is None and behind and other.spec.kind != "router" and not other.suspended:
                 if other.next_start_at > now + DEPENDENT_START_S:
                     other.next_start_at = now + DEPENDENT_START_S
                     self._event(
                         other.spec.name,
-                        f"router-{usv} is back: restarting in {DEPENDENT_START_S:.1f} s, back-off reset",
+                        f"{router} is back: restarting in {DEPENDENT_START_S:.1f} s, back-off reset",
                     )
                 other.restarts_in_row = 0
 

@@ -1,7 +1,8 @@
 """The fleet's process topology: one list that `fleet up` runs and the compose file mirrors.
 
 A test renders `docker-compose.yml` and checks it service-for-service against
-`fleet_topology(...)`, so the two deployments cannot drift apart.
+`fleet_topology(...)`, so the two deployments cannot drift apart. Across hosts (services/fleet/hosts.py)
+each host's `fleet up` runs its own part of the same list: `FleetOptions.sim`, `.vessels`, `.shore`.
 """
 
 from __future__ import annotations
@@ -9,7 +10,8 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass, field
 
-from services.fleet.acl import identity
+from services.fleet.acl import host_identity, identity
+from services.transport import RUNS_DIR
 
 DEFAULT_BUNDLE = "ggt-qmix-complex@latest"
 
@@ -33,6 +35,7 @@ class FleetOptions:
     episodes: int = 0  # 0 = run episodes until stopped
     bundle: str = DEFAULT_BUNDLE  # policy bundle, or baseline:<name>
     record: str | None = None
+    record_images: bool = True  # with record: the Foxglove camera images too (docs/recording.md)
     faults: str | None = None
     map_host: str = "127.0.0.1"
     map_port: int = 8080
@@ -43,7 +46,16 @@ class FleetOptions:
     """A Zenoh router in front of each vessel's processes, so a fault can cut sim <-> vessel for real."""
     secrets_dir: str | None = None
     """Where `fleet up` wrote this run's credentials and vessel-router configs (`router-<i>.json5`)."""
+    sim: bool = True
+    """The sim runs on this host (false on a host that joined another's fleet)."""
+    vessels: tuple[int, ...] | None = None
+    """The vessels whose processes run on this host; None = all of them."""
+    host: str | None = None
+    """On a host that joined another's fleet: its name in the host plan; its router `router-<host>` runs first."""
     python: str = field(default=sys.executable)
+
+    def local_vessels(self) -> tuple[int, ...]:
+        return tuple(range(self.n_usv)) if self.vessels is None else self.vessels
 
 
 @dataclass(frozen=True)
@@ -53,17 +65,19 @@ class ProcessSpec:
     name: str
     module: str
     args: tuple[str, ...]
-    kind: str  # sim | perception | policy | shore
+    kind: str  # sim | perception | policy | shore | router
     usv: int | None = None
     restart: bool = True
+    user: str | None = None
+    """The Zenoh username, where it is not `identity(kind, usv)` (a host router: `host-<name>`)."""
 
     def argv(self, python: str) -> list[str]:
         return [python, "-m", self.module, *self.args]
 
     @property
     def identity(self) -> str:
-        """The Zenoh username it logs in with (`policy3`, `router3`, `sim`, `shore`; docs/security.md)."""
-        return identity(self.kind, self.usv)
+        """The Zenoh username it logs in with (`policy3`, `router3`, `host-b`, `sim`, `shore`; docs/security.md)."""
+        return self.user or identity(self.kind, self.usv)
 
 
 def vessel_router_endpoint(opts: FleetOptions, usv: int) -> str:
@@ -72,8 +86,18 @@ def vessel_router_endpoint(opts: FleetOptions, usv: int) -> str:
     return f"{host}:{int(port) + 1 + usv}"
 
 
+def host_router_spec(opts: FleetOptions) -> ProcessSpec:
+    """A joining host's own router: loopback for its processes, logged in to the hub as `host-<name>`."""
+    return ProcessSpec(
+        f"router-{opts.host}", "services.fleet.router",
+        ("--config", f"{opts.secrets_dir}/router.json5", "--denials", str(RUNS_DIR / opts.run / f"acl-denials-router-{opts.host}.json")),
+        "router", user=host_identity(opts.host),
+    )  # fmt: skip
+
+
 def fleet_topology(opts: FleetOptions) -> list[ProcessSpec]:
-    """Sim, then (router-i,) perception-i and policy-i for every vessel, then the shore station."""
+    """Sim, then (router-i,) perception-i and policy-i for every vessel, then the shore station: those of them
+    that run on this host (a joining host starts with its own router)."""
     common = ("--router", opts.router, "--run", opts.run)
     sets = tuple(a for kv in opts.overrides for a in ("--set", kv))
     sim_args = (
@@ -83,9 +107,11 @@ def fleet_topology(opts: FleetOptions) -> list[ProcessSpec]:
     if opts.mode == "lockstep":
         sim_args += ("--wait-for-lost",)  # a dead vessel process costs wall time, never sim time
     if opts.record:
-        sim_args += ("--record", opts.record)
-    procs = [ProcessSpec("sim", "services.sim", sim_args, "sim", restart=False)]
-    for i in range(opts.n_usv):
+        sim_args += ("--record", opts.record) + (() if opts.record_images else ("--record-no-images",))
+    procs = [host_router_spec(opts)] if opts.host else []
+    if opts.sim:
+        procs.append(ProcessSpec("sim", "services.sim", sim_args, "sim", restart=False))
+    for i in opts.local_vessels():
         vessel = common
         if opts.vessel_routers:
             endpoint = vessel_router_endpoint(opts, i)
