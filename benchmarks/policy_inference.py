@@ -12,6 +12,13 @@ Measures, with `torch.set_num_threads(1)`:
     .venv/bin/python benchmarks/policy_inference.py [--reps 300] [--quick]
     .venv/bin/python benchmarks/policy_inference.py --shield-only --shield-steps 200   # 4. below
 
+5. INT8 recipes on the trained `ggt-qmix-complex` bundle (`services/policy/int8.py`): calibration
+   frames from real complex episodes (sim + perception, ε-greedy), agreement on held-out
+   episodes of other seeds (thousands of frames, each run at batch 1 as deployed; ties =
+   frames whose top-2 fp32 Q-values lie within 1e-3), and latency per decision (batch 1, one
+   thread) beside fp32 torch and fp32 ONNX Runtime measured in the same run. `--int8-only`
+   runs just this section and keeps the other sections of the JSON from the last run.
+
 4. (opt-in, `--shield-steps N`) the safety shield's effect on collisions in the real sim with
    real perception: the same seeded worlds driven by a baseline through the Decider with the
    shield off and on (paired), collisions and coverage per episode; written to
@@ -223,6 +230,90 @@ def decider_for(agent: torch.nn.Module, name: str) -> Decider:
     return Decider(LearnedPolicy(LoadedBundle(ref=name, agent=agent, header=header, path=Path("-"))))
 
 
+INT8_BUNDLE = "ggt-qmix-complex@latest"
+CALIBRATION_SEED = 100
+HELD_OUT_SEED = 3000
+"""Held-out episodes for the INT8 table; the recipes were chosen on seed 2000, so these are unseen."""
+
+
+def int8_recipes(reps: int, held_worlds: int, held_steps: int, cal_worlds: int, cal_steps: int, recipes: list[str]) -> dict:
+    """Agreement (held-out real frames, batch 1) and per-decision latency of every INT8 recipe vs fp32."""
+    from services.policy import int8, onnx_runtime
+
+    bundle = Registry().load(INT8_BUNDLE)
+    t0 = time.time()
+    cal = int8.collect_frames(bundle.agent, int8.FrameSource(seed=CALIBRATION_SEED, worlds=cal_worlds, steps=cal_steps))
+    held = int8.collect_frames(bundle.agent, int8.FrameSource(seed=HELD_OUT_SEED, worlds=held_worlds, steps=held_steps))
+    frames_s = time.time() - t0
+    with torch.inference_mode():
+        q_ref = bundle.agent(held.batch()).numpy()
+    n_lat = min(len(held), max(reps, 100))
+    singles = [held.feed(slice(i, i + 1)) for i in range(n_lat)]
+    batches = [held.batch(slice(i, i + 1)) for i in range(n_lat)]
+
+    def latency(fn) -> dict[str, float]:
+        k = iter(range(10**9))
+        return pcts(timed(lambda: fn(next(k) % n_lat), n_lat))
+
+    out: dict = {
+        "bundle": bundle.ref,
+        "calibration": {"frames": len(cal), **cal.source},
+        "held_out": {"frames": len(held), **held.source},
+        "frames_wall_s": frames_s,
+        "tie_eps": int8.TIE_EPS,
+        "rows": {},
+    }
+    print(f"\nINT8 on {bundle.ref}: calibration {len(cal)} real frames (complex, seed {CALIBRATION_SEED}), "
+          f"held-out {len(held)} frames (seeds {HELD_OUT_SEED}..{HELD_OUT_SEED + held_worlds - 1}), run at batch 1; "
+          f"latency per decision, batch 1, one thread, over {n_lat} different frames")
+    print(f"{'recipe':<34} {'forward b1 (ms)':<22}  {'argmax agree':>12} {'disagree':>8} {'of which ties':>13} {'max |dQ|':>9}  quantise s")
+
+    def report(name: str, lat: dict, q: np.ndarray, doc: str, quantise_s: float | None = None) -> None:
+        row = {"forward_b1": lat, **int8.agreement(q_ref, q), "doc": doc}
+        if quantise_s is not None:
+            row["quantise_s"] = quantise_s
+        out["rows"][name] = row
+        qs = f"{quantise_s:9.1f}" if quantise_s is not None else f"{'-':>9}"
+        print(f"{name:<34} {cell(lat)}  {row['argmax_agreement'] * 100:>11.2f}% {row['disagreements']:>8} "
+              f"{row['tie_disagreements']:>4} of {row['ties']:<5} {row['max_abs_dq']:>9.2e}  {qs}")
+
+    def torch_fwd(i):
+        with torch.inference_mode():
+            return bundle.agent(batches[i])
+
+    report("fp32 torch", latency(torch_fwd), q_ref, "eager PyTorch, the reference")
+    fp32 = onnx_runtime.export_onnx(bundle.agent)
+    sess = onnx_runtime.session(fp32)
+    report("fp32 ORT", latency(lambda i, s=sess: s.run(["q"], singles[i])), int8.q_values(sess, held), "ONNX Runtime fp32")
+    for name in recipes:
+        t1 = time.time()
+        try:
+            model = int8.quantize(fp32, name, cal)
+        except Exception as exc:  # noqa: BLE001 - a recipe ORT cannot build is a result to report
+            out["rows"][name] = {"error": f"{type(exc).__name__}: {exc}"}
+            print(f"{name:<34} failed: {type(exc).__name__}: {exc}")
+            continue
+        quantise_s = time.time() - t1
+        sess = onnx_runtime.session(model)
+        report(name, latency(lambda i, s=sess: s.run(["q"], singles[i])), int8.q_values(sess, held), int8.RECIPES[name].doc, quantise_s)
+    ok = {k: r for k, r in out["rows"].items() if "error" not in r and k not in ("fp32 torch", "fp32 ORT") and r["argmax_agreement"] >= AGREEMENT_MIN}
+    best = min(ok, key=lambda k: ok[k]["forward_b1"]["p50_ms"]) if ok else None
+    out["summary"] = {
+        "agreement_min": AGREEMENT_MIN,
+        "default_recipe": int8.DEFAULT_RECIPE,
+        "default_meets": out["rows"].get(int8.DEFAULT_RECIPE, {}).get("argmax_agreement", 0.0) >= AGREEMENT_MIN,
+        "fastest_agreeing": best,
+        "fp32_ort_p50_ms": out["rows"]["fp32 ORT"]["forward_b1"]["p50_ms"],
+    }
+    d = out["rows"].get(int8.DEFAULT_RECIPE)
+    if d and "error" not in d:
+        print(f"default recipe {int8.DEFAULT_RECIPE}: {d['argmax_agreement'] * 100:.2f} % agreement "
+              f"({'meets' if out['summary']['default_meets'] else 'MISSES'} {AGREEMENT_MIN:.0%}), "
+              f"{d['forward_b1']['p50_ms']:.3f} ms p50 vs fp32 ORT {out['summary']['fp32_ort_p50_ms']:.3f} ms")
+    out["measured_unix_s"] = time.time()
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--reps", type=int, default=300, help="timed calls per measurement (batch 8 uses a third)")
@@ -232,7 +323,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--shield-worlds", type=int, default=2, help="seeded worlds (episodes) per shield condition")
     ap.add_argument("--shield-policies", default="random,boustrophedon", help="baselines driven through the Decider for the shield measurement")
     ap.add_argument("--shield-only", action="store_true", help="only the shield measurement")
+    ap.add_argument("--int8-only", action="store_true", help="only the INT8 recipes (section 5); other sections kept from the last JSON")
+    ap.add_argument("--int8-held-worlds", type=int, default=3, help="held-out episodes for INT8 agreement")
+    ap.add_argument("--int8-held-steps", type=int, default=150, help="steps per held-out episode (frames = worlds x steps x 8 vessels)")
+    ap.add_argument("--int8-cal-worlds", type=int, default=2, help="calibration episodes")
+    ap.add_argument("--int8-cal-steps", type=int, default=64, help="steps per calibration episode")
+    ap.add_argument("--int8-recipes", default="", help="comma-separated recipe names (default: all of services.policy.int8.RECIPES)")
     args = ap.parse_args(argv)
+    if args.int8_only:
+        from services.policy.int8 import RECIPES
+
+        torch.set_num_threads(1)
+        res = int8_recipes(30 if args.quick else args.reps, args.int8_held_worlds, args.int8_held_steps, args.int8_cal_worlds, args.int8_cal_steps,
+                           args.int8_recipes.split(",") if args.int8_recipes else list(RECIPES))
+        old = json.loads(OUT.read_text()) if OUT.exists() else {}
+        old["int8"] = res
+        OUT.parent.mkdir(parents=True, exist_ok=True)
+        OUT.write_text(json.dumps(old, indent=2) + "\n")
+        print(f"wrote {OUT.relative_to(ROOT)} (int8 section)")
+        return 0
     if args.shield_steps or args.shield_only:
         torch.set_num_threads(1)
         res = shield_effect(args.shield_policies.split(","), "complex", args.shield_worlds, args.shield_steps or 200, seed=11)
@@ -432,6 +541,15 @@ def main(argv: list[str] | None = None) -> int:
         verdict = "meets" if best_full[1] <= TARGET_MS else "MISSES"
         print(f"full GGT stack, fastest runtime ({best_full[0]}, argmax agreement {best_full[3] * 100:.1f} %): {best_full[1]:.3f} ms wall p50 "
               f"({best_full[2]:.3f} ms thread CPU) per decision, batch 1 — {verdict} the {TARGET_MS} ms target")
+    # ---- 5. INT8 recipes on the trained bundle ------------------------------------------
+    from services.policy.int8 import RECIPES
+
+    try:
+        result["int8"] = int8_recipes(reps, args.int8_held_worlds, args.int8_held_steps, args.int8_cal_worlds, args.int8_cal_steps,
+                                      args.int8_recipes.split(",") if args.int8_recipes else list(RECIPES))
+    except BundleError as exc:
+        result["int8"] = {"error": str(exc)}
+        print(f"\nINT8 recipes not measured: {exc}")
     OUT.parent.mkdir(parents=True, exist_ok=True)
     OUT.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {OUT.relative_to(ROOT)}")
