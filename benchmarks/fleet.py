@@ -6,12 +6,17 @@ the policy's decision latency p50/p99 from the actions, and memory of the whole 
 Real time holds at 5 steps/s when the tick p99 stays under 200 ms; the largest such size is
 reported. The baseline row is the bare sim stepping the same world in-process (no Zenoh, no
 vessel processes), measured in the same run, so the overhead of the distributed twin is a ratio.
+Memory per process kind (perception, policy, sim, router, shore, supervisor): the largest peak
+RSS (the kernel's high-water mark, VmHWM) of any process of that kind; the vessel targets are
+≤ 200 MB per perception process and ≤ 150 MB per policy process. The load average is recorded
+beside every row (timings on a shared machine are only comparable at a similar load).
 
 Soak: a real-time run with random faults (`--soak-minutes`): RSS of every process sampled over
 time (growth bound), stuck processes (no action for > 10 s while alive), faults recovered, and
 the recording's step count against the sim's.
 
     python benchmarks/fleet.py --sizes 4 8 --steps 40                # scale
+    python benchmarks/fleet.py --sizes 4 --steps 20 --bundle ggt-qmix-complex@2   # quickest: per-kind RSS of the shipped bundle
     python benchmarks/fleet.py --soak-minutes 30 --n-usv 4            # soak
 """
 
@@ -38,6 +43,11 @@ from tests.net import free_tcp_port  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 REALTIME_TICK_MS = 200.0  # 5 steps per wall second
+KINDS = ("perception", "policy", "sim", "router", "shore", "supervisor")
+RSS_TARGET_MB = {"perception": 200.0, "policy": 150.0}
+"""Per-process peak RSS the lean vessel processes must stay under (issue 16)."""
+MODULE_KIND = {"services.perception": "perception", "services.policy": "policy", "services.sim": "sim",
+               "services.fleet.router": "router", "services.shore_station": "shore", "services.fleet": "supervisor"}  # fmt: skip
 
 
 def tree_rss_mb(pid: int) -> float:
@@ -53,6 +63,55 @@ def tree_rss_mb(pid: int) -> float:
         except psutil.NoSuchProcess:
             pass
     return total / 2**20
+
+
+def process_kind(cmdline: list[str]) -> str | None:
+    """The fleet process kind of a command line (`python -m services.policy ...` -> policy); None for anything else."""
+    if "-m" in cmdline[:-1]:
+        return MODULE_KIND.get(cmdline[cmdline.index("-m") + 1])
+    return "router" if cmdline and Path(cmdline[0]).name == "zenohd" else None
+
+
+def peak_rss_mb(proc: psutil.Process) -> float:
+    """The process's RSS high-water mark (VmHWM) so far, MB; the current RSS where /proc has none."""
+    try:
+        for line in Path(f"/proc/{proc.pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return proc.memory_info().rss / 2**20
+
+
+class KindSampler:
+    """Peak RSS of every process of a fleet's tree, kept per pid; summarised per process kind."""
+
+    def __init__(self, root_pid: int) -> None:
+        self.root_pid = root_pid
+        self.peak: dict[int, tuple[str, float]] = {}
+
+    def sample(self) -> None:
+        try:
+            root = psutil.Process(self.root_pid)
+            procs = [root, *root.children(recursive=True)]
+        except psutil.NoSuchProcess:
+            return
+        for q in procs:
+            try:
+                kind = process_kind(q.cmdline())
+                if kind is not None:
+                    self.peak[q.pid] = (kind, max(peak_rss_mb(q), self.peak.get(q.pid, ("", 0.0))[1]))
+            except (psutil.NoSuchProcess, psutil.AccessDenied):
+                pass
+
+    def by_kind(self) -> dict[str, dict]:
+        """{kind: {"processes": n, "peak_rss_mb": largest peak of one process, "mean_peak_rss_mb": ...}}."""
+        out = {}
+        for kind in KINDS:
+            peaks = [mb for k, mb in self.peak.values() if k == kind]
+            if peaks:
+                out[kind] = {"processes": len(peaks), "peak_rss_mb": round(max(peaks), 1), "mean_peak_rss_mb": round(float(np.mean(peaks)), 1)}
+        return out
 
 
 def fleet_cmd(run: str, out: Path, n_usv: int, extra: list[str]) -> list[str]:
@@ -82,10 +141,13 @@ def scale_row(n_usv: int, steps: int, bundle: str, out: Path) -> dict:
     run = f"bench{n_usv}"
     cmd = fleet_cmd(run, out, n_usv, ["--mode", "lockstep", "--episodes", "1", "--set", f"episode_steps={steps}", "--bundle", bundle])
     t0 = time.monotonic()
+    load_before = os.getloadavg()
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    kinds = KindSampler(proc.pid)
     peak = 0.0
     while proc.poll() is None:
         peak = max(peak, tree_rss_mb(proc.pid))
+        kinds.sample()
         time.sleep(0.5)
     wall = time.monotonic() - t0
     topics = read_recording(out / f"{run}.mcap")
@@ -106,6 +168,9 @@ def scale_row(n_usv: int, steps: int, bundle: str, out: Path) -> dict:
         "on_time_share": float((src == "policy").mean()) if src.size else float("nan"),
         "holds_realtime": bool(np.nanpercentile(tick_ms, 99) < REALTIME_TICK_MS),
         "peak_rss_mb": round(peak, 1),
+        "peak_rss_by_kind": kinds.by_kind(),
+        "rss_targets_met": {k: kinds.by_kind().get(k, {}).get("peak_rss_mb", float("inf")) <= mb for k, mb in RSS_TARGET_MB.items()},
+        "load_avg_1m_before_after": [round(load_before[0], 2), round(os.getloadavg()[0], 2)],
         "wall_s_incl_startup": round(wall, 1),
         "baseline_bare_sim_steps_per_s": bare_sim_steps_per_s(n_usv, 100),
     }
@@ -196,6 +261,12 @@ def main() -> int:
               f"{r['tick_p50_ms']:>9.1f} {r['tick_p99_ms']:>9.1f} {r['decision_p50_ms']:>8.2f} {r['decision_p99_ms']:>8.2f} "
               f"{r['on_time_share']:>8.1%} {r['peak_rss_mb']:>8.0f}")  # fmt: skip
     print(f"largest fleet holding real time (tick p99 < {REALTIME_TICK_MS:.0f} ms): {result['largest_realtime_fleet']}")
+    print(f"\npeak RSS per process (MB; VmHWM, largest of each kind); targets: {', '.join(f'{k} <= {v:.0f}' for k, v in RSS_TARGET_MB.items())}")
+    print(f"{'usv':>4} " + " ".join(f"{k:>11}" for k in KINDS) + f" {'load 1m':>12}")
+    for r in rows:
+        cells = [f"{r['peak_rss_by_kind'][k]['peak_rss_mb']:>11.0f}" if k in r["peak_rss_by_kind"] else f"{'-':>11}" for k in KINDS]
+        before, after = r["load_avg_1m_before_after"]
+        print(f"{r['n_usv']:>4} " + " ".join(cells) + f" {f'{before:.1f} -> {after:.1f}':>12}")
     if args.soak_minutes:
         result["soak"] = s = soak(args.soak_minutes, args.n_usv, args.bundle, out)
         print(json.dumps(s, indent=2))

@@ -132,6 +132,8 @@ class Supervisor:
         self.env = dict(os.environ if env is None else env)
         self.env.setdefault("PYTHONUNBUFFERED", "1")
         self.env.setdefault("OMP_NUM_THREADS", "1")
+        self.env.setdefault("OPENBLAS_NUM_THREADS", "1")
+        self.env.setdefault("MALLOC_ARENA_MAX", "2")  # glibc's per-thread arenas cost a vessel process ~20 MB of RSS for nothing
         self.on_event = on_event
         self.child_env = child_env
         """Extra variables per child (its own credentials file: each process gets only its own)."""

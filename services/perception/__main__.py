@@ -27,17 +27,14 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    import torch
-
     from services.perception.encoders import EncoderBundleError, load_encoder_bundle
     from services.perception.pipeline import PerceptionPipeline
     from services.perception.service import PerceptionService, PerceptionServiceConfig
     from services.transport import client_settings
 
-    torch.set_num_threads(1)
     try:
         scenario = scenario_from_args(args)
-        pipe = PerceptionPipeline(args.usv, scenario.n_usv, scenario, load_encoder_bundle(args.encoders))
+        pipe = PerceptionPipeline(args.usv, scenario.n_usv, scenario, load_encoder_bundle(args.encoders, runtime="numpy"))
     except (EncoderBundleError, ValueError) as exc:
         print(f"perception {args.usv}: cannot start: {exc}", file=sys.stderr)
         return 2

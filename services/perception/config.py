@@ -63,8 +63,8 @@ class SonarConfig:
     """Voxel size of the down-sampling before the fixed-count rule."""
     n_points: int = 1024
     """Fixed point count handed to the PointNet."""
-    backend: str = "open3d"
-    """`open3d` or `numpy` (SciPy cKDTree): same results; benchmarks/perception.py times both."""
+    backend: str = "numpy"
+    """`numpy` (SciPy cKDTree) or `open3d`: the same clouds (numpy follows Open3D's definitions); numpy spares a vessel ~190 MB of Open3D."""
     use_sor: bool = True
     use_dbscan: bool = True
     use_depth_split: bool = True

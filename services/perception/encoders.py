@@ -1,21 +1,28 @@
-"""Frozen encoders (torch): ResNet-18 for the camera, PointNet for sonar, MLP for the state.
+"""Frozen encoders: ResNet-18 for the camera, PointNet for sonar, MLP for the state.
+
+The networks are torch modules (`Encoders`), which is what pretraining trains. A frozen
+bundle runs them on one of two runtimes (`EncoderBundle.runtime_name`): `torch` (BatchNorm folded,
+channels-last; the batched collector's, fastest per frame) or `numpy` (`NumpyEncoders`: the
+same layers in NumPy, float32, BatchNorm folded), which the vessel's perception process uses
+so that it never imports torch (~200 MB). `tests/test_lean_processes.py` holds the two to
+each other (1e-4).
 
 An encoder bundle is one safetensors file: fp16 weights plus, in its metadata, the JSON
 config and the feature-spec id = sha256 over (canonical config JSON + every tensor's name,
-shape and bytes). Loading recomputes the id and refuses a bundle whose id does not match.
+shape and bytes). Loading (NumPy only) recomputes the id and refuses a bundle whose id does
+not match.
 """
 
 from __future__ import annotations
 
 import copy
+import functools
 import hashlib
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-import torch
-from torch import nn
 
 from services.perception.config import DEFAULT_BUNDLE
 
@@ -56,108 +63,119 @@ class FeatureSpec:
         return sum(self.dims.values())
 
 
-# ----------------------------------------------------------------------------- modules
+# ----------------------------------------------------------------------------- modules (torch: pretraining)
+
+_TORCH_NAMES = ("BasicBlock", "ResNet18", "PointNet", "StateMLP", "Encoders", "fuse_resnet")
 
 
-class BasicBlock(nn.Module):
-    def __init__(self, cin: int, cout: int, stride: int) -> None:
-        super().__init__()
-        self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
-        self.bn1 = nn.BatchNorm2d(cout)
-        self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
-        self.bn2 = nn.BatchNorm2d(cout)
-        self.down = None
-        if stride != 1 or cin != cout:
-            self.down = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
+@functools.cache
+def _torch_modules() -> dict:
+    """The trainable torch modules by name, defined on first use: inference never imports torch."""
+    import torch
+    from torch import nn
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        idn = x if self.down is None else self.down(x)
-        y = torch.relu(self.bn1(self.conv1(x)))
-        return torch.relu(self.bn2(self.conv2(y)) + idn)
+    class BasicBlock(nn.Module):
+        def __init__(self, cin: int, cout: int, stride: int) -> None:
+            super().__init__()
+            self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
+            self.bn1 = nn.BatchNorm2d(cout)
+            self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
+            self.bn2 = nn.BatchNorm2d(cout)
+            self.down = None
+            if stride != 1 or cin != cout:
+                self.down = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            idn = x if self.down is None else self.down(x)
+            y = torch.relu(self.bn1(self.conv1(x)))
+            return torch.relu(self.bn2(self.conv2(y)) + idn)
+
+    class ResNet18(nn.Module):
+        """ResNet-18 (He et al.): 7×7/2 stem, max-pool, four stages of two basic blocks, avg-pool."""
+
+        def __init__(self, width: int = 64, out_dim: int = 128) -> None:
+            super().__init__()
+            w = width
+            self.stem = nn.Sequential(nn.Conv2d(3, w, 7, 2, 3, bias=False), nn.BatchNorm2d(w), nn.ReLU(inplace=True), nn.MaxPool2d(3, 2, 1))
+            chans = [w, 2 * w, 4 * w, 8 * w]
+            layers, cin = [], w
+            for i, c in enumerate(chans):
+                layers += [BasicBlock(cin, c, 1 if i == 0 else 2), BasicBlock(c, c, 1)]
+                cin = c
+            self.layers = nn.Sequential(*layers)
+            self.head = nn.Linear(8 * w, out_dim)
+
+        def forward(self, img_B3HW: torch.Tensor) -> torch.Tensor:
+            x = self.layers(self.stem(img_B3HW))
+            return torch.relu(self.head(x.mean(dim=(2, 3))))
+
+    def _fuse_conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> nn.Conv2d:
+        std = (bn.running_var + bn.eps).sqrt()
+        out = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, conv.padding, bias=True)
+        out.weight.data = conv.weight.data * (bn.weight.data / std)[:, None, None, None]
+        out.bias.data = bn.bias.data - bn.running_mean * bn.weight.data / std
+        return out
+
+    def fuse_resnet(net: ResNet18) -> ResNet18:
+        """Inference copy with every BatchNorm folded into its conv, channels-last (≈1.5× faster on one CPU thread)."""
+        r = copy.deepcopy(net).eval()
+        r.stem[0], r.stem[1] = _fuse_conv_bn(r.stem[0], r.stem[1]), nn.Identity()
+        for b in r.layers:
+            b.conv1, b.bn1 = _fuse_conv_bn(b.conv1, b.bn1), nn.Identity()
+            b.conv2, b.bn2 = _fuse_conv_bn(b.conv2, b.bn2), nn.Identity()
+            if b.down is not None:
+                b.down = nn.Sequential(_fuse_conv_bn(b.down[0], b.down[1]))
+        return r.to(memory_format=torch.channels_last).requires_grad_(False)
+
+    class PointNet(nn.Module):
+        """Shared per-point MLP, max-pool over points, linear head (Qi et al., without T-nets)."""
+
+        def __init__(self, widths: tuple[int, ...] = (64, 128, 256), out_dim: int = 64) -> None:
+            super().__init__()
+            mods, cin = [], 3
+            for c in widths:
+                mods += [nn.Linear(cin, c), nn.ReLU(inplace=True)]
+                cin = c
+            self.mlp = nn.Sequential(*mods)
+            self.head = nn.Linear(cin, out_dim)
+
+        def forward(self, pts_BN3: torch.Tensor) -> torch.Tensor:
+            return torch.relu(self.head(self.mlp(pts_BN3).amax(dim=1)))
+
+    class StateMLP(nn.Module):
+        def __init__(self, hidden: int = 64, out_dim: int = 32) -> None:
+            super().__init__()
+            self.net = nn.Sequential(nn.Linear(STATE_DIM, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, out_dim), nn.ReLU(inplace=True))
+
+        def forward(self, s_BS: torch.Tensor) -> torch.Tensor:
+            return self.net(s_BS)
+
+    class Encoders(nn.Module):
+        """The three encoders together; `forward` returns the Self feature [vision | sonar | state]."""
+
+        def __init__(self, cfg: EncoderConfig = EncoderConfig()) -> None:
+            super().__init__()
+            self.cfg = cfg
+            self.vision = ResNet18(cfg.resnet_width, cfg.vision_dim)
+            self.sonar = PointNet(tuple(cfg.pointnet_widths), cfg.sonar_dim)
+            self.state = StateMLP(cfg.state_hidden, cfg.state_dim)
+
+        def parts(self, img_BHW3: torch.Tensor, pts_BN3: torch.Tensor, state_BS: torch.Tensor) -> tuple[torch.Tensor, ...]:
+            img = (img_BHW3.permute(0, 3, 1, 2).float() / 127.5 - 1.0).contiguous(memory_format=torch.channels_last)
+            pts = pts_BN3.float() / self.cfg.sonar_scale_m
+            return self.vision(img), self.sonar(pts), self.state(state_BS.float())
+
+        def forward(self, img_BHW3: torch.Tensor, pts_BN3: torch.Tensor, state_BS: torch.Tensor) -> torch.Tensor:
+            return torch.cat(self.parts(img_BHW3, pts_BN3, state_BS), dim=1)
+
+    return {name: value for name, value in locals().items() if name in _TORCH_NAMES}
 
 
-class ResNet18(nn.Module):
-    """ResNet-18 (He et al.): 7×7/2 stem, max-pool, four stages of two basic blocks, avg-pool."""
-
-    def __init__(self, width: int = 64, out_dim: int = 128) -> None:
-        super().__init__()
-        w = width
-        self.stem = nn.Sequential(nn.Conv2d(3, w, 7, 2, 3, bias=False), nn.BatchNorm2d(w), nn.ReLU(inplace=True), nn.MaxPool2d(3, 2, 1))
-        chans = [w, 2 * w, 4 * w, 8 * w]
-        layers, cin = [], w
-        for i, c in enumerate(chans):
-            layers += [BasicBlock(cin, c, 1 if i == 0 else 2), BasicBlock(c, c, 1)]
-            cin = c
-        self.layers = nn.Sequential(*layers)
-        self.head = nn.Linear(8 * w, out_dim)
-
-    def forward(self, img_B3HW: torch.Tensor) -> torch.Tensor:
-        x = self.layers(self.stem(img_B3HW))
-        return torch.relu(self.head(x.mean(dim=(2, 3))))
-
-
-def _fuse_conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> nn.Conv2d:
-    std = (bn.running_var + bn.eps).sqrt()
-    out = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, conv.padding, bias=True)
-    out.weight.data = conv.weight.data * (bn.weight.data / std)[:, None, None, None]
-    out.bias.data = bn.bias.data - bn.running_mean * bn.weight.data / std
-    return out
-
-
-def fuse_resnet(net: ResNet18) -> ResNet18:
-    """Inference copy with every BatchNorm folded into its conv, channels-last (≈1.5× faster on one CPU thread)."""
-    r = copy.deepcopy(net).eval()
-    r.stem[0], r.stem[1] = _fuse_conv_bn(r.stem[0], r.stem[1]), nn.Identity()
-    for b in r.layers:
-        b.conv1, b.bn1 = _fuse_conv_bn(b.conv1, b.bn1), nn.Identity()
-        b.conv2, b.bn2 = _fuse_conv_bn(b.conv2, b.bn2), nn.Identity()
-        if b.down is not None:
-            b.down = nn.Sequential(_fuse_conv_bn(b.down[0], b.down[1]))
-    return r.to(memory_format=torch.channels_last).requires_grad_(False)
-
-
-class PointNet(nn.Module):
-    """Shared per-point MLP, max-pool over points, linear head (Qi et al., without T-nets)."""
-
-    def __init__(self, widths: tuple[int, ...] = (64, 128, 256), out_dim: int = 64) -> None:
-        super().__init__()
-        mods, cin = [], 3
-        for c in widths:
-            mods += [nn.Linear(cin, c), nn.ReLU(inplace=True)]
-            cin = c
-        self.mlp = nn.Sequential(*mods)
-        self.head = nn.Linear(cin, out_dim)
-
-    def forward(self, pts_BN3: torch.Tensor) -> torch.Tensor:
-        return torch.relu(self.head(self.mlp(pts_BN3).amax(dim=1)))
-
-
-class StateMLP(nn.Module):
-    def __init__(self, hidden: int = 64, out_dim: int = 32) -> None:
-        super().__init__()
-        self.net = nn.Sequential(nn.Linear(STATE_DIM, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, out_dim), nn.ReLU(inplace=True))
-
-    def forward(self, s_BS: torch.Tensor) -> torch.Tensor:
-        return self.net(s_BS)
-
-
-class Encoders(nn.Module):
-    """The three encoders together; `forward` returns the Self feature [vision | sonar | state]."""
-
-    def __init__(self, cfg: EncoderConfig = EncoderConfig()) -> None:
-        super().__init__()
-        self.cfg = cfg
-        self.vision = ResNet18(cfg.resnet_width, cfg.vision_dim)
-        self.sonar = PointNet(tuple(cfg.pointnet_widths), cfg.sonar_dim)
-        self.state = StateMLP(cfg.state_hidden, cfg.state_dim)
-
-    def parts(self, img_BHW3: torch.Tensor, pts_BN3: torch.Tensor, state_BS: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        img = (img_BHW3.permute(0, 3, 1, 2).float() / 127.5 - 1.0).contiguous(memory_format=torch.channels_last)
-        pts = pts_BN3.float() / self.cfg.sonar_scale_m
-        return self.vision(img), self.sonar(pts), self.state(state_BS.float())
-
-    def forward(self, img_BHW3: torch.Tensor, pts_BN3: torch.Tensor, state_BS: torch.Tensor) -> torch.Tensor:
-        return torch.cat(self.parts(img_BHW3, pts_BN3, state_BS), dim=1)
+def __getattr__(name: str):
+    """`Encoders`, `ResNet18`, `fuse_resnet`, ...: the torch definitions, built on first access (PEP 562)."""
+    if name in _TORCH_NAMES:
+        return _torch_modules()[name]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def state_vector(nav_7: np.ndarray, map_w: float, map_h: float, flags: int, max_speed: float = 3.0) -> np.ndarray:
@@ -182,31 +200,132 @@ def state_vector(nav_7: np.ndarray, map_w: float, map_h: float, flags: int, max_
     )
 
 
+# ----------------------------------------------------------------------------- inference (NumPy)
+
+
+def _fold_bn(w: dict[str, np.ndarray], conv: str, bn: str, eps: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
+    """Conv weight (kh·kw·Cin, Cout) and bias with BatchNorm folded in (float32, as `fuse_resnet` folds)."""
+    std = np.sqrt(w[f"{bn}.running_var"] + np.float32(eps))
+    scale = w[f"{bn}.weight"] / std
+    kernel = w[f"{conv}.weight"] * scale[:, None, None, None]  # (Cout, Cin, kh, kw)
+    bias = w[f"{bn}.bias"] - w[f"{bn}.running_mean"] * w[f"{bn}.weight"] / std
+    return np.ascontiguousarray(kernel.transpose(2, 3, 1, 0).reshape(-1, len(kernel))), bias.astype(np.float32)
+
+
+def _conv(x_BHWC: np.ndarray, kernel_KO: np.ndarray, bias_O: np.ndarray, k: int, stride: int, pad: int) -> np.ndarray:
+    """2-D convolution, channels last, as one matrix product over the (kh, kw, C) patches."""
+    if pad:
+        x_BHWC = np.pad(x_BHWC, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
+    win = np.lib.stride_tricks.sliding_window_view(x_BHWC, (k, k), axis=(1, 2))[:, ::stride, ::stride]  # (B, Ho, Wo, C, k, k)
+    b, ho, wo = win.shape[:3]
+    patches = win.transpose(0, 1, 2, 4, 5, 3).reshape(b * ho * wo, -1)  # channels innermost: the copy moves whole runs
+    return (patches @ kernel_KO + bias_O).reshape(b, ho, wo, -1)
+
+
+def _relu(x: np.ndarray) -> np.ndarray:
+    return np.maximum(x, np.float32(0.0))
+
+
+def _max_pool(x_BHWC: np.ndarray, k: int = 3, stride: int = 2, pad: int = 1) -> np.ndarray:
+    x = np.pad(x_BHWC, ((0, 0), (pad, pad), (pad, pad), (0, 0)), constant_values=-np.inf)
+    return np.lib.stride_tricks.sliding_window_view(x, (k, k), axis=(1, 2))[:, ::stride, ::stride].max(axis=(-2, -1))
+
+
+class NumpyEncoders:
+    """The frozen `Encoders` forward in NumPy (float32, BatchNorm folded): Self features [vision | sonar | state]."""
+
+    def __init__(self, cfg: EncoderConfig, weights: dict[str, np.ndarray]) -> None:
+        w = {k: np.asarray(v, np.float32) for k, v in weights.items() if not k.endswith("num_batches_tracked")}
+        self.cfg = cfg
+        self.stem = _fold_bn(w, "vision.stem.0", "vision.stem.1")
+        self.blocks = []  # (conv1, conv2, down or None, stride) per basic block
+        for i in range(8):
+            p = f"vision.layers.{i}"
+            down = _fold_bn(w, f"{p}.down.0", f"{p}.down.1") if f"{p}.down.0.weight" in w else None
+            stride = 2 if i in (2, 4, 6) else 1
+            self.blocks.append((_fold_bn(w, f"{p}.conv1", f"{p}.bn1"), _fold_bn(w, f"{p}.conv2", f"{p}.bn2"), down, stride))
+        self.vision_head = (w["vision.head.weight"].T.copy(), w["vision.head.bias"])
+        n_sonar = len(cfg.pointnet_widths)
+        self.pointnet = [(w[f"sonar.mlp.{2 * j}.weight"].T.copy(), w[f"sonar.mlp.{2 * j}.bias"]) for j in range(n_sonar)]
+        self.sonar_head = (w["sonar.head.weight"].T.copy(), w["sonar.head.bias"])
+        self.state_mlp = [(w[f"state.net.{j}.weight"].T.copy(), w[f"state.net.{j}.bias"]) for j in (0, 2)]
+
+    def vision(self, img_BHW3: np.ndarray) -> np.ndarray:
+        x = np.asarray(img_BHW3).astype(np.float32) / np.float32(127.5) - np.float32(1.0)
+        x = _max_pool(_relu(_conv(x, *self.stem, k=7, stride=2, pad=3)))
+        for conv1, conv2, down, stride in self.blocks:
+            idn = x if down is None else _conv(x, *down, k=1, stride=stride, pad=0)
+            y = _relu(_conv(x, *conv1, k=3, stride=stride, pad=1))
+            x = _relu(_conv(y, *conv2, k=3, stride=1, pad=1) + idn)
+        w, b = self.vision_head
+        return _relu(x.mean(axis=(1, 2)) @ w + b)
+
+    def sonar(self, pts_BN3: np.ndarray) -> np.ndarray:
+        pts = np.asarray(pts_BN3, np.float32)
+        x = pts.reshape(-1, 3) / np.float32(self.cfg.sonar_scale_m)  # one 2-D product per layer (stacked ones are far slower)
+        for w, b in self.pointnet:
+            x = _relu(x @ w + b)
+        w, b = self.sonar_head
+        return _relu(x.reshape(len(pts), -1, x.shape[-1]).max(axis=1) @ w + b)
+
+    def state(self, state_BS: np.ndarray) -> np.ndarray:
+        x = np.asarray(state_BS, np.float32)
+        for w, b in self.state_mlp:
+            x = _relu(x @ w + b)
+        return x
+
+    def __call__(self, img_BHW3: np.ndarray, pts_BN3: np.ndarray, state_BS: np.ndarray) -> np.ndarray:
+        return np.concatenate([self.vision(img_BHW3), self.sonar(pts_BN3), self.state(state_BS)], axis=1)
+
+
 # ----------------------------------------------------------------------------- bundle
 
 
 @dataclass
 class EncoderBundle:
-    """Frozen encoders with their feature spec and card."""
+    """Frozen encoders: their config, weights as stored (fp16), feature spec and card."""
 
-    model: Encoders
+    cfg: EncoderConfig
+    weights: dict[str, np.ndarray]
     spec: FeatureSpec
     card: dict
-    runtime: Encoders | None = None
-    """Inference copy (BatchNorm folded, channels-last); built on first use."""
+    runtime_name: str = "torch"
+    """Where `encode` runs: "torch" (fused copy of `model`) or "numpy" (`NumpyEncoders`: no torch in the process)."""
+    runtime: object = None
+    """The inference network; built on first use (`warm_up`)."""
+    _model: object = None
+
+    @property
+    def model(self):
+        """The torch `Encoders` with these weights (pretraining, benchmarks); imports torch on first use."""
+        if self._model is None:
+            import torch
+
+            model = _torch_modules()["Encoders"](self.cfg)
+            model.load_state_dict({k: torch.from_numpy(v.astype(np.float32) if np.issubdtype(v.dtype, np.floating) else v.copy()) for k, v in self.weights.items()})
+            self._model = model.eval().requires_grad_(False)
+        return self._model
 
     def warm_up(self) -> None:
-        """Build the inference copy and run it once, so the first real decision is not the slow one."""
-        rt = copy.deepcopy(self.model).eval()
-        rt.vision = fuse_resnet(rt.vision)
-        self.runtime = rt
-        with torch.inference_mode():
-            rt(torch.zeros((1, 64, 64, 3), dtype=torch.uint8), torch.zeros((1, self.model.cfg.n_points, 3)), torch.zeros((1, STATE_DIM)))
+        """Build the inference network and run it once, so the first real decision is not the slow one."""
+        if self.runtime_name == "numpy":
+            self.runtime = NumpyEncoders(self.cfg, self.weights)
+        elif self.runtime_name == "torch":
+            rt = copy.deepcopy(self.model).eval()
+            rt.vision = _torch_modules()["fuse_resnet"](rt.vision)
+            self.runtime = rt
+        else:
+            raise EncoderBundleError(f"unknown encoder runtime {self.runtime_name!r}; expected torch or numpy")
+        self.encode(np.zeros((1, 64, 64, 3), np.uint8), np.zeros((1, self.cfg.n_points, 3), np.float32), np.zeros((1, STATE_DIM), np.float32))
 
     def encode(self, img_BHW3: np.ndarray, pts_BN3: np.ndarray, state_BS: np.ndarray) -> np.ndarray:
         """Batched Self features (B, F) as float32; fp32 inference, no autograd."""
         if self.runtime is None:
             self.warm_up()
+        if self.runtime_name == "numpy":
+            return self.runtime(img_BHW3, pts_BN3, state_BS)
+        import torch
+
         with torch.inference_mode():
             out = self.runtime(torch.from_numpy(np.ascontiguousarray(img_BHW3)), torch.from_numpy(np.ascontiguousarray(pts_BN3, np.float32)), torch.from_numpy(np.ascontiguousarray(state_BS, np.float32)))
         return out.numpy()
@@ -216,64 +335,72 @@ def _config_json(cfg: EncoderConfig) -> str:
     return json.dumps(asdict(cfg), sort_keys=True, separators=(",", ":"))
 
 
-def spec_id(cfg: EncoderConfig, tensors: dict[str, torch.Tensor]) -> str:
+def _record(t) -> tuple[str, np.ndarray]:
+    """(torch dtype name, array) of a stored tensor given as a NumPy array or a torch tensor."""
+    if isinstance(t, np.ndarray):
+        return f"torch.{t.dtype.name}", np.array(t, order="C", copy=None)  # (ascontiguousarray would make a 0-d tensor 1-d)
+    return str(t.dtype), t.detach().cpu().contiguous().numpy()
+
+
+def spec_id(cfg: EncoderConfig, tensors: dict) -> str:
     """Stable hash of the bundle: config JSON plus every tensor (name, dtype, shape, bytes) in name order."""
     h = hashlib.sha256(_config_json(cfg).encode())
     for name in sorted(tensors):
-        t = tensors[name].detach().contiguous().cpu()
+        dtype, arr = _record(tensors[name])
         h.update(name.encode())
-        h.update(str(t.dtype).encode())
-        h.update(str(tuple(t.shape)).encode())
-        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        h.update(dtype.encode())
+        h.update(str(tuple(arr.shape)).encode())
+        h.update(arr.tobytes())
     return "enc-" + h.hexdigest()[:16]
 
 
-def _storage_tensors(model: Encoders) -> dict[str, torch.Tensor]:
+def _storage_tensors(model) -> dict[str, np.ndarray]:
+    """The state dict as stored: floating tensors in fp16, NumPy arrays."""
     out = {}
     for k, v in model.state_dict().items():
-        out[k] = v.detach().clone().to(torch.float16) if v.is_floating_point() else v.detach().clone()
+        arr = v.detach().cpu().numpy()
+        out[k] = arr.astype(np.float16) if np.issubdtype(arr.dtype, np.floating) else arr.copy()
     return out
 
 
-def make_bundle(model: Encoders, card: dict | None = None) -> EncoderBundle:
-    """Freeze a model as it will be stored (fp16 round trip) and give it its feature spec."""
+def make_bundle(model, card: dict | None = None) -> EncoderBundle:
+    """Freeze a torch `Encoders` as it will be stored (fp16 round trip) and give it its feature spec."""
     tensors = _storage_tensors(model)
-    frozen = Encoders(model.cfg)
-    frozen.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in tensors.items()})
-    frozen.eval().requires_grad_(False)
     cfg = model.cfg
     spec = FeatureSpec(id=spec_id(cfg, tensors), dims={"vision": cfg.vision_dim, "sonar": cfg.sonar_dim, "state": cfg.state_dim})
-    return EncoderBundle(model=frozen, spec=spec, card=dict(card or {}))
+    return EncoderBundle(cfg=cfg, weights=tensors, spec=spec, card=dict(card or {}))
 
 
 def random_bundle(seed: int = 0, cfg: EncoderConfig = EncoderConfig()) -> EncoderBundle:
     """Untrained encoders (tests, and the first run before any pretraining)."""
+    import torch
+
     torch.manual_seed(seed)
-    return make_bundle(Encoders(cfg), {"trained": False, "seed": seed})
+    return make_bundle(_torch_modules()["Encoders"](cfg), {"trained": False, "seed": seed})
 
 
 def save_encoder_bundle(bundle: EncoderBundle, path: str | Path) -> Path:
-    from safetensors.torch import save_file
+    from safetensors.numpy import save_file
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tensors = _storage_tensors(bundle.model)
-    meta = {"config": _config_json(bundle.model.cfg), "feature_spec": bundle.spec.id, "dims": json.dumps(bundle.spec.dims), "card": json.dumps(bundle.card, sort_keys=True)}
+    tensors = bundle.weights
+    meta = {"config": _config_json(bundle.cfg), "feature_spec": bundle.spec.id, "dims": json.dumps(bundle.spec.dims), "card": json.dumps(bundle.card, sort_keys=True)}
     save_file(tensors, str(path), metadata=meta)
     return path
 
 
-def load_encoder_bundle(path: str | Path | None = None) -> EncoderBundle:
-    """Load and verify a bundle (default: the shipped one under models/encoders/)."""
-    from safetensors import safe_open
+def load_encoder_bundle(path: str | Path | None = None, runtime: str = "torch") -> EncoderBundle:
+    """Load and verify a bundle (default: the shipped one under models/encoders/) without torch; `runtime` as in `EncoderBundle`."""
+    from safetensors.numpy import load
 
     path = Path(path or DEFAULT_BUNDLE)
     if not path.exists():
         raise EncoderBundleError(f"no encoder bundle at {path}; run `./fleet perception pretrain` to make one")
     try:
-        with safe_open(str(path), framework="pt") as f:
-            meta = f.metadata() or {}
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
+        data = path.read_bytes()
+        meta = json.loads(data[8 : 8 + int.from_bytes(data[:8], "little")]).get("__metadata__") or {}
+        tensors = load(data)  # (safe_open's NumPy view makes 0-d tensors 1-d, which would change the id)
         raw = json.loads(meta["config"])
         raw["pointnet_widths"] = tuple(raw["pointnet_widths"])
         cfg = EncoderConfig(**raw)
@@ -286,14 +413,15 @@ def load_encoder_bundle(path: str | Path | None = None) -> EncoderBundle:
     got = spec_id(cfg, tensors)
     if got != want:
         raise EncoderBundleError(f"encoder bundle {path} hashes to {got} but claims {want}: corrupt or edited; restore it")
-    model = Encoders(cfg)
+    if runtime not in ("torch", "numpy"):
+        raise EncoderBundleError(f"unknown encoder runtime {runtime!r}; expected torch or numpy")
+    bundle = EncoderBundle(cfg=cfg, weights=tensors, spec=FeatureSpec(id=want, dims=json.loads(meta["dims"])), card=card, runtime_name=runtime)
     try:
-        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in tensors.items()})
-    except RuntimeError as exc:
-        raise EncoderBundleError(f"encoder bundle {path} does not fit its config: {exc}") from exc
-    model.eval().requires_grad_(False)
-    return EncoderBundle(model=model, spec=FeatureSpec(id=want, dims=json.loads(meta["dims"])), card=card)
+        NumpyEncoders(cfg, bundle.weights)
+    except (KeyError, ValueError) as exc:
+        raise EncoderBundleError(f"encoder bundle {path} does not fit its config: {type(exc).__name__}: {exc}") from exc
+    return bundle
 
 
-def parameter_counts(model: Encoders) -> dict[str, int]:
+def parameter_counts(model) -> dict[str, int]:
     return {name: sum(p.numel() for p in getattr(model, name).parameters()) for name in ("vision", "sonar", "state")}

@@ -3,7 +3,9 @@
 Pure logic. Each kept cluster becomes a contact by a geometric circle fit to its visible
 arc (`fit_arc`). Two interchangeable backends with the same definitions: `open3d` (Open3D's
 `remove_statistical_outlier`, `cluster_dbscan`, `voxel_down_sample`) and `numpy` (SciPy
-cKDTree). `benchmarks/perception.py` measures both; the config picks the faster.
+cKDTree), which follows Open3D's definitions to the order of its sums, so both give the same
+clouds (`tests/test_lean_processes.py` holds them to it on real sweeps) and a vessel need not
+load Open3D (~190 MB). `benchmarks/perception.py` measures both.
 """
 
 from __future__ import annotations
@@ -63,17 +65,29 @@ def world_to_body(points_N3: np.ndarray, x: float, y: float, heading: float) -> 
 
 
 def sor_numpy(points_N3: np.ndarray, k: int, std_ratio: float) -> np.ndarray:
-    """Keep mask: mean distance to the k nearest neighbours within mean + std_ratio·std."""
+    """Keep mask, Open3D's definition: a point's mean distance to its k nearest points (itself
+    included) under the cloud's mean + std_ratio·(sample) std; sums run in Open3D's order."""
     n = len(points_N3)
     if n <= k:
         return np.ones(n, bool)
-    d, _ = cKDTree(points_N3).query(points_N3, k=k + 1)
-    mean_d = d[:, 1:].mean(axis=1)
-    return mean_d <= mean_d.mean() + std_ratio * mean_d.std()
+    d, _ = cKDTree(points_N3).query(points_N3, k=k)
+    total = d[:, 0].copy()
+    for j in range(1, k):  # left to right, as std::accumulate does
+        total += d[:, j]
+    mean_d = total / k
+    valid = mean_d > 0
+    m = valid.sum()
+    if m < 2:
+        return np.zeros(n, bool)
+    cloud_mean = np.cumsum(np.where(valid, mean_d, 0.0))[-1] / m
+    dev = np.where(valid, mean_d - cloud_mean, 0.0)
+    std = np.sqrt(np.cumsum(dev * dev)[-1] / (m - 1))
+    return valid & (mean_d < cloud_mean + std_ratio * std)
 
 
 def dbscan_numpy(points_N3: np.ndarray, eps: float, min_points: int) -> np.ndarray:
-    """DBSCAN labels (-1 = noise), Open3D's definition: a core point has ≥ min_points within eps (itself included)."""
+    """DBSCAN labels (-1 = noise), Open3D's definition: a core point has ≥ min_points within eps (itself included),
+    clusters numbered by their first core point, a border point in the lowest-numbered cluster it touches."""
     n = len(points_N3)
     if n == 0:
         return np.zeros(0, np.int64)
@@ -91,18 +105,22 @@ def dbscan_numpy(points_N3: np.ndarray, eps: float, min_points: int) -> np.ndarr
     core_idx = np.flatnonzero(core)
     _, dense = np.unique(comp[core_idx], return_inverse=True)
     labels[core_idx] = dense
-    # Border points join the cluster of a core neighbour.
+    # A border point joins the first cluster that reaches it: Open3D grows clusters in label order.
+    border = np.full(n, np.iinfo(np.int64).max)
     for src, dst in ((0, 1), (1, 0)):
         sel = core[pairs[:, src]] & ~core[pairs[:, dst]]
-        labels[pairs[sel, dst]] = labels[pairs[sel, src]]
+        np.minimum.at(border, pairs[sel, dst], labels[pairs[sel, src]])
+    reached = border < np.iinfo(np.int64).max
+    labels[reached] = border[reached]
     return labels
 
 
 def voxel_numpy(points_N3: np.ndarray, voxel: float) -> np.ndarray:
-    """Mean point per occupied voxel, voxels in lexicographic key order."""
+    """Mean point per occupied voxel, Open3D's grid (anchored half a voxel below the cloud's
+    minimum); voxels in lexicographic key order (the fixed-count rule sorts them anyway)."""
     if len(points_N3) == 0:
         return points_N3
-    keys = np.floor(points_N3 / voxel).astype(np.int64)
+    keys = np.floor((points_N3 - (points_N3.min(axis=0) - voxel * 0.5)) / voxel).astype(np.int64)
     _, inv, cnt = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
     out = np.zeros((len(cnt), 3))
     np.add.at(out, inv.ravel(), points_N3)

@@ -23,7 +23,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--models", type=Path, default=None, help="bundle registry folder (default: the repository's models/)")
     p.add_argument("--feature-spec", default=None, help="feature-spec id this vessel's perception produces (default: the bundle's)")
     add_scenario_arguments(p, "scenario the baselines plan on (map, fleet size)")
-    p.add_argument("--runtime", choices=("torch", "onnx"), default="torch", help="run learned bundles in eager PyTorch or ONNX Runtime")
+    p.add_argument("--runtime", choices=("onnx", "torch"), default="onnx",
+                   help="run learned bundles in ONNX Runtime (the export cached beside the bundle; no torch in the process) or eager PyTorch")  # fmt: skip
     p.add_argument("--no-shield", action="store_true", help="turn the runtime safety shield off (it is on by default)")
     p.add_argument("--no-beacons", action="store_true", help="do not publish beacon/status frames")
     add_zenoh_arguments(p)
@@ -33,15 +34,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    import torch
-
     from services.policy.bundle import DEFAULT_ROOT, BundleError
     from services.policy.decide import DeciderConfig
     from services.policy.service import PolicyService, PolicyServiceConfig
     from services.policy.shield import ShieldConfig
     from services.transport import client_settings
 
-    torch.set_num_threads(1)
     try:
         scenario = scenario_from_args(args)
         shield = ShieldConfig.from_scenario(scenario, enabled=not args.no_shield)

@@ -12,6 +12,15 @@ files and `manifest.json` listing them; references read `name@3`, `name@latest` 
 `Registry.load` loads only bundles the manifest lists, and only when the file's SHA-256 is the
 manifest's; a path to a bundle file is taken only with `allow_files=True` (an operator's own
 command line, e.g. `python -m services.policy --allow-bundle-files`; never a network request).
+
+ONNX export cache: `Registry.onnx` gives a bundle's ONNX graph (what a vessel's policy process
+runs, without torch). The export lies beside the bundle (`<name>@<N>.onnx`) with a record
+(`<name>@<N>.onnx.json`: the SHA-256 of the bundle it was made from and of its own bytes). It is
+used only when both match (the bundle's against the manifest's, which vouches for the bundle
+itself); otherwise it is exported again (this needs torch) and rewritten: the first load with
+`--runtime onnx` makes it, every later one (a restart, the other vessels) reads it.
+Reading, verifying and serving a cached export needs no torch: torch is imported only to build
+an agent or export one.
 """
 
 from __future__ import annotations
@@ -20,20 +29,22 @@ import contextlib
 import fcntl
 import hashlib
 import json
+import logging
 import os
 import re
 import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import torch
 from safetensors import SafetensorError, safe_open
-from safetensors.torch import load as st_load
-from safetensors.torch import save as st_save
-from torch import nn
 
-from services.policy.model import AgentConfig, build_agent
+if TYPE_CHECKING:
+    import torch
+    from torch import nn
+
+log = logging.getLogger("policy.bundle")
 
 FORMAT = "usv-fleet-policy-bundle"
 FORMAT_VERSION = 1
@@ -42,6 +53,9 @@ SUFFIX = ".safetensors"
 DEFAULT_ROOT = Path(__file__).resolve().parents[2] / "models"
 _NAME = re.compile(r"^[a-z0-9][a-z0-9._-]{0,63}$")
 MAX_BUNDLE_BYTES = 512 * 1024 * 1024  # a policy is a few MB; anything near this is not one
+ONNX_SUFFIX = ".onnx"
+EXPORT_FORMAT = "usv-fleet-onnx-export-1"
+"""Written in every export record; change it when `onnx_runtime.export_onnx` changes what it produces (old exports are redone)."""
 
 
 class BundleError(Exception):
@@ -62,10 +76,27 @@ class LoadedBundle:
         return self.header["feature_spec"]
 
 
+@dataclass
+class OnnxExport:
+    """A bundle's ONNX graph (`onnx_runtime.export_onnx`) with the bundle's name and header."""
+
+    ref: str
+    model: bytes
+    header: dict
+    cached: bool
+    """True when it came verified from the cache beside the bundle, False when exported just now."""
+
+    @property
+    def feature_spec(self) -> str:
+        return self.header["feature_spec"]
+
+
 # ----------------------------------------------------------------------------- one file
 
 
 def _weights_digest(tensors: dict[str, torch.Tensor]) -> str:
+    import torch
+
     h = hashlib.sha256()
     for name in sorted(tensors):
         t = tensors[name].detach().contiguous().cpu()
@@ -85,8 +116,10 @@ def bundle_bytes(
     eval_card: dict | None = None,
 ) -> bytes:
     """Serialise an agent built by `build_agent` into the bytes of one bundle file."""
+    from safetensors.torch import save as st_save
+
     check_name(name)
-    cfg: AgentConfig = agent.cfg
+    cfg = agent.cfg
     spec = cfg.feature_spec if feature_spec is None else feature_spec
     tensors = {k: v.detach().contiguous().cpu() for k, v in agent.state_dict().items()}
     header = {
@@ -120,7 +153,7 @@ def read_header(path: str | Path) -> dict:
     if not path.is_file():
         raise BundleError(f"policy bundle {path} does not exist")
     try:
-        with safe_open(str(path), framework="pt") as f:
+        with safe_open(str(path), framework="numpy") as f:
             meta = f.metadata() or {}
     except (SafetensorError, OSError, ValueError) as exc:
         raise BundleError(f"{path} is not a readable safetensors file ({exc}); re-export or re-copy the bundle") from exc
@@ -150,6 +183,10 @@ def load_bundle(path: str | Path, expect_feature_spec: str | None = None, ref: s
 
     With `expect_feature_spec`, a bundle trained on another feature spec is refused.
     """
+    from safetensors.torch import load as st_load
+
+    from services.policy.model import AgentConfig, build_agent
+
     path = Path(path)
     if not path.is_file():
         raise BundleError(f"policy bundle {path} does not exist")
@@ -168,11 +205,7 @@ def load_bundle(path: str | Path, expect_feature_spec: str | None = None, ref: s
     header = _parse_header(path, meta)
     if _weights_digest(tensors) != header["weights_sha256"]:
         raise BundleError(f"{path}: weights do not match the header's SHA-256 (corrupt file); re-copy the bundle")
-    if expect_feature_spec is not None and header["feature_spec"] != expect_feature_spec:
-        raise BundleError(
-            f"{path} was trained on feature spec {header['feature_spec']!r}, this vessel's perception produces "
-            f"{expect_feature_spec!r}; use a bundle trained on {expect_feature_spec!r}"
-        )
+    _check_spec(path, header, expect_feature_spec)
     try:
         cfg = AgentConfig.from_dict(header["config"])
         agent = build_agent(header["variant"], cfg)
@@ -183,6 +216,45 @@ def load_bundle(path: str | Path, expect_feature_spec: str | None = None, ref: s
     for p in agent.parameters():
         p.requires_grad_(False)
     return LoadedBundle(ref=ref or f"{header['name']}@{header['version']}", agent=agent, header=header, path=path)
+
+
+def _check_spec(path: Path, header: dict, expect_feature_spec: str | None) -> None:
+    if expect_feature_spec is not None and header["feature_spec"] != expect_feature_spec:
+        raise BundleError(
+            f"{path} was trained on feature spec {header['feature_spec']!r}, this vessel's perception produces "
+            f"{expect_feature_spec!r}; use a bundle trained on {expect_feature_spec!r}"
+        )
+
+
+def _export(bundle: LoadedBundle) -> bytes:
+    from services.policy.onnx_runtime import export_onnx
+
+    try:
+        return export_onnx(bundle.agent)
+    except Exception as exc:  # noqa: BLE001 - any exporter failure is one refusal
+        raise BundleError(f"{bundle.ref}: ONNX export failed ({type(exc).__name__}: {exc}); run with --runtime torch") from exc
+
+
+def read_export(path: Path, bundle_sha256: str) -> bytes | None:
+    """The cached export beside bundle file `path`, or None unless its record names this bundle and its own bytes."""
+    cache, record = path.with_suffix(ONNX_SUFFIX), path.with_suffix(ONNX_SUFFIX + ".json")
+    try:
+        rec = json.loads(record.read_text())
+        model = cache.read_bytes()
+    except (OSError, ValueError):
+        return None
+    ok = isinstance(rec, dict) and rec.get("format") == EXPORT_FORMAT and rec.get("bundle_sha256") == bundle_sha256
+    return model if ok and rec.get("onnx_sha256") == hashlib.sha256(model).hexdigest() else None
+
+
+def write_export(path: Path, bundle_sha256: str, model: bytes) -> None:
+    """Cache `model` beside bundle file `path`: the graph first, then the record that vouches for it."""
+    import torch
+
+    cache, record = path.with_suffix(ONNX_SUFFIX), path.with_suffix(ONNX_SUFFIX + ".json")
+    _atomic_write(cache, model)
+    rec = {"format": EXPORT_FORMAT, "bundle_sha256": bundle_sha256, "onnx_sha256": hashlib.sha256(model).hexdigest(), "torch": torch.__version__}
+    _atomic_write(record, (json.dumps(rec, indent=2, sort_keys=True) + "\n").encode())
 
 
 def check_name(name: str) -> str:
@@ -264,17 +336,50 @@ class Registry:
 
         A file path (only with `allow_files`) is checked against its own header's weight digest only.
         """
+        full, path, _ = self._verified(ref, allow_files)
+        return load_bundle(path, expect_feature_spec, ref=full)
+
+    def onnx(self, ref: str, expect_feature_spec: str | None = None, allow_files: bool = False) -> OnnxExport:
+        """The bundle's ONNX graph: the verified cached export (no torch), else exported now and cached.
+
+        A file path (only with `allow_files`) is exported in memory, never cached. A registry
+        folder that cannot be written keeps working: the export is used and a warning logged.
+        """
+        full, path, sha = self._verified(ref, allow_files)
+        if sha is None:
+            bundle = load_bundle(path, expect_feature_spec, ref=full)
+            return OnnxExport(full, _export(bundle), bundle.header, cached=False)
+        header = read_header(path)
+        _check_spec(path, header, expect_feature_spec)
+        model = read_export(path, sha)
+        if model is not None:
+            return OnnxExport(full, model, header, cached=True)
+        with self._lock():  # one exporter at a time: the vessels starting together wait, then read its export
+            model = read_export(path, sha)
+            if model is not None:
+                return OnnxExport(full, model, header, cached=True)
+            bundle = load_bundle(path, expect_feature_spec, ref=full)
+            model = _export(bundle)
+            try:
+                write_export(path, sha, model)
+            except OSError as exc:
+                log.warning("%s: could not cache its ONNX export beside it (%s); it is exported again at every start", full, exc)
+        return OnnxExport(full, model, bundle.header, cached=False)
+
+    def _verified(self, ref: str, allow_files: bool) -> tuple[str, Path, str | None]:
+        """(`name@version`, file, the manifest's SHA-256) of a reference, its file checked against the manifest (None for file paths)."""
         is_file = ref.endswith(SUFFIX) or "/" in ref
         full, path = self.resolve(ref, allow_files)
-        if not is_file:
-            row = next((r for r in self.list() if f"{r['name']}@{r['version']}" == full), None)
-            if row is None or not row.get("sha256"):
-                raise BundleError(f"{full} has no SHA-256 in {self.manifest_path}; re-publish it")
-            if not path.is_file():
-                raise BundleError(f"policy bundle {path} does not exist (listed in {self.manifest_path}); restore or re-publish it")
-            if _file_sha256(path) != row["sha256"]:
-                raise BundleError(f"{path} does not match the SHA-256 in {self.manifest_path} (changed or corrupt); re-publish it")
-        return load_bundle(path, expect_feature_spec, ref=full)
+        if is_file:
+            return full, path, None
+        row = next((r for r in self.list() if f"{r['name']}@{r['version']}" == full), None)
+        if row is None or not row.get("sha256"):
+            raise BundleError(f"{full} has no SHA-256 in {self.manifest_path}; re-publish it")
+        if not path.is_file():
+            raise BundleError(f"policy bundle {path} does not exist (listed in {self.manifest_path}); restore or re-publish it")
+        if _file_sha256(path) != row["sha256"]:
+            raise BundleError(f"{path} does not match the SHA-256 in {self.manifest_path} (changed or corrupt); re-publish it")
+        return full, path, row["sha256"]
 
     def publish(self, agent: nn.Module, name: str, **kw) -> str:
         """Write the next version of `name` and add it to the manifest; returns `name@version`."""

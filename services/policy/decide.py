@@ -22,16 +22,20 @@ import time
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
-import torch
 
 from protocol.actions import HEADINGS_RAD, N_ACTIONS
 from protocol.messages import Action, ActionFlag, Command, EntityFrame, StreamFlag
-from services.policy.bundle import LoadedBundle
-from services.policy.model import frames_to_batch
-from services.policy.shield import ShieldConfig, in_contact, quay_margins, shield_decide, shield_margins
+from services.policy.onnx_runtime import frames_to_arrays
+from services.policy.shield import ShieldConfig, in_contact, plan_slack, quay_margins, shield_decide, shield_margins
+
+if TYPE_CHECKING:
+    from services.policy.bundle import LoadedBundle
+
+if TYPE_CHECKING:
+    from services.policy.bundle import LoadedBundle
 
 EXTEROCEPTION_MISSING = StreamFlag.CAMERA_MISSING | StreamFlag.SONAR_MISSING | StreamFlag.RADAR_MISSING
 FAILSAFE_REASONS: tuple[str, ...] = (
@@ -71,13 +75,13 @@ class Policy(Protocol):
     feature_spec: str | None
     """Feature-spec id the policy needs; None = any (baselines read kinematics and nav only)."""
 
-    def evaluate(self, frames: Sequence[EntityFrame], batch: dict[str, torch.Tensor]) -> tuple[np.ndarray, np.ndarray | None]:
-        """(scores (B, 9) ranking the actions, Q-values (B, 9) or None)."""
+    def evaluate(self, frames: Sequence[EntityFrame], batch: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray | None]:
+        """(scores (B, 9) ranking the actions, Q-values (B, 9) or None); `batch` is `frames_to_arrays(frames)`."""
         ...
 
 
 class LearnedPolicy:
-    """A loaded policy bundle; scores are its Q-values."""
+    """A loaded policy bundle in eager PyTorch (`--runtime torch`); scores are its Q-values."""
 
     def __init__(self, bundle: LoadedBundle) -> None:
         self.bundle = bundle
@@ -85,9 +89,11 @@ class LearnedPolicy:
         self.feature_spec: str | None = bundle.feature_spec
         self.feature_width = bundle.agent.cfg.feature_width
 
-    def evaluate(self, frames: Sequence[EntityFrame], batch: dict[str, torch.Tensor]) -> tuple[np.ndarray, np.ndarray | None]:
+    def evaluate(self, frames: Sequence[EntityFrame], batch: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray | None]:
+        import torch
+
         with torch.inference_mode():
-            q = self.bundle.agent(batch).float().numpy()
+            q = self.bundle.agent({k: torch.from_numpy(np.require(v, requirements=["C", "W"])) for k, v in batch.items()}).float().numpy()
         return q, q
 
 
@@ -104,7 +110,7 @@ class BaselinePolicy:
         self.feature_width = None
         self.baseline = baseline
 
-    def evaluate(self, frames: Sequence[EntityFrame], batch: dict[str, torch.Tensor]) -> tuple[np.ndarray, np.ndarray | None]:
+    def evaluate(self, frames: Sequence[EntityFrame], batch: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray | None]:
         actions = np.clip(np.asarray(self.baseline.decide(list(frames)), dtype=np.int64).reshape(len(frames)), 0, N_ACTIONS - 1)
         return baseline_scores(actions), None
 
@@ -239,7 +245,7 @@ class Decider:
                 learned.append(i)
                 steer[i] = True
         if learned:
-            batch = frames_to_batch([frames[i] for i in learned])
+            batch = frames_to_arrays([frames[i] for i in learned])
             try:
                 s, q = policy.evaluate([frames[i] for i in learned], batch)
             except Exception as exc:  # noqa: BLE001 - a failing policy must not stop the vessel deciding: hold
@@ -259,12 +265,13 @@ class Decider:
             sel = scores[idx]
             if self.cfg.shield.enabled:
                 cfg = self.cfg.shield
-                sb = frames_to_batch([frames[i] for i in idx])
+                sb = batch if learned == idx.tolist() else frames_to_arrays([frames[i] for i in idx])
                 own_xy = np.array([frames[i].nav[:2] for i in idx], np.float64)
                 contact, normal = in_contact(sb["kinematics"], sb["mask"], cfg)
                 quay = quay_margins(sb["kinematics"], own_xy, cfg)
                 escape_quay = quay_margins(sb["kinematics"], own_xy, replace(cfg, horizon_s=cfg.escape_horizon_s)) if contact.any() else None
-                d = shield_decide(sel, shield_margins(sb["kinematics"], sb["mask"], cfg), quay, contact, normal, cfg, escape_quay)
+                plan = plan_slack(sb["kinematics"], sb["mask"], own_xy, cfg) if cfg.lookahead_s > 0 else None
+                d = shield_decide(sel, shield_margins(sb["kinematics"], sb["mask"], cfg), quay, contact, normal, cfg, escape_quay, plan)
                 chosen = d.actions_B
                 flags[idx] |= d.flags_B
                 vetoed_bits[idx] = d.vetoed_B

@@ -22,6 +22,7 @@ from torch import nn
 
 from protocol.actions import N_ACTIONS
 from protocol.messages import ENTITY_RANGE_M, N_KIN, N_TOKENS, EntityFrame, TokenType
+from services.policy.onnx_runtime import batch_arrays, frames_to_arrays
 from services.policy.trg import COL, TRGConfig, attention_mask, build_trg, padding_adjacency
 
 MODALITIES: tuple[str, ...] = ("vision", "sonar", "state")
@@ -102,36 +103,21 @@ def batch_from_arrays(
     mask_BT: np.ndarray | torch.Tensor,
     crop_BCC: np.ndarray | torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
-    """The agent's input dict from stacked arrays (e.g. a `TransitionRecord`'s `obs_*`; B may be B·N).
-
-    Padded tokens are zeroed so nothing non-finite in them can leak through attention.
-    """
-    feats, kin, mask = _tensor(features_BF).float(), _tensor(kinematics_BTK).float(), _tensor(mask_BT).bool()
-    if kin.ndim != 3 or kin.shape[1:] != (N_TOKENS, N_KIN) or mask.shape != kin.shape[:2] or feats.shape[0] != kin.shape[0]:
-        raise ValueError(f"batch shapes do not fit: features {tuple(feats.shape)}, kinematics {tuple(kin.shape)}, mask {tuple(mask.shape)}")
-    kin = torch.where(mask.unsqueeze(-1), torch.nan_to_num(kin), torch.zeros_like(kin))
-    out = {"features": torch.nan_to_num(feats), "kinematics": kin, "mask": mask}
-    if crop_BCC is not None:
-        out["crop"] = torch.nan_to_num(_tensor(crop_BCC).float(), nan=-1.0)
-    return out
+    """The agent's input dict as tensors (e.g. from a `TransitionRecord`'s `obs_*`; B may be B·N): `onnx_runtime.batch_arrays`."""
+    return _tensors(batch_arrays(_array(features_BF), _array(kinematics_BTK), _array(mask_BT), None if crop_BCC is None else _array(crop_BCC)))
 
 
-def _tensor(x: np.ndarray | torch.Tensor) -> torch.Tensor:
-    return x if torch.is_tensor(x) else torch.from_numpy(np.require(x, requirements=["C", "W"]))  # decoded frames are read-only
+def _array(x: np.ndarray | torch.Tensor) -> np.ndarray:
+    return x.detach().cpu().numpy() if torch.is_tensor(x) else x
+
+
+def _tensors(arrays: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    return {k: torch.from_numpy(np.require(v, requirements=["C", "W"])) for k, v in arrays.items()}  # decoded frames are read-only
 
 
 def frames_to_batch(frames: Sequence[EntityFrame]) -> dict[str, torch.Tensor]:
-    """Stack entity frames into the agent's input dict (leading dim B = len(frames))."""
-    if not frames:
-        raise ValueError("frames_to_batch needs at least one entity frame")
-    crops = [f.coverage_crop for f in frames]
-    crop = np.stack(crops) if all(c.shape == crops[0].shape and c.size for c in crops) else None
-    return batch_from_arrays(
-        np.stack([f.features for f in frames]),
-        np.stack([f.kinematics for f in frames]),
-        np.stack([f.mask for f in frames]),
-        crop,
-    )
+    """Stack entity frames into the agent's input dict (leading dim B = len(frames)): `onnx_runtime.frames_to_arrays` as tensors."""
+    return _tensors(frames_to_arrays(frames))
 
 
 # ----------------------------------------------------------------------------- building blocks

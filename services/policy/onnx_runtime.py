@@ -1,9 +1,11 @@
-"""ONNX Runtime path for an agent network: export (graph incl. the TRG mask), INT8 dynamic quantisation.
+"""The agent's input arrays, and its ONNX Runtime path: export (graph incl. the TRG mask), INT8 dynamic quantisation.
 
-The exported graph takes the batch dict's tensors as named inputs (`features`, `kinematics`,
-`mask`, `crop`) and returns `q` (B, 9); the batch size is dynamic. `OnnxPolicy` plugs into
-`Decider` like a learned bundle. Used by `benchmarks/policy_inference.py`; opt-in for
-deployment.
+`batch_arrays` / `frames_to_arrays` define the agent's named inputs (`features`, `kinematics`,
+`mask`, `crop`) as NumPy arrays; `services.policy.model.frames_to_batch` wraps them as torch
+tensors for training. The exported graph takes those inputs and returns `q` (B, 9); the batch
+size is dynamic. `OnnxPolicy` plugs into `Decider` like a learned bundle; it is how a vessel's
+policy process runs a bundle (the export cached beside it in the registry, `bundle.py`), so
+the process never imports torch. Only `export_onnx` needs torch.
 """
 
 from __future__ import annotations
@@ -11,30 +13,60 @@ from __future__ import annotations
 import io
 import logging
 import tempfile
+import threading
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-import torch
-from torch import nn
 
 from protocol.messages import N_KIN, N_TOKENS, EntityFrame
 
 INPUTS: tuple[str, ...] = ("features", "kinematics", "mask", "crop")
+_EXPORTING = threading.Lock()
+"""torch.onnx.export keeps global state: two threads exporting at once fail."""
 
 
-class _DictInput(nn.Module):
-    def __init__(self, agent: nn.Module) -> None:
-        super().__init__()
-        self.agent = agent
+def batch_arrays(
+    features_BF: np.ndarray, kinematics_BTK: np.ndarray, mask_BT: np.ndarray, crop_BCC: np.ndarray | None = None
+) -> dict[str, np.ndarray]:
+    """The agent's input dict from stacked arrays (B may be B·N); float32 / bool, padded tokens zeroed.
 
-    def forward(self, features, kinematics, mask, crop):
-        return self.agent({"features": features, "kinematics": kinematics, "mask": mask, "crop": crop})
+    Padded tokens are zeroed so nothing non-finite in them can leak through attention; NaN
+    in the crop reads as outside the harbour (-1).
+    """
+    feats, kin, mask = np.asarray(features_BF, np.float32), np.asarray(kinematics_BTK, np.float32), np.asarray(mask_BT, bool)
+    if kin.ndim != 3 or kin.shape[1:] != (N_TOKENS, N_KIN) or mask.shape != kin.shape[:2] or feats.shape[0] != kin.shape[0]:
+        raise ValueError(f"batch shapes do not fit: features {tuple(feats.shape)}, kinematics {tuple(kin.shape)}, mask {tuple(mask.shape)}")
+    kin = np.where(mask[..., None], np.nan_to_num(kin), np.float32(0.0))
+    out = {"features": np.nan_to_num(feats), "kinematics": kin, "mask": mask}
+    if crop_BCC is not None:
+        out["crop"] = np.nan_to_num(np.asarray(crop_BCC, np.float32), nan=-1.0)
+    return out
 
 
-def export_onnx(agent: nn.Module, opset: int = 17) -> bytes:
-    """The agent as an ONNX model (TorchScript exporter; the TRG is traced into the graph)."""
+def frames_to_arrays(frames: Sequence[EntityFrame]) -> dict[str, np.ndarray]:
+    """Stack entity frames into the agent's input dict (leading dim B = len(frames)); no crop when any frame lacks one."""
+    if not frames:
+        raise ValueError("frames_to_batch needs at least one entity frame")
+    crops = [f.coverage_crop for f in frames]
+    crop = np.stack(crops) if all(c.shape == crops[0].shape and c.size for c in crops) else None
+    return batch_arrays(np.stack([f.features for f in frames]), np.stack([f.kinematics for f in frames]), np.stack([f.mask for f in frames]), crop)
+
+
+def export_onnx(agent, opset: int = 17) -> bytes:
+    """The agent (an `nn.Module` from `build_agent`) as an ONNX model (TorchScript exporter; the TRG is traced into the graph)."""
+    import torch
+    from torch import nn
+
+    class _DictInput(nn.Module):
+        def __init__(self, agent: nn.Module) -> None:
+            super().__init__()
+            self.agent = agent
+
+        def forward(self, features, kinematics, mask, crop):
+            return self.agent({"features": features, "kinematics": kinematics, "mask": mask, "crop": crop})
+
     cfg = agent.cfg
     example = (
         torch.zeros(2, cfg.feature_width),
@@ -43,7 +75,7 @@ def export_onnx(agent: nn.Module, opset: int = 17) -> bytes:
         torch.zeros(2, cfg.crop_size, cfg.crop_size),
     )
     buf = io.BytesIO()
-    with warnings.catch_warnings():
+    with _EXPORTING, warnings.catch_warnings():
         warnings.simplefilter("ignore")  # tracer warnings about shape checks that are constant per config
         torch.onnx.export(
             _DictInput(agent.eval()),
@@ -86,9 +118,14 @@ def session(model: bytes, threads: int = 1):
     return ort.InferenceSession(model, opts, providers=["CPUExecutionProvider"])
 
 
-def run(sess, batch: dict[str, torch.Tensor]) -> np.ndarray:
-    """Q (B, 9) for a batch dict from `frames_to_batch`."""
-    feed = {name: batch[name].numpy() for name in INPUTS if name in batch}
+def feature_width(sess) -> int:
+    """Width of the Self feature the session's graph takes."""
+    return int(sess.get_inputs()[INPUTS.index("features")].shape[-1])
+
+
+def run(sess, batch: dict) -> np.ndarray:
+    """Q (B, 9) for a batch dict from `frames_to_arrays` (or `frames_to_batch`'s tensors)."""
+    feed = {name: np.asarray(batch[name]) for name in INPUTS if name in batch}
     if "crop" not in feed:
         side = sess.get_inputs()[INPUTS.index("crop")].shape[-1]
         feed["crop"] = np.full((len(feed["features"]), side, side), -1.0, np.float32)
@@ -103,6 +140,6 @@ class OnnxPolicy:
         self.name, self.feature_spec, self.feature_width = name, feature_spec, feature_width
         self.sess = session(model, threads) if isinstance(model, bytes | bytearray) else model
 
-    def evaluate(self, frames: Sequence[EntityFrame], batch: dict[str, torch.Tensor]) -> tuple[np.ndarray, np.ndarray | None]:
+    def evaluate(self, frames: Sequence[EntityFrame], batch: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray | None]:
         q = run(self.sess, batch)
         return q, q

@@ -47,8 +47,10 @@ def load_policy(
     """A learned bundle (`name@3`, `name@latest`; a .safetensors path only with `allow_files`) or `baseline:NAME`; raises BundleError.
 
     Baselines plan on the scenario's map (`scenario`: a `ScenarioConfig`; default "complex").
-    `runtime="onnx"` runs a learned bundle through ONNX Runtime (exported at load, fp32: the
-    same Q-values, about half the CPU time of eager PyTorch at batch 1).
+    `runtime="onnx"` (the vessel process's) runs a learned bundle through ONNX Runtime from the
+    verified export cached beside it (`Registry.onnx`; fp32: Q-values within 1e-4 of eager PyTorch,
+    about half its CPU time at batch 1), so the process imports no torch unless the cache must be
+    made. `runtime="torch"` runs it in eager PyTorch (one intra-op thread).
     """
     if ref.startswith(BASELINE_PREFIX):
         name = ref.removeprefix(BASELINE_PREFIX)
@@ -59,17 +61,17 @@ def load_policy(
             return BaselinePolicy(name, baselines.make_policy(name, scenario if scenario is not None else make_config("complex")))
         except ValueError as exc:
             raise BundleError(f"baseline {name!r}: {exc}") from exc
-    bundle = registry.load(ref, expect_feature_spec, allow_files=allow_files)
     if runtime == "torch":
-        return LearnedPolicy(bundle)
+        import torch
+
+        torch.set_num_threads(1)  # one vessel, one core's share: intra-op threads only contend
+        return LearnedPolicy(registry.load(ref, expect_feature_spec, allow_files=allow_files))
     if runtime == "onnx":
         from services.policy import onnx_runtime
 
-        try:
-            model = onnx_runtime.export_onnx(bundle.agent)
-        except Exception as exc:  # noqa: BLE001 - any exporter failure is one refusal
-            raise BundleError(f"{bundle.ref}: ONNX export failed ({type(exc).__name__}: {exc}); run with --runtime torch") from exc
-        return onnx_runtime.OnnxPolicy(bundle.ref, bundle.feature_spec, bundle.agent.cfg.feature_width, model)
+        export = registry.onnx(ref, expect_feature_spec, allow_files=allow_files)
+        sess = onnx_runtime.session(export.model)
+        return onnx_runtime.OnnxPolicy(export.ref, export.feature_spec, onnx_runtime.feature_width(sess), sess)
     raise BundleError(f"unknown runtime {runtime!r}; expected torch or onnx")
 
 
@@ -85,7 +87,7 @@ class PolicyServiceConfig:
     """`ScenarioConfig` the baselines plan on (map size, fleet size); None = make_config("complex")."""
     decider: DeciderConfig = DeciderConfig()
     runtime: str = "torch"
-    """How learned bundles run: "torch" (eager) or "onnx" (ONNX Runtime, exported at load)."""
+    """How learned bundles run: "torch" (eager) or "onnx" (ONNX Runtime from the bundle's cached export: no torch in the process)."""
     beacons: bool = True
     """Publish beacon/status frames through `services.policy.onboard.OnboardReporter`."""
     allow_bundle_files: bool = False
