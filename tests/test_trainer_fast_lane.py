@@ -138,3 +138,16 @@ def test_fast_lane_demonstrations_act_on_the_lanes_frames(encoders, model_file, 
     recs = list(read_shards([tmp_path / "run" / "shards"]))
     assert {r.bundle for r in recs} == {"baseline:frontier"}
     assert len({tuple(r.actions) for r in recs}) > 1  # the planner moved the vessels
+
+
+def test_fast_lane_run_with_a_learner_process_makes_every_update_and_ends_with_its_weights(encoders, model_file, tmp_path):
+    a = Trainer(tiny(model_file), tmp_path / "a", encoders=encoders)
+    a.train()
+    b = Trainer(tiny(model_file, "experiment.learner_process=true", "experiment.weights_every=2"), tmp_path / "b", encoders=encoders)
+    before = {k: v.clone() for k, v in b.learner.agent.state_dict().items()}
+    b.train()
+    assert b.remote is None  # the process is closed when the run ends
+    assert b.env_steps == a.env_steps and b.learner.updates == a.learner.updates == len(b.history) > 0
+    assert b.history[0] == a.history[0]  # same replay, rng and weights: the process's first update is the in-process one
+    assert np.isfinite(b.history).all()
+    assert any(not torch.equal(before[k], v) for k, v in b.learner.agent.state_dict().items())

@@ -16,7 +16,6 @@ state at an episode boundary a single seed, which is what makes checkpoints exac
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,13 +23,10 @@ import numpy as np
 import torch
 
 from protocol.actions import N_ACTIONS
-from services.mixer_trainer.learner import agent_batch
+from services.mixer_trainer.learner import QFunction, agent_batch
 from services.mixer_trainer.shards import ShardWriter
 from services.mixer_trainer.transitions import frames_to_arrays, is_demo_bundle, stacked_record, step_columns
 from services.perception.pipeline import BatchedPerception
-
-QFunction = Callable[[dict[str, torch.Tensor]], torch.Tensor]
-"""Agent input dict of M frames → Q-values (M, 9)."""
 
 
 def epsilon_greedy(q_MA: np.ndarray, epsilon: float, rng: np.random.Generator) -> np.ndarray:

@@ -128,7 +128,11 @@ class ExperimentConfig:
     eval_seed: int = 1_000
     """First held-out seed for the evaluation card (training seeds are below it)."""
     torch_threads: int = 1
-    """torch intra-op threads; the machine's 2 cores are shared."""
+    """torch intra-op threads per process; the machine's 2 cores are shared (2 threads made a learner update 10x slower under load)."""
+    learner_process: bool = False
+    """Run the learner in its own process (Ape-X): collection and updates overlap on two cores; not bit-reproducible."""
+    weights_every: int = 20
+    """Learner-process updates between the agent weights it ships to the acting copy (~2 s of learning)."""
 
 
 RECIPES: dict[str, list[str]] = {

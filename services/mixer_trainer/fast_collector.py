@@ -19,36 +19,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from protocol.actions import N_ACTIONS
 from protocol.messages import TokenType
-from services.mixer_trainer.collector import Collector, QFunction
-from services.mixer_trainer.learner import agent_batch
+from services.mixer_trainer.collector import Collector
+from services.mixer_trainer.learner import QFunction, agent_batch, trimmed_q
 from services.perception.error_model import ErrorModelConfig, ErrorPerception
-
-TOKEN_BUCKETS: tuple[int, ...] = (4, 6, 8, 16)
-"""Token counts the acting call is cut to (a frame goes to the smallest that holds its last valid token):
-complex frames carry ~4 valid tokens of 16, and an attention layer's cost grows with the tokens."""
-
-
-def trimmed_q(q_fn: QFunction, batch: dict[str, torch.Tensor], buckets: tuple[int, ...] = TOKEN_BUCKETS) -> torch.Tensor:
-    """Q (M, 9) of M frames, each run with its padded tail cut off (frames grouped by `buckets`).
-
-    Exact for the attention agents (`ggt`, `transformer`, `*_only`): a padded token has no edge to
-    a valid one, so Self never attends to it and the Q-head (which reads Self) cannot see it;
-    `tests/test_trainer_fast_lane.py` holds it equal to the full call. Not for `mlp`/`no_tf`.
-    """
-    mask = batch["mask"]
-    m, t = mask.shape
-    last = (mask * torch.arange(1, t + 1)).amax(dim=1)
-    edges = torch.tensor([b for b in buckets if b < t] + [t])
-    size = edges[torch.searchsorted(edges, last)]
-    out = torch.empty(m, N_ACTIONS)
-    for s in torch.unique(size).tolist():
-        idx = torch.nonzero(size == s).squeeze(1)
-        sub = {k: v.index_select(0, idx) for k, v in batch.items()}
-        sub["kinematics"], sub["mask"] = sub["kinematics"][:, :s], sub["mask"][:, :s]
-        out[idx] = q_fn(sub)
-    return out
 
 
 class FastCollector(Collector):

@@ -2,7 +2,8 @@
 
 One update, top to bottom (`Learner.update`):
 1. Q_i(o_i, ·) for every agent of the sampled transitions (one shared agent, B·N frames);
-   the chosen actions' values Q_i(o_i, a_i).
+   the chosen actions' values Q_i(o_i, a_i). Attention agents run each frame cut to the tokens
+   it uses (`group_by_tokens`: a complex frame holds ~3 valid tokens of 16), exactly.
 2. Double-Q per agent (IGM): a*_i = argmax_a Q_i(o'_i, a) with the online network,
    valued by the target network Q̄_i(o'_i, a*_i).
 3. Mix: Q_tot = mixer(Q_i, s), target y = R^(n) + γ^n·(1 - done)·mixer̄(Q̄_i, s') (the
@@ -13,11 +14,19 @@ One update, top to bottom (`Learner.update`):
    λ · mean_i [max_a (Q_i(o_i, a) + l(a_E,i, a)) − Q_i(o_i, a_E,i)], with l = margin for
    a ≠ a_E and 0 for a_E: the demonstrator's action must beat every other by the margin.
    It acts per agent on the utilities Q_i, so the greedy decentralised policy imitates.
+
+`LearnerProcess` runs the same `Learner` in a process of its own (Ape-X, Horgan et al. 2018):
+the trainer sends sampled batches down a pipe and gets |δ| and losses back, and every
+`weights_every` updates the learner ships its agent weights to the trainer's acting copy, so
+collection and learning overlap on two cores.
 """
 
 from __future__ import annotations
 
 import copy
+import multiprocessing as mp
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -27,7 +36,14 @@ from torch.nn import functional as F
 from services.mixer_trainer.config import AlgorithmConfig
 from services.mixer_trainer.mixers import build_mixer
 from services.mixer_trainer.transitions import NEXT, OPTIONAL_COLUMNS
-from services.policy.model import AgentConfig, batch_from_arrays, build_agent
+from services.policy.model import AgentConfig, AttentionAgent, batch_from_arrays, build_agent
+
+QFunction = Callable[[dict[str, torch.Tensor]], torch.Tensor]
+"""Agent input dict of M frames → Q-values (M, 9)."""
+TOKEN_BUCKETS: tuple[int, ...] = (4, 6, 8, 16)
+"""Token counts a batch is cut to (a frame goes to the smallest that holds its last valid token): complex frames
+carry ~3 valid tokens of 16 and an attention layer's cost grows with the tokens, while each group is one more
+network call (docs/training.md "Learner speed")."""
 
 
 def agent_batch(cols: dict[str, np.ndarray], prefix: str = "") -> dict[str, torch.Tensor]:
@@ -40,6 +56,47 @@ def agent_batch(cols: dict[str, np.ndarray], prefix: str = "") -> dict[str, torc
         cols[prefix + "mask"].reshape(b * n, -1),
         cols[prefix + "crop"].astype(np.float32).reshape(b * n, *cols[prefix + "crop"].shape[2:]),
     )
+
+
+@dataclass
+class TokenGroups:
+    """M frames split into groups that each run cut to their longest frame's tokens (`group_by_tokens`)."""
+
+    batches: list[dict[str, torch.Tensor]]
+    """One agent input dict per group, its tokens cut to the group's size."""
+    order_M: torch.Tensor
+    """Row of frame m in the groups' outputs concatenated: `torch.cat(outputs)[order_M]` is in frame order."""
+
+    def q(self, q_fn: QFunction) -> torch.Tensor:
+        """Q (M, 9) of the M frames, in their order (differentiable)."""
+        return torch.cat([q_fn(b) for b in self.batches]).index_select(0, self.order_M)
+
+
+def group_by_tokens(batch: dict[str, torch.Tensor], buckets: tuple[int, ...] = TOKEN_BUCKETS) -> TokenGroups:
+    """Split a batch by the tokens each frame needs: up to its last valid token, rounded up to a bucket.
+
+    Exact for the attention agents (`ggt`, `transformer`, `*_only`): a padded token has no edge to a valid
+    one, so no valid token attends to it and the Q-head (which reads Self) cannot see it;
+    `tests/test_trainer_fast_lane.py` holds the cut call equal to the full one. Not for `mlp`/`no_tf`.
+    """
+    mask = batch["mask"]
+    t = mask.shape[1]
+    last = (mask * torch.arange(1, t + 1)).amax(dim=1)
+    edges = torch.tensor([b for b in buckets if b < t] + [t])
+    size = edges[torch.searchsorted(edges, last)]
+    batches, rows = [], []
+    for s in torch.unique(size).tolist():
+        idx = torch.nonzero(size == s).squeeze(1)
+        sub = {k: v.index_select(0, idx) for k, v in batch.items()}
+        sub["kinematics"], sub["mask"] = sub["kinematics"][:, :s], sub["mask"][:, :s]
+        batches.append(sub)
+        rows.append(idx)
+    return TokenGroups(batches, torch.argsort(torch.cat(rows)))
+
+
+def trimmed_q(q_fn: QFunction, batch: dict[str, torch.Tensor], buckets: tuple[int, ...] = TOKEN_BUCKETS) -> torch.Tensor:
+    """Q (M, 9) of M frames, each run with its padded tail cut off (`group_by_tokens`; attention agents only)."""
+    return group_by_tokens(batch, buckets).q(q_fn)
 
 
 class Learner:
@@ -55,6 +112,15 @@ class Learner:
             p.requires_grad_(False)
         self.optimizer = torch.optim.Adam(self._online_params(), lr=cfg.lr, eps=cfg.adam_eps)
         self.updates = 0
+        self.trim_tokens = isinstance(self.agent, AttentionAgent)
+        """Run frames cut to their tokens (`group_by_tokens`): exact for the attention agents only."""
+
+    def _frames(self, cols: dict[str, np.ndarray], prefix: str = "") -> TokenGroups:
+        """The B·N frames of one side of the sample, grouped once for every network that reads them."""
+        batch = agent_batch(cols, prefix)
+        if self.trim_tokens:
+            return group_by_tokens(batch)
+        return TokenGroups([batch], torch.arange(batch["mask"].shape[0]))
 
     def _online_params(self) -> list[nn.Parameter]:
         return list(self.agent.parameters()) + (list(self.mixer.parameters()) if self.mixer is not None else [])
@@ -73,13 +139,13 @@ class Learner:
         cfg = self.cfg
         self.agent.train()
         b, n = cols["actions"].shape
-        obs, nxt = agent_batch(cols), agent_batch(cols, NEXT)
-        q_BNA = self.agent(obs).view(b, n, -1)
+        obs, nxt = self._frames(cols), self._frames(cols, NEXT)
+        q_BNA = obs.q(self.agent).view(b, n, -1)
         actions_BN = torch.as_tensor(cols["actions"].astype(np.int64))
         q_taken_BN = q_BNA.gather(-1, actions_BN.unsqueeze(-1)).squeeze(-1)
         with torch.no_grad():  # the next frames need no backward: two no-grad passes, not one graph
-            best_BN = self.agent(nxt).view(b, n, -1).argmax(-1, keepdim=True)
-            q_next_BN = self.target_agent(nxt).view(b, n, -1).gather(-1, best_BN).squeeze(-1)
+            best_BN = nxt.q(self.agent).view(b, n, -1).argmax(-1, keepdim=True)
+            q_next_BN = nxt.q(self.target_agent).view(b, n, -1).gather(-1, best_BN).squeeze(-1)
             reward_B = torch.as_tensor(cols["reward"], dtype=torch.float32)
             discount_B = torch.as_tensor(cols["discount"], dtype=torch.float32)
         weights = torch.as_tensor(weights_B, dtype=torch.float32)
@@ -142,6 +208,112 @@ class Learner:
             self.target_mixer.load_state_dict(d["target_mixer"])
         self.optimizer.load_state_dict(d["optimizer"])
         self.updates = int(d["updates"])
+
+
+UPDATES_IN_FLIGHT = 2
+"""Batches the trainer keeps queued at the learner process: one being learned on, one waiting, so it never idles
+on the pipe; more would only make the priorities staler."""
+
+
+class LearnerProcess:
+    """A `Learner` in its own process: `submit` batches, `results` gives (slots, report) back, `sync` the full state.
+
+    Reports come back in submission order. The child process only learns; the trainer keeps the replay,
+    the acting copy (`acting`, updated in place whenever weights arrive) and the checkpoints.
+    """
+
+    def __init__(self, acting: Learner, agent_name: str, agent_cfg: AgentConfig, torch_threads: int, weights_every: int) -> None:
+        if weights_every < 1:
+            raise ValueError(f"experiment.weights_every must be ≥ 1 update, got {weights_every}")
+        self.acting = acting
+        ctx = mp.get_context("spawn")  # fork would copy the parent's torch thread pools
+        self._conn, child = ctx.Pipe()
+        args = (child, acting.cfg, agent_name, agent_cfg, acting.n_agents, acting.state_dim, torch_threads, weights_every)
+        self._proc = ctx.Process(target=_learner_main, args=args, name="mixer-learner", daemon=True)
+        self._proc.start()
+        child.close()
+        self.in_flight = 0
+        self.load_state_dict(acting.state_dict())
+
+    def submit(self, idx: np.ndarray, cols: dict[str, np.ndarray], weights_B: np.ndarray) -> None:
+        self._send(("update", idx, cols, weights_B))
+        self.in_flight += 1
+
+    def results(self, wait_until: int = UPDATES_IN_FLIGHT) -> list[tuple[np.ndarray, dict]]:
+        """Reports that have arrived; blocks until at most `wait_until` batches are still in flight."""
+        out = []
+        while self.in_flight and (self.in_flight > wait_until or self._conn.poll()):
+            kind, idx, report, agent_weights = self._recv()
+            if agent_weights is not None:
+                self.acting.agent.load_state_dict(agent_weights)
+            self.in_flight -= 1
+            out.append((idx, report))
+        return out
+
+    def state_dict(self) -> dict:
+        """The child's full learner state (after every batch in flight is learned; call `results(0)` first)."""
+        if self.in_flight:
+            raise RuntimeError(f"{self.in_flight} batches are still in flight; collect them with results(0) first")
+        self._send(("get_state",))
+        return self._recv()[1]
+
+    def load_state_dict(self, d: dict) -> None:
+        self._send(("set_state", d))
+
+    def sync(self) -> None:
+        """Load the child's whole state (nets, targets, optimiser, count) into the acting copy."""
+        self.acting.load_state_dict(self.state_dict())
+
+    def close(self) -> None:
+        if self._proc.is_alive():
+            try:
+                self._conn.send(("close",))
+            except OSError:  # it is exiting already
+                pass
+            self._proc.join(timeout=30)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join()
+        self._conn.close()
+
+    def _send(self, msg: tuple) -> None:
+        if not self._proc.is_alive():
+            raise RuntimeError(f"the learner process exited with code {self._proc.exitcode}; see its traceback above")
+        self._conn.send(msg)
+
+    def _recv(self) -> tuple:
+        try:
+            msg = self._conn.recv()
+        except EOFError as e:
+            raise RuntimeError(f"the learner process died (exit code {self._proc.exitcode}); see its traceback above") from e
+        if msg[0] == "error":
+            raise RuntimeError(f"the learner process failed: {msg[1]}")
+        return msg
+
+
+def _learner_main(conn, cfg, agent_name, agent_cfg, n_agents, state_dim, torch_threads, weights_every) -> None:
+    """The learner process: one message in, one answer out, until `close`."""
+    import traceback
+
+    torch.set_num_threads(torch_threads)
+    learner = Learner(cfg, agent_name, agent_cfg, n_agents, state_dim)
+    while True:
+        msg = conn.recv()
+        try:
+            if msg[0] == "update":
+                _, idx, cols, weights = msg
+                report = learner.update(cols, weights)
+                ship = learner.state_dict()["agent"] if learner.updates % weights_every == 0 else None
+                conn.send(("report", idx, {**report, "updates": learner.updates}, ship))
+            elif msg[0] == "get_state":
+                conn.send(("state", learner.state_dict()))
+            elif msg[0] == "set_state":
+                learner.load_state_dict(msg[1])
+            elif msg[0] == "close":
+                return
+        except Exception:  # the trainer raises it with this text; the child has nothing more to do
+            conn.send(("error", traceback.format_exc()))
+            return
 
 
 def large_margin_loss(q_DNA: torch.Tensor, actions_DN: torch.Tensor, margin: float) -> torch.Tensor:

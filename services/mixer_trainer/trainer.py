@@ -12,6 +12,12 @@ the learner adds DQfD's large-margin term on those rows. After the demo rounds t
 makes `algorithm.pretrain_updates` updates on the demonstrations alone, then collection
 goes on ε-greedy with ε annealed over the rest of the budget.
 
+`experiment.learner_process` moves the learner into a process of its own (`learner.LearnerProcess`,
+Ape-X style): `_update` then sends the sampled batch and goes on collecting, priorities and losses
+are applied as the reports come back, and the acting copy takes the learner's weights every
+`experiment.weights_every` updates. The run is then not bit-reproducible (when weights arrive
+depends on timing); the in-process default is.
+
 `task.lane` picks the collector: `real` (sensors + perception, `collector.Collector`) or `fast`
 (no sensors, the calibrated perception-error model, `fast_collector.FastCollector`; the agent then
 reads only the state slice of the Self feature, docs/training.md "Fast lane").
@@ -35,11 +41,11 @@ import torch
 
 from services.mixer_trainer.collector import Collector
 from services.mixer_trainer.config import TrainConfig
-from services.mixer_trainer.learner import Learner, beta_at, epsilon_at
+from services.mixer_trainer.learner import Learner, LearnerProcess, beta_at, epsilon_at
 from services.mixer_trainer.replay import NStepAccumulator, ReplayBuffer
 from services.mixer_trainer.shards import read_shard, read_shards
 from services.mixer_trainer.transitions import DEMO_BUNDLE_PREFIX, ShardReport, TransitionShape, record_to_step
-from services.policy.model import AgentConfig, AttentionAgent
+from services.policy.model import AgentConfig
 
 CHECKPOINT = "checkpoint.pt"
 
@@ -101,8 +107,10 @@ class Trainer:
         self.agent_cfg = AgentConfig(feature_dims=dict(spec.dims), feature_spec=spec.id, crop_size=crop, **agent_overrides)
         n, s = self.collector.n_agents, self.collector.state_dim
         self.learner = Learner(alg, cfg.model.agent, self.agent_cfg, n, s)
+        self.remote: LearnerProcess | None = None
+        """The learner process while `train` runs with `experiment.learner_process`; `self.learner` is then the acting copy."""
         if cfg.task.lane == "fast":
-            self.collector.trim_tokens = isinstance(self.learner.agent, AttentionAgent)  # exact for them, see fast_collector.trimmed_q
+            self.collector.trim_tokens = self.learner.trim_tokens  # exact for the attention agents, see learner.group_by_tokens
         self.shape = TransitionShape(n_agents=n, feature_dim=spec.total, state_dim=s, crop_size=crop)
         self.replay = ReplayBuffer(self.shape, alg.buffer_capacity, alg.per_alpha, alg.per_eps, disk_dir=self.out / "replay")
         self.nstep = NStepAccumulator(cfg.task.n_envs, alg.n_step, alg.gamma)
@@ -126,6 +134,20 @@ class Trainer:
     # ------------------------------------------------------------------ the loop
     def train(self, stop_after_rounds: int | None = None, progress=None, stop_when=None) -> None:
         """Run until the step budget, `stop_after_rounds` rounds (checkpointed; tests) or `stop_when()` at a round end."""
+        ex = self.cfg.experiment
+        if ex.learner_process:
+            self.remote = LearnerProcess(self.learner, self.cfg.model.agent, self.agent_cfg, ex.torch_threads, ex.weights_every)
+        try:
+            self._train(stop_after_rounds, progress, stop_when)
+        finally:
+            if self.remote is not None:
+                remote, self.remote = self.remote, None
+                try:
+                    self._drain(remote)
+                finally:
+                    remote.close()
+
+    def _train(self, stop_after_rounds: int | None, progress, stop_when) -> None:
         alg, ex = self.cfg.algorithm, self.cfg.experiment
         t0, last_ckpt = time.perf_counter() - self.wall_s, self.env_steps
         sps_t, sps_steps = time.perf_counter(), self.env_steps
@@ -193,17 +215,33 @@ class Trainer:
             self._update()
             if progress is not None and k % 50 == 0:
                 progress.set_postfix(pretrain=f"{k}/{n}", td=f"{np.mean(self.history[-50:]):.3g}", agree=f"{self.recent_agreement():.2f}")
+        if self.remote is not None:
+            self._drain(self.remote)  # collection goes on with the pretrained weights, not ones from mid-way
         self.pretrained = True
 
     def _update(self) -> None:
         alg = self.cfg.algorithm
         beta = beta_at(self.env_steps, self.cfg.experiment.budget_steps, alg)
         idx, cols, weights = self.replay.sample(alg.batch_size, beta, self.rng)
-        out = self.learner.update(cols, weights)
+        if self.remote is None:
+            self._learned(idx, self.learner.update(cols, weights))
+            return
+        self.remote.submit(idx, cols, weights)
+        for done_idx, out in self.remote.results():
+            self._learned(done_idx, out)
+
+    def _drain(self, remote: LearnerProcess) -> None:
+        """Wait for every batch in flight, then take the learner process's whole state into `self.learner`."""
+        for done_idx, out in remote.results(wait_until=0):
+            self._learned(done_idx, out)
+        remote.sync()
+
+    def _learned(self, idx: np.ndarray, out: dict) -> None:
+        """One update's report: new priorities for its slots, the loss history, the logged scalars."""
         self.replay.update_priorities(idx, out["td_abs"])
         self.history.append(out["td_loss"])
         self.agreement.append(out["demo_agreement"])
-        if self.logger is not None and self.learner.updates % 50 == 0:
+        if self.logger is not None and out.get("updates", self.learner.updates) % 50 == 0:
             self.logger.scalar("losses/q_values", out["q_mean"], self.env_steps)
             self.logger.scalar("losses/grad_norm", out["grad_norm"], self.env_steps)
             if self.demonstrator is not None:
@@ -231,6 +269,8 @@ class Trainer:
         """Write checkpoint.pt atomically; only at a round boundary (nothing half-collected)."""
         if self.in_round:
             raise RuntimeError("checkpoints are taken between episode rounds; this run is inside one")
+        if self.remote is not None:
+            self._drain(self.remote)
         self.collector.close()  # each checkpoint ends a shard, so the shards before it are exactly the replay
         state = {
             "config": self.cfg.to_dict(),
