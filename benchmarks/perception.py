@@ -257,6 +257,8 @@ def run_encoder_latency(enc, reps: int) -> dict:
         "shipped, batch 1": timeit(lambda: enc.encode(img[:1], pts[:1], st[:1])),
         "shipped, batch 8 (per vessel = /8)": timeit(lambda: enc.encode(img, pts, st)),
     }
+    other = replace(enc, runtime_name="torch" if enc.runtime_name == "numpy" else "numpy", runtime=None)
+    out[f"same weights, {other.runtime_name} runtime, batch 1"] = timeit(lambda: other.encode(img[:1], pts[:1], st[:1]))
     plain = enc.model  # BatchNorm not folded, NCHW: the straightforward way
 
     def plain_call(model, b):
@@ -281,14 +283,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenarios", nargs="+", default=["simple", "complex"], choices=["simple", "complex"], help="scenarios to run")
     ap.add_argument("--variants", nargs="+", default=None, help="detection variants to run (default: all); 'full' is always run")
     ap.add_argument("--no-extras", action="store_true", help="skip ghosts, sonar backends, encoder latency and the other-backend row")
+    ap.add_argument("--encoder-runtime", default="numpy", choices=("numpy", "torch"),
+                    help="encoder runtime of the measured pipeline: numpy is what a vessel's perception process runs (no torch)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "perception.json")
     args = ap.parse_args(argv)
     if args.quick:
         args.episodes, args.steps, args.reps = 1, 20, 30
     torch.set_num_threads(1)
     try:
-        enc = load_encoder_bundle()
-        bundle_note = "shipped bundle"
+        enc = load_encoder_bundle(runtime=args.encoder_runtime)
+        bundle_note = f"shipped bundle, {args.encoder_runtime} runtime"
     except EncoderBundleError as exc:
         enc, bundle_note = random_bundle(), f"untrained encoders ({exc})"
     result: dict = {
