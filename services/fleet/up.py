@@ -143,6 +143,21 @@ ENV_API_TOKEN = "FLEET_API_TOKEN"
 """The shore station's API/map token, passed to the shore process only."""
 
 
+def supervise(specs, python: str, log_dir: Path, env: dict, child_env, nice: dict[str, int] | None):
+    """The supervisor of this host's processes, with Ctrl-C / SIGTERM stopping them all."""
+    from services.fleet.supervisor import Supervisor
+
+    sup = Supervisor(specs, python=python, log_dir=log_dir, env=env, child_env=child_env, nice=nice)
+
+    def on_signal(signum, _frame):
+        print(f"\n[fleet] {signal.Signals(signum).name}: stopping everything ...", flush=True)
+        sup.stopping.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    return sup
+
+
 def realtime_priority(mode: str, priority: str) -> dict[str, int] | None:
     """Raise this process (it hosts the fleet's router; children inherit) to `REALTIME_NICE` for a realtime run.
 
@@ -221,7 +236,6 @@ def run(args: argparse.Namespace) -> int:
     )
     from services.fleet.fault_player import FaultPlayer
     from services.fleet.router import AclLog, ZenohLogCapture
-    from services.fleet.supervisor import Supervisor
     from services.transport import (
         ENV_CREDENTIALS,
         ENV_PASSWORD,
@@ -272,14 +286,7 @@ def run(args: argparse.Namespace) -> int:
         env = {ENV_CREDENTIALS: str(secrets_dir / f"{spec.identity}.cred")}
         return env | ({ENV_API_TOKEN: token} if spec.kind == "shore" else {})
 
-    sup = Supervisor(specs, python=opts.python, log_dir=log_dir, env=base_env, child_env=child_env, nice=nice)
-
-    def on_signal(signum, _frame):
-        print(f"\n[fleet] {signal.Signals(signum).name}: stopping everything ...", flush=True)
-        sup.stopping.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    sup = supervise(specs, opts.python, log_dir, base_env, child_env, nice)
     print(
         f"[fleet] router {opts.router} (login + ACL, {len(creds)} identities); {len(specs)} processes; logs in {log_dir}/",
         flush=True,
@@ -340,7 +347,6 @@ def run_joined(args: argparse.Namespace) -> int:
     until Ctrl-C or `--duration`; the supervisor restarts what crashes, its router included."""
     from services.fleet.acl import write_private
     from services.fleet.hosts import HOST_ROUTER_CONFIG, format_vessels, join_router_config, read_bundle
-    from services.fleet.supervisor import Supervisor
     from services.transport import ENV_CREDENTIALS, ENV_PASSWORD, ENV_USER, RUNS_DIR
 
     if not (args.join and args.secrets):
@@ -389,14 +395,7 @@ def run_joined(args: argparse.Namespace) -> int:
 
     nice = realtime_priority(opts.mode, getattr(args, "priority", "off"))
     log_dir = RUNS_DIR / opts.run / "logs"
-    sup = Supervisor(specs, python=opts.python, log_dir=log_dir, env=base_env, child_env=child_env, nice=nice)
-
-    def on_signal(signum, _frame):
-        print(f"\n[fleet] {signal.Signals(signum).name}: stopping everything ...", flush=True)
-        sup.stopping.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    sup = supervise(specs, opts.python, log_dir, base_env, child_env, nice)
     parts = ([f"vessels {format_vessels(plan.vessels)}"] if plan.vessels else []) + (["shore"] if plan.shore else [])
     print(f"[fleet] host {plan.host} joins run {plan.run} at {args.join} as {plan.me.user}: {', '.join(parts)}; "
           f"{len(specs)} processes (its router first); logs in {log_dir}/", flush=True)  # fmt: skip

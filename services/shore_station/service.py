@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import logging
 import signal
-import socket
 import threading
 import time
 from dataclasses import dataclass, field
@@ -108,25 +107,13 @@ class ShoreService:
             self.session = None
 
     def _start_api(self) -> None:
-        import uvicorn
+        from services.shore_station.api import create_app, serve_in_thread
 
-        from services.shore_station.api import create_app
-
-        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        sock.bind((self.opts.api_host, self.opts.api_port))
-        host, port = sock.getsockname()[:2]
-        self.api_url = f"http://{host}:{port}"
         # The API and the map share the gate's counters; each has the Host allow-list of its own bind address.
-        api_gate = self.gate.for_hosts(allowed_hosts(host, self.opts.allow_hosts))
+        api_gate = self.gate.for_hosts(allowed_hosts(self.opts.api_host, self.opts.allow_hosts))
         app = create_app(self.station, gate=api_gate, wall=self.wall, zenoh_ok=lambda: self.session is not None,
                          map_url=self.map.url if self.map else None)  # fmt: skip
-        self.api_server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="off", access_log=False))
-        self._api_thread = threading.Thread(target=self.api_server.run, kwargs={"sockets": [sock]}, daemon=True)
-        self._api_thread.start()
-        deadline = time.monotonic() + 10
-        while not self.api_server.started and time.monotonic() < deadline:
-            time.sleep(0.01)
+        self.api_server, self._api_thread, self.api_url = serve_in_thread(app, self.opts.api_host, self.opts.api_port)
 
     # ---------------------------------------------------------------- loop
     def step(self) -> int:
