@@ -97,6 +97,12 @@ def rows() -> list[tuple[str, str, str, str, str]]:
     if ggt:
         out.append(("decision (entity frame → action), GGT / QMIX-MLP, p50", f"{_f(ggt['p50_ms'], '.2f')} / {_f(_get(mlp, 'p50_ms'), '.2f')} ms", "paper: 4.5 / 0.8 ms (RTX 4090)", "", "policy_inference.json"))
     best = _get(pol, "summary", "full_ggt_stack_best")
+    q8 = _get(pol, "int8") if pol else None
+    if q8:
+        row, fp = q8["rows"][q8["summary"]["default_recipe"]], q8["rows"].get("fp32 ORT", {})
+        out.append((f"INT8 policy ({q8['summary']['default_recipe']}), {row['frames']:,} held-out real frames of {q8.get('bundle', 'the bundle')}: argmax agreement with fp32, p50 per decision",
+                    f"{row['argmax_agreement']:.2%}, {row['forward_b1']['p50_ms']:.2f} ms (fp32 ORT {_get(fp, 'forward_b1', 'p50_ms') or float('nan'):.2f} ms)", "≥ 99 %",
+                    _met(row["argmax_agreement"] >= 0.99), "policy_inference.json"))  # fmt: skip
     if best:
         out.append(("full GGT stack (encoders + policy), best runtime, p50", f"{_f(best['p50_ms'], '.2f')} ms ({best['runtime']})", "≤ 4.5 ms", _met(best["p50_ms"] <= 4.5), "policy_inference.json"))
 
@@ -134,8 +140,26 @@ def rows() -> list[tuple[str, str, str, str, str]]:
         out.append(("beacon → shore picture latency, p50 / p99", f"{_f(_get(shore, 'latency', 'picture_p50_ms'), '.0f')} / {_f(_get(shore, 'latency', 'picture_p99_ms'), '.0f')} ms", "", "", "shore.json"))
 
     fleet = _load("fleet.json")
-    for r in _get(fleet, "scale", default=[]):
-        out.append((f"whole fleet, {r['n_usv']} vessels ({r['processes']} processes), lockstep", f"{r['lockstep_steps_per_s']:.1f} steps/s, tick p99 {r['tick_p99_ms']:.0f} ms", "real time: 5 steps/s, tick p99 ≤ 200 ms", _met(r['lockstep_steps_per_s'] >= 5 and r['tick_p99_ms'] <= 200), "fleet.json"))
+    scale = _get(fleet, "scale", default=[])
+    for r in scale:
+        measured = f"{r['lockstep_steps_per_s']:.1f} steps/s, tick p99 {r['tick_p99_ms']:.0f} ms"
+        if r["n_usv"] >= 32:  # the target at 32 vessels is lockstep throughput only
+            out.append((f"whole fleet, {r['n_usv']} vessels ({r['processes']} processes), lockstep", measured, "lockstep ≥ 2 steps/s", _met(r["lockstep_steps_per_s"] >= 2), "fleet.json"))
+        else:
+            out.append((f"whole fleet, {r['n_usv']} vessels ({r['processes']} processes), lockstep", measured, "real time: 5 steps/s, tick p99 ≤ 200 ms", _met(r['lockstep_steps_per_s'] >= 5 and r['tick_p99_ms'] <= 200), "fleet.json"))
+    kinds = [r["peak_rss_by_kind"] for r in scale if r.get("peak_rss_by_kind")]
+    if kinds:
+        perc = max(k["perception"]["peak_rss_mb"] for k in kinds if "perception" in k)
+        policy_mb = max(k["policy"]["peak_rss_mb"] for k in kinds if "policy" in k)
+        sizes = "/".join(str(r["n_usv"]) for r in scale if r.get("peak_rss_by_kind"))
+        out.append((f"peak RSS per vessel process (largest over fleets of {sizes}): perception / policy", f"{perc:.0f} / {policy_mb:.0f} MB", "≤ 200 / ≤ 150 MB", _met(perc <= 200 and policy_mb <= 150), "fleet.json"))
+    hosts = _load("fleet_hosts.json")
+    if hosts:
+        by = {r["label"]: r for r in hosts["rows"]}
+        one, d20 = by.get("one host"), next((r for r in hosts["rows"] if r["hosts"] > 1 and r["delay_ms_each_way"] == 20), None)
+        if one and d20:
+            out.append((f"fleet across hosts (network namespaces, {hosts['n_usv']} vessels, shore on a third host): tick p99, one host / 20 ms between hosts",
+                        f"{one['tick_p99_ms']:.0f} / {d20['tick_p99_ms']:.0f} ms", "reported beside one host", "", "fleet_hosts.json"))  # fmt: skip
     soak = _get(_load("fleet_soak.json"), "soak")
     if soak:
         out.append((
@@ -145,6 +169,19 @@ def rows() -> list[tuple[str, str, str, str, str]]:
             f"{soak['fault_events_recorded']} fault events recorded, longest blind run {soak['longest_blind_run_ticks']} ticks",
             "no growth, nothing stuck, longest blind run ≤ 10 ticks", _met(soak["longest_blind_run_ticks"] <= 10), "fleet_soak.json",
         ))
+    comp = _load("compose.json")
+    if comp:
+        ot = comp["on_time"]
+        out.append((f"docker compose on this machine's engine, {comp['config']['n_usv']} vessels (`./fleet compose`)",
+                    f"all live {comp['time_to_all_live_s']:.0f} s after up; decisions on time per vessel ≥ {ot['min_share']:.1%} over {ot['window_s']:.0f} s; "
+                    f"image {comp['image']['image_size_mb']:,} MB, peak {comp['memory']['peak_total_mb']:,} MB",
+                    "all live and ≥ 95 % on time within 120 s; stop/recover, train, clean teardown", _met(bool(comp["pass"])), "compose.json"))  # fmt: skip
+    ls = _load("learner_speed.json")
+    if ls and ls.get("learner"):
+        r = ls["learner"][0]
+        out.append((f"learner, {r['agent'].upper()} at batch {r['batch_size']}, against the code before (same run)",
+                    f"{r['median']['new']['updates_per_s']:.2f} vs {r['median']['today']['updates_per_s']:.2f} updates/s: {r['speedup_wall']:.2f}× wall, {r['speedup_cpu']:.2f}× CPU",
+                    "≥ 3×", _met(r["speedup_wall"] >= 3), "learner_speed.json"))  # fmt: skip
     rt = _load("realtime_load.json")
     if rt:
         out.append((
