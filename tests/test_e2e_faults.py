@@ -78,9 +78,12 @@ def _check_faulted_run(fleet: FleetRun, topics: dict, run: str, n_usv: int, step
     assert first_blind is not None, "a killed policy process cannot have decided"
     assert "policy" in after_kill[first_blind:], "the restarted policy process decides again"
 
-    # --- the dropped sonar stream: no sonar sample of usv 1 between t = 8 s and 28 s
+    # --- the dropped sonar stream: no sonar sample of usv 1 between t = 8 s and 28 s. The drop
+    # travels from the fault player to the sim over the bus while lockstep runs ahead, so it takes
+    # effect within one sonar period (2 steps) of its time: at most that one ping slips through.
     sonar1 = [msg["stamp_s"] for _, msg in topics[f"fleet/{run}/sim/usv/1/sonar"]]
-    assert sonar1 and not [t for t in sonar1 if 9 <= t < 27]
+    assert sonar1 and len([t for t in sonar1 if 9 <= t < 27]) <= 1
+    assert not [t for t in sonar1 if 13 <= t < 27], "the sonar of usv 1 is dropped"
     assert [t for t in sonar1 if t >= 30], "sonar of usv 1 comes back"
 
     # --- every fault is in the recording
