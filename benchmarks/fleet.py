@@ -89,6 +89,7 @@ class KindSampler:
     def __init__(self, root_pid: int) -> None:
         self.root_pid = root_pid
         self.peak: dict[int, tuple[str, float]] = {}
+        self.cpu_s: dict[int, tuple[str, float]] = {}  # CPU seconds (user + system) last seen per pid
 
     def sample(self) -> None:
         try:
@@ -101,8 +102,14 @@ class KindSampler:
                 kind = process_kind(q.cmdline())
                 if kind is not None:
                     self.peak[q.pid] = (kind, max(peak_rss_mb(q), self.peak.get(q.pid, ("", 0.0))[1]))
+                    t = q.cpu_times()
+                    self.cpu_s[q.pid] = (kind, t.user + t.system)
             except (psutil.NoSuchProcess, psutil.AccessDenied):
                 pass
+
+    def cpu_by_kind(self, wall_s: float) -> dict[str, float]:
+        """Share of one core each process kind used over `wall_s` (all its processes together; last samples)."""
+        return {kind: round(sum(c for k, c in self.cpu_s.values() if k == kind) / wall_s, 3) for kind in KINDS if any(k == kind for k, _ in self.cpu_s.values())}
 
     def by_kind(self) -> dict[str, dict]:
         """{kind: {"processes": n, "peak_rss_mb": largest peak of one process, "mean_peak_rss_mb": ...}}."""
@@ -176,13 +183,64 @@ def scale_row(n_usv: int, steps: int, bundle: str, out: Path) -> dict:
     }
 
 
+REALTIME_WARMUP_TICKS = 10
+"""Real-time rows leave out the first 2 s (processes' first frames, page faults); the rest is steady state."""
+
+
+def realtime_row(n_usv: int, seconds: float, bundle: str, out: Path) -> dict:
+    """A real-time run (5 ticks/s) of `seconds`: the decision tick from the first sensor sample out to the last on-time action."""
+    run = f"rt{n_usv}"
+    cmd = fleet_cmd(run, out, n_usv, ["--mode", "realtime", "--duration", str(seconds), "--bundle", bundle, "--record-no-images"])
+    load_before = os.getloadavg()
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    kinds = KindSampler(proc.pid)
+    t0 = time.monotonic()
+    while proc.poll() is None:
+        kinds.sample()
+        time.sleep(0.5)
+    wall = time.monotonic() - t0
+    topics = read_recording(out / f"{run}.mcap")
+    applied = [m for _, m in topics.get("sim/applied", [])][REALTIME_WARMUP_TICKS:]
+    slips: dict[int, int] = {}
+    for a in applied:
+        slips[a["episode"]] = max(slips.get(a["episode"], 0), int(a.get("schedule_slips", 0)))
+    last = np.array([a["last_action_ms"] if a.get("last_action_ms") is not None else np.nan for a in applied] or [np.nan])
+    src = np.array([a["source"] for a in applied]) if applied else np.zeros((0, n_usv))
+    all_on_time = (src == "policy").all(axis=1) if src.size else np.zeros(0, bool)
+    on_time = float((src == "policy").mean()) if src.size else float("nan")
+    p99 = float(np.nanpercentile(last, 99)) if np.isfinite(last).any() else float("nan")
+    return {
+        "n_usv": n_usv,
+        "mode": "realtime",
+        "seconds": seconds,
+        "ticks": len(applied),
+        "schedule_slips": sum(slips.values()),  # ticks the sim started late and re-anchored (real time not held there)
+        "tick_p50_ms": float(np.nanpercentile(last, 50)) if np.isfinite(last).any() else float("nan"),
+        "tick_p99_ms": p99,
+        "tick_max_ms": float(np.nanmax(last)) if np.isfinite(last).any() else float("nan"),
+        "ticks_all_on_time": float(all_on_time.mean()) if all_on_time.size else float("nan"),
+        "on_time_share": on_time,
+        "holds_realtime": bool(p99 <= REALTIME_TICK_MS and on_time >= 0.99),
+        "peak_rss_by_kind": kinds.by_kind(),
+        "cores_used_by_kind": kinds.cpu_by_kind(wall),
+        "load_avg_1m_before_after": [round(load_before[0], 2), round(os.getloadavg()[0], 2)],
+    }
+
+
 def random_faults(minutes: float, n_usv: int, seed: int) -> dict:
+    """Random faults every 40-120 sim seconds; one in four is compound (a vessel's process killed while its router is down)."""
     rng = random.Random(seed)
     faults, t = [], 20.0
     horizon = minutes * 60 * 10  # sim seconds at 5 steps/s x 2 s
     while t < horizon - 60:
         usv = rng.randrange(n_usv)
-        kind = rng.choice(["link_cut", "kill", "sensor_drop", "vessel_cut", "link_degrade"])
+        kind = rng.choice(["link_cut", "kill", "sensor_drop", "vessel_cut", "link_degrade", "compound"])
+        if kind == "compound":
+            cut = rng.choice([10, 20, 30])
+            faults.append({"at_s": round(t, 1), "kind": "vessel_cut", "usv": usv, "duration_s": cut})
+            faults.append({"at_s": round(t + rng.uniform(2, cut - 2), 1), "kind": "kill", "process": rng.choice(["policy", "perception"]) + f"-{usv}"})
+            t += rng.uniform(40, 120)
+            continue
         f = {"at_s": round(t, 1), "kind": kind}
         if kind == "kill":
             f["process"] = rng.choice(["policy", "perception"]) + f"-{usv}"
@@ -198,12 +256,68 @@ def random_faults(minutes: float, n_usv: int, seed: int) -> dict:
     return {"faults": faults}
 
 
+def fault_usv(f: dict) -> int | None:
+    if "usv" in f:
+        return int(f["usv"])
+    if "process" in f:
+        return int(str(f["process"]).rsplit("-", 1)[1])
+    return None
+
+
+BLINDING = ("kill", "vessel_cut", "sensor_drop")
+"""Fault kinds that can take a vessel's decisions away (shore-link faults cannot)."""
+CAUSE_WINDOW_S = 60.0
+"""A blind run is put down to a fault of its vessel that came at most this long (sim time) before it."""
+
+
+def blind_runs(applied: list[dict], faults: list[dict], n_usv: int, dt: float) -> list[dict]:
+    """Every run of ticks in which the sim applied no on-time decision of a vessel, with its cause.
+
+    A tick is blind for vessel i when its `source` is not "policy" (a late decision kept, or a
+    hold). A vessel cut from the bus is blind by design while the cut lasts, so ticks inside a
+    `vessel_cut` window of that vessel are not counted: what counts is how long it stays blind
+    after the cut ends (its recovery). A kill has no window: the whole time to recover counts.
+    Sim time runs across episodes laid end to end, as the fault player clocks faults.
+    """
+    times, offset, last_ep, last_step = [], 0.0, None, 0
+    for a in applied:
+        if last_ep is not None and a["episode"] != last_ep:
+            offset += last_step * dt
+        last_ep, last_step = a["episode"], int(a["step"])
+        times.append(offset + int(a["step"]) * dt)
+    windows: dict[int, list[tuple[float, float]]] = {i: [] for i in range(n_usv)}
+    for f in faults:
+        if f["kind"] == "vessel_cut":
+            windows[int(f["usv"])].append((float(f["at_s"]), float(f["at_s"]) + float(f["duration_s"])))
+    runs = []
+    for i in range(n_usv):
+        start, n = None, 0
+        for k, a in enumerate([*applied, None]):
+            blind = a is not None and a["source"][i] != "policy"
+            if blind and not any(lo <= times[k] <= hi + dt for lo, hi in windows[i]):
+                start = times[k] if start is None else start
+                n += 1
+                continue
+            if start is not None:
+                # only faults that can take a vessel's decisions away, and only if they came shortly before
+                before = [f for f in faults if fault_usv(f) == i and f["kind"] in BLINDING and start - CAUSE_WINDOW_S <= float(f["at_s"]) <= start + dt]
+                cause = max(before, key=lambda f: float(f["at_s"]), default=None)
+                k0 = k - n
+                others = sum(applied[k0]["source"][j] != "policy" for j in range(n_usv) if j != i)
+                runs.append({"usv": i, "t_s": start, "ticks": n, "other_vessels_blind_at_start": others,
+                             "cause": f"{cause['kind']} {cause.get('process', '')} at {cause['at_s']} s".replace("  ", " ") if cause
+                             else f"no fault of this vessel ({others} of {n_usv - 1} others blind too: load)"})  # fmt: skip
+            start, n = None, 0
+    return runs
+
+
 def soak(minutes: float, n_usv: int, bundle: str, out: Path) -> dict:
     faults = random_faults(minutes, n_usv, seed=1)
     fpath = out / "soak-faults.yaml"
     fpath.write_text(yaml.safe_dump(faults))
     run = "soak"
-    cmd = fleet_cmd(run, out, n_usv, ["--mode", "realtime", "--duration", str(minutes * 60), "--faults", str(fpath), "--bundle", bundle])
+    cmd = fleet_cmd(run, out, n_usv, ["--mode", "realtime", "--duration", str(minutes * 60), "--faults", str(fpath),
+                                      "--bundle", bundle, "--record-no-images"])  # fmt: skip
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=open(out / "soak.log", "w"), stderr=subprocess.STDOUT)
     samples: list[tuple[float, float]] = []
     t0 = time.monotonic()
@@ -212,29 +326,40 @@ def soak(minutes: float, n_usv: int, bundle: str, out: Path) -> dict:
         time.sleep(5)
     topics = read_recording(out / f"{run}.mcap")
     applied = [m for _, m in topics.get("sim/applied", [])]
-    clocks = len(topics.get(f"fleet/{run}/sim/clock", []))
-    src = np.array([a["source"] for a in applied]) if applied else np.zeros((0, n_usv))
-    # a vessel is stuck if it goes > 5 ticks (10 s sim) without a policy action outside any fault window
-    stuck = 0
-    for i in range(n_usv):
-        run_len = 0
-        for s in src[:, i] if src.size else []:
-            run_len = 0 if s == "policy" else run_len + 1
-            stuck = max(stuck, run_len)
+    clocks = [m for _, m in topics.get(f"fleet/{run}/sim/clock", [])]
+    ticks = {(c["episode"], c["step"]) for c in clocks if "episode" in c and "step" in c}
+    per_tick = {}
+    for a in applied:
+        per_tick[(a["episode"], a["step"])] = per_tick.get((a["episode"], a["step"]), 0) + 1
+    runs = blind_runs(applied, faults["faults"], n_usv, dt=2.0)
+    longest = max(runs, key=lambda r: r["ticks"], default={"ticks": 0, "cause": "none"})
+    lengths = np.array([r["ticks"] for r in runs]) if runs else np.zeros(1)
     rss = np.array([m for _, m in samples]) if samples else np.array([0.0])
     half = len(rss) // 2
+    first, second = (float(rss[:half].mean()) if half else float(rss.mean())), float(rss[half:].mean())
     events = [m for _, m in topics.get(f"fleet/{run}/faults", [])]
     return {
         "minutes": minutes,
         "n_usv": n_usv,
         "faults_planned": len(faults["faults"]),
+        "faults_by_kind": {k: sum(f["kind"] == k for f in faults["faults"]) for k in sorted({f["kind"] for f in faults["faults"]})},
         "fault_events_recorded": len(events),
+        "faults_fired": sum(e.get("phase") == "start" for e in events),
         "steps_recorded": len(applied),
-        "clock_ticks_recorded": clocks,
-        "rss_first_half_mean_mb": float(rss[:half].mean()) if half else float(rss.mean()),
-        "rss_second_half_mean_mb": float(rss[half:].mean()),
+        "clock_ticks_recorded": len(clocks),
+        "ticks_with_one_applied_record": sum(v == 1 for v in per_tick.values()),
+        "ticks_with_several_applied_records": sum(v > 1 for v in per_tick.values()),
+        "clock_ticks_without_applied_record": len(ticks - set(per_tick)),  # each episode's last clock (done) has none
+        "episodes": len({a["episode"] for a in applied}),
+        "rss_first_half_mean_mb": first,
+        "rss_second_half_mean_mb": second,
+        "rss_growth_pct": 100.0 * (second - first) / first if first else float("nan"),
         "rss_max_mb": float(rss.max()),
-        "longest_blind_run_ticks": int(stuck),
+        "longest_blind_run_ticks": int(longest["ticks"]),
+        "longest_blind_run_cause": longest["cause"],
+        "blind_runs": len(runs),
+        "blind_run_ticks_p50_p90_p99": [float(np.percentile(lengths, q)) for q in (50, 90, 99)],
+        "worst_blind_runs": sorted(runs, key=lambda r: -r["ticks"])[:10],
         "exit_code": proc.returncode,
     }
 
@@ -244,6 +369,8 @@ def main() -> int:
     p.add_argument("--sizes", type=int, nargs="*", default=[4, 8])
     p.add_argument("--steps", type=int, default=40)
     p.add_argument("--bundle", default="baseline:boustrophedon", help="policy for every vessel (a bundle, or baseline:NAME)")
+    p.add_argument("--realtime-s", type=float, default=0.0, help="also run each size in real time this long (the decision tick at 5 ticks/s)")
+    p.add_argument("--realtime-sizes", type=int, nargs="*", default=None, help="sizes for --realtime-s (default: --sizes)")
     p.add_argument("--soak-minutes", type=float, default=0.0)
     p.add_argument("--n-usv", type=int, default=4, help="soak fleet size")
     p.add_argument("--out", default="runs/bench-fleet")
@@ -267,6 +394,18 @@ def main() -> int:
         cells = [f"{r['peak_rss_by_kind'][k]['peak_rss_mb']:>11.0f}" if k in r["peak_rss_by_kind"] else f"{'-':>11}" for k in KINDS]
         before, after = r["load_avg_1m_before_after"]
         print(f"{r['n_usv']:>4} " + " ".join(cells) + f" {f'{before:.1f} -> {after:.1f}':>12}")
+    if args.realtime_s:
+        result["realtime"] = rt = [realtime_row(n, args.realtime_s, args.bundle, out) for n in (args.realtime_sizes or args.sizes)]
+        print(f"\nreal time, {args.realtime_s:.0f} s per size (first {REALTIME_WARMUP_TICKS} ticks left out): first sensor sample out -> last on-time action")
+        print(f"{'usv':>4} {'ticks':>6} {'slips':>6} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'on time':>8} {'all on time':>12} {'holds':>6} {'load 1m':>12}")
+        for r in rt:
+            before, after = r["load_avg_1m_before_after"]
+            print(f"{r['n_usv']:>4} {r['ticks']:>6} {r['schedule_slips']:>6} {r['tick_p50_ms']:>7.1f} {r['tick_p99_ms']:>7.1f} {r['tick_max_ms']:>7.1f} {r['on_time_share']:>8.1%} "
+                  f"{r['ticks_all_on_time']:>12.1%} {str(r['holds_realtime']):>6} {f'{before:.1f} -> {after:.1f}':>12}")  # fmt: skip
+        print("cores used per process kind (all its processes, whole run incl. start-up): " + "; ".join(
+            f"{r['n_usv']} vessels: " + ", ".join(f"{k} {v:.2f}" for k, v in r["cores_used_by_kind"].items()) for r in rt))
+        ok = [r["n_usv"] for r in rt if r["holds_realtime"]]
+        result["largest_realtime_fleet_measured_in_real_time"] = max(ok) if ok else None
     if args.soak_minutes:
         result["soak"] = s = soak(args.soak_minutes, args.n_usv, args.bundle, out)
         print(json.dumps(s, indent=2))

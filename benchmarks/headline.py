@@ -146,7 +146,7 @@ def rows() -> list[tuple[str, str, str, str, str]]:
         if r["n_usv"] >= 32:  # the target at 32 vessels is lockstep throughput only
             out.append((f"whole fleet, {r['n_usv']} vessels ({r['processes']} processes), lockstep", measured, "lockstep ≥ 2 steps/s", _met(r["lockstep_steps_per_s"] >= 2), "fleet.json"))
         else:
-            out.append((f"whole fleet, {r['n_usv']} vessels ({r['processes']} processes), lockstep", measured, "real time: 5 steps/s, tick p99 ≤ 200 ms", _met(r['lockstep_steps_per_s'] >= 5 and r['tick_p99_ms'] <= 200), "fleet.json"))
+            out.append((f"whole fleet, {r['n_usv']} vessels ({r['processes']} processes), lockstep", measured, "lockstep proxy of real time: ≥ 5 steps/s, tick p99 ≤ 200 ms", _met(r['lockstep_steps_per_s'] >= 5 and r['tick_p99_ms'] <= 200), "fleet.json"))
     kinds = [r["peak_rss_by_kind"] for r in scale if r.get("peak_rss_by_kind")]
     if kinds:
         perc = max(k["perception"]["peak_rss_mb"] for k in kinds if "perception" in k)
@@ -160,14 +160,23 @@ def rows() -> list[tuple[str, str, str, str, str]]:
         if one and d20:
             out.append((f"fleet across hosts (network namespaces, {hosts['n_usv']} vessels, shore on a third host): tick p99, one host / 20 ms between hosts",
                         f"{one['tick_p99_ms']:.0f} / {d20['tick_p99_ms']:.0f} ms", "reported beside one host", "", "fleet_hosts.json"))  # fmt: skip
+    for r in _get(fleet, "realtime", default=[]):
+        out.append((f"whole fleet, {r['n_usv']} vessels, real time (5 ticks/s, {r['seconds']:.0f} s): sensors out → last on-time action",
+                    f"p50 {r['tick_p50_ms']:.0f} / p99 {r['tick_p99_ms']:.0f} ms; {r['on_time_share']:.1%} of decisions on time",
+                    "tick p99 ≤ 200 ms, ≥ 99 % on time", _met(bool(r["holds_realtime"])), "fleet.json"))  # fmt: skip
     soak = _get(_load("fleet_soak.json"), "soak")
     if soak:
+        growth = soak.get("rss_growth_pct", 100.0 * (soak["rss_second_half_mean_mb"] / soak["rss_first_half_mean_mb"] - 1))
+        one_each = soak.get("ticks_with_several_applied_records", 1) == 0 and soak.get("clock_ticks_without_applied_record", 10**9) <= soak.get("episodes", 0) + 1
+        met = (soak["minutes"] >= 30 and soak["n_usv"] >= 8 and soak["faults_planned"] >= 150 and growth <= 2.0 and one_each
+               and soak["longest_blind_run_ticks"] <= 10)  # fmt: skip
         out.append((
             f"soak: {soak['n_usv']} vessels, real time, {soak['minutes']:g} min, {soak['faults_planned']} random faults",
-            f"RSS {soak['rss_first_half_mean_mb']:,.0f} → {soak['rss_second_half_mean_mb']:,.0f} MB (first → second half), "
-            f"{soak['steps_recorded']:,} applied-command records for {soak['clock_ticks_recorded']:,} clock ticks (one per episode start has none), "
-            f"{soak['fault_events_recorded']} fault events recorded, longest blind run {soak['longest_blind_run_ticks']} ticks",
-            "no growth, nothing stuck, longest blind run ≤ 10 ticks", _met(soak["longest_blind_run_ticks"] <= 10), "fleet_soak.json",
+            f"RSS {soak['rss_first_half_mean_mb']:,.0f} → {soak['rss_second_half_mean_mb']:,.0f} MB ({growth:+.1f} %, first → second half), "
+            f"{soak['steps_recorded']:,} applied-command records for {soak['clock_ticks_recorded']:,} clock ticks, "
+            f"{soak['fault_events_recorded']} fault events recorded, longest blind run {soak['longest_blind_run_ticks']} ticks"
+            + (f" ({soak['longest_blind_run_cause']})" if "other_vessels_blind_at_start" in str(soak.get("worst_blind_runs")) else ""),
+            "30 min, 8 vessels, ≥ 150 faults: RSS growth ≤ 2 %, one applied record per tick, longest blind run ≤ 10 ticks", _met(met), "fleet_soak.json",
         ))
     comp = _load("compose.json")
     if comp:

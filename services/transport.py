@@ -43,6 +43,10 @@ HEARTBEAT_MIN_PERIOD_S = 1.0
 """At most one touch a second: health checks look at ages of ~10 s, and a decision loop should not do file I/O per step."""
 
 
+CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}
+"""How often a lost router is probed again (Zenoh's `connect/retry`): within half a second of its return."""
+
+
 @dataclass(frozen=True)
 class ZenohSettings:
     """How a process reaches the fleet's Zenoh network."""
@@ -66,6 +70,10 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
     conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
     conf.insert_json5("transport/link/tx/lease", str(settings.lease_ms))
     conf.insert_json5("transport/link/tx/keep_alive", "4")
+    # Reconnect fast: Zenoh's default retry period grows 1 s -> 4 s, so a vessel whose router was down
+    # 30 s stayed deaf up to 4 s (20 decision ticks) after it came back. Probing a loopback or LAN
+    # router every 0.1-0.5 s costs nothing.
+    conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
     if settings.mode == "router":
         conf.insert_json5("adminspace", '{enabled: true, permissions: {read: true, write: false}}')
     process = os.environ.get(ENV_PROCESS)
@@ -161,9 +169,31 @@ def heartbeat() -> None:
         pass  # a health file that cannot be written must never stop the work; the check then reports it stale
 
 
+SUPERVISED_OPEN_RETRY_S = 10.0
+"""A supervised client (`FLEET_PROCESS` set by `fleet up` or compose) retries its first connection this long."""
+OPEN_RETRY_PERIOD_S = 0.2
+
+
 def open_session(settings: ZenohSettings) -> zenoh.Session:
-    """Open a session; the caller must close it (use `with open_session(...) as s:`)."""
-    return zenoh.open(make_config(settings))
+    """Open a session; the caller must close it (use `with open_session(...) as s:`).
+
+    A supervised vessel process retries for `SUPERVISED_OPEN_RETRY_S` instead of exiting at the
+    first refusal: a process restarted after a SIGKILL is refused while the router still holds
+    its old session (same process id, until the lease runs out), and its vessel's router may be
+    restarting. Exiting would cost a supervisor back-off on top (the soak's long blind runs);
+    retrying in the booted process connects within `OPEN_RETRY_PERIOD_S` of the router taking it.
+    Anything else fails at once, as before.
+    """
+    conf = make_config(settings)
+    deadline = time.monotonic() + (SUPERVISED_OPEN_RETRY_S if settings.mode == "client" and os.environ.get(ENV_PROCESS) else 0.0)
+    while True:
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError:
+            if time.monotonic() >= deadline:
+                raise
+            time.sleep(OPEN_RETRY_PERIOD_S)
+            conf = make_config(settings)  # a config is consumed by open
 
 
 def router_settings(endpoint: str = DEFAULT_ROUTER) -> ZenohSettings:

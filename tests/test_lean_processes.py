@@ -133,6 +133,26 @@ def test_numpy_encoders_match_the_torch_encoders():
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
 
 
+def test_numpy_sonar_encoder_skips_repeats_without_changing_a_feature():
+    """Padded sweeps (few echoes repeated up to n_points, or none at all) encode as the full 1024-point pass does."""
+    from services.perception.sonar import fixed_count
+
+    bundle = enc.load_encoder_bundle(runtime="numpy")
+    bundle.warm_up()
+    rt, n = bundle.runtime, bundle.cfg.n_points
+    rng = np.random.default_rng(3)
+    clouds = np.stack([fixed_count(rng.normal(0, 20, (m, 3)).astype(np.float32), n) for m in (0, 1, 37, 700, 3000)])
+
+    def every_point(pts):  # the plain pass over all rows, repeats included
+        x = pts.reshape(-1, 3) / np.float32(bundle.cfg.sonar_scale_m)
+        for w, b in rt.pointnet:
+            x = np.maximum(x @ w + b, 0)
+        w, b = rt.sonar_head
+        return np.maximum(x.reshape(len(pts), -1, x.shape[-1]).max(axis=1) @ w + b, 0)
+
+    np.testing.assert_allclose(rt.sonar(clouds), every_point(clouds), rtol=1e-5, atol=1e-6)
+
+
 def test_numpy_sonar_backend_gives_open3d_clouds_on_real_sweeps():
     cfg = make_config("complex")
     sim = BatchedSim(cfg, batch=1, seed=1000)
@@ -164,3 +184,31 @@ def test_onnx_export_cache_is_verified_or_made_again(registry):
     rec = json.loads(record.read_text())
     record.write_text(json.dumps({**rec, "bundle_sha256": hashlib.sha256(b"another bundle").hexdigest()}))
     assert not registry.onnx(BUNDLE).cached and json.loads(record.read_text())["bundle_sha256"] == rec["bundle_sha256"]
+
+
+def test_onnx_vision_matches_numpy_and_a_stale_export_falls_back(tmp_path):
+    """The vessel's encoder runtime: vision on ONNX Runtime from the cached export, the same features as NumPy;
+    an export recorded for another feature spec (or edited) is not used."""
+    onnx_rt, numpy_rt = enc.load_encoder_bundle(runtime="onnx"), enc.load_encoder_bundle(runtime="numpy")
+    onnx_rt.warm_up()
+    assert onnx_rt.runtime.vision_session is not None, onnx_rt.runtime_note  # the shipped export is current
+    rng = np.random.default_rng(1)
+    img = rng.integers(0, 256, (3, 64, 64, 3), dtype=np.uint8)
+    pts = rng.normal(0, 20, (3, 1024, 3)).astype(np.float32)
+    state = rng.normal(0, 1, (3, enc.STATE_DIM)).astype(np.float32)
+    np.testing.assert_allclose(onnx_rt.encode(img, pts, state), numpy_rt.encode(img, pts, state), rtol=1e-4, atol=1e-4)
+
+    copy = tmp_path / "encoders.safetensors"
+    shutil.copy(onnx_rt.path, copy)
+    cache, record = (onnx_rt.path.with_name(onnx_rt.path.stem + enc.VISION_SUFFIX + s) for s in ("", ".json"))
+    shutil.copy(cache, tmp_path / cache.name)
+    rec = json.loads(record.read_text())
+    (tmp_path / record.name).write_text(json.dumps(rec | {"feature_spec": "enc-0000000000000000"}))
+    stale = enc.load_encoder_bundle(copy, runtime="onnx")
+    stale.warm_up()
+    assert stale.runtime.vision_session is None and "NumPy" in stale.runtime_note
+    (tmp_path / record.name).write_text(json.dumps(rec))
+    (tmp_path / cache.name).write_bytes(cache.read_bytes()[:-10])  # truncated: its hash no longer matches
+    cut = enc.load_encoder_bundle(copy, runtime="onnx")
+    cut.warm_up()
+    assert cut.runtime.vision_session is None

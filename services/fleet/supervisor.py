@@ -46,7 +46,7 @@ def _child_setup(nice: int | None) -> Callable[[], None]:
     return setup
 
 
-RESTART_BACKOFF_S = (0.5, 1.0, 2.0, 4.0, 8.0)
+RESTART_BACKOFF_S = (0.1, 0.5, 1.0, 2.0, 4.0, 8.0)
 """Delays before restart 1, 2, 3, ...; a child that stayed up for `HEALTHY_S` resets it."""
 HEALTHY_S = 20.0
 DEPENDENT_START_S = 0.5

@@ -19,6 +19,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--usv", type=int, required=True, help="vessel index")
     add_scenario_arguments(p, "scenario: map size and sensor specification")
     p.add_argument("--encoders", type=Path, default=None, help="encoder bundle (default: the shipped models/encoders/encoders.safetensors)")
+    p.add_argument("--encoder-runtime", choices=("numpy", "onnx"), default="numpy",
+                   help="numpy: lean (~190 MB); onnx: the vision net on ONNX Runtime, 2.7x less vision CPU for ~60 MB more RSS")  # fmt: skip
     p.add_argument("--grace-ms", type=float, default=50.0, help="wait for a step's remaining samples after its first one")
     add_zenoh_arguments(p)
     return p
@@ -34,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         scenario = scenario_from_args(args)
-        pipe = PerceptionPipeline(args.usv, scenario.n_usv, scenario, load_encoder_bundle(args.encoders, runtime="numpy"))
+        pipe = PerceptionPipeline(args.usv, scenario.n_usv, scenario, load_encoder_bundle(args.encoders, runtime=args.encoder_runtime))
     except (EncoderBundleError, ValueError) as exc:
         print(f"perception {args.usv}: cannot start: {exc}", file=sys.stderr)
         return 2

@@ -1,4 +1,4 @@
-"""`./fleet perception pretrain|card`: pretrain the encoders; show a bundle's card."""
+"""`./fleet perception pretrain|card|export-onnx`: pretrain the encoders; show a bundle's card; cache its vision net as ONNX."""
 
 from __future__ import annotations
 
@@ -24,6 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=DEFAULT_BUNDLE, help="bundle path (.safetensors); card and plot go beside it")
     c = sub.add_parser("card", help="verify a bundle and print its feature spec and card")
     c.add_argument("--bundle", type=Path, default=DEFAULT_BUNDLE)
+    e = sub.add_parser("export-onnx", help="export the bundle's vision net to ONNX beside it (what a vessel's perception runs; needs torch)")
+    e.add_argument("--bundle", type=Path, default=DEFAULT_BUNDLE)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -41,6 +43,9 @@ def run(args: argparse.Namespace) -> int:
             resnet_width=args.width,
         )
         pretrain(cfg, args.out, args.out.with_name(args.out.stem + ".png"))
+        from services.perception.encoders import load_encoder_bundle, write_vision_export
+
+        print(f"vision export: {write_vision_export(load_encoder_bundle(args.out))}")
         return 0
     if args.perception_cmd == "card":
         from services.perception.encoders import EncoderBundleError, load_encoder_bundle
@@ -52,5 +57,14 @@ def run(args: argparse.Namespace) -> int:
             return 2
         print(json.dumps({"feature_spec": b.spec.id, "dims": b.spec.dims, "card": b.card}, indent=2, sort_keys=True))
         return 0
-    print("usage: ./fleet perception {pretrain,card} --help")
+    if args.perception_cmd == "export-onnx":
+        from services.perception.encoders import EncoderBundleError, load_encoder_bundle, write_vision_export
+
+        try:
+            print(f"vision export: {write_vision_export(load_encoder_bundle(args.bundle))}")
+        except EncoderBundleError as exc:
+            print(f"error: {exc}")
+            return 2
+        return 0
+    print("usage: ./fleet perception {pretrain,card,export-onnx} --help")
     return 2

@@ -234,17 +234,22 @@ def _max_pool(x_BHWC: np.ndarray, k: int = 3, stride: int = 2, pad: int = 1) -> 
 class NumpyEncoders:
     """The frozen `Encoders` forward in NumPy (float32, BatchNorm folded): Self features [vision | sonar | state]."""
 
-    def __init__(self, cfg: EncoderConfig, weights: dict[str, np.ndarray]) -> None:
-        w = {k: np.asarray(v, np.float32) for k, v in weights.items() if not k.endswith("num_batches_tracked")}
+    def __init__(self, cfg: EncoderConfig, weights: dict[str, np.ndarray], vision_session=None) -> None:
+        """`vision_session`: an ONNX Runtime session of the vision net (`export_vision_onnx`) to run it
+        instead of the NumPy convolutions (`benchmarks/encoder_runtime.py`); its NumPy weights are then not built."""
+        keep = (lambda k: not k.startswith("vision.")) if vision_session is not None else (lambda k: True)
+        w = {k: np.asarray(v, np.float32) for k, v in weights.items() if not k.endswith("num_batches_tracked") and keep(k)}
         self.cfg = cfg
-        self.stem = _fold_bn(w, "vision.stem.0", "vision.stem.1")
-        self.blocks = []  # (conv1, conv2, down or None, stride) per basic block
-        for i in range(8):
-            p = f"vision.layers.{i}"
-            down = _fold_bn(w, f"{p}.down.0", f"{p}.down.1") if f"{p}.down.0.weight" in w else None
-            stride = 2 if i in (2, 4, 6) else 1
-            self.blocks.append((_fold_bn(w, f"{p}.conv1", f"{p}.bn1"), _fold_bn(w, f"{p}.conv2", f"{p}.bn2"), down, stride))
-        self.vision_head = (w["vision.head.weight"].T.copy(), w["vision.head.bias"])
+        self.vision_session = vision_session
+        if vision_session is None:
+            self.stem = _fold_bn(w, "vision.stem.0", "vision.stem.1")
+            self.blocks = []  # (conv1, conv2, down or None, stride) per basic block
+            for i in range(8):
+                p = f"vision.layers.{i}"
+                down = _fold_bn(w, f"{p}.down.0", f"{p}.down.1") if f"{p}.down.0.weight" in w else None
+                stride = 2 if i in (2, 4, 6) else 1
+                self.blocks.append((_fold_bn(w, f"{p}.conv1", f"{p}.bn1"), _fold_bn(w, f"{p}.conv2", f"{p}.bn2"), down, stride))
+            self.vision_head = (w["vision.head.weight"].T.copy(), w["vision.head.bias"])
         n_sonar = len(cfg.pointnet_widths)
         self.pointnet = [(w[f"sonar.mlp.{2 * j}.weight"].T.copy(), w[f"sonar.mlp.{2 * j}.bias"]) for j in range(n_sonar)]
         self.sonar_head = (w["sonar.head.weight"].T.copy(), w["sonar.head.bias"])
@@ -252,6 +257,8 @@ class NumpyEncoders:
 
     def vision(self, img_BHW3: np.ndarray) -> np.ndarray:
         x = np.asarray(img_BHW3).astype(np.float32) / np.float32(127.5) - np.float32(1.0)
+        if self.vision_session is not None:
+            return self.vision_session.run(None, {VISION_INPUT: np.ascontiguousarray(x.transpose(0, 3, 1, 2))})[0]
         x = _max_pool(_relu(_conv(x, *self.stem, k=7, stride=2, pad=3)))
         for conv1, conv2, down, stride in self.blocks:
             idn = x if down is None else _conv(x, *down, k=1, stride=stride, pad=0)
@@ -261,12 +268,17 @@ class NumpyEncoders:
         return _relu(x.mean(axis=(1, 2)) @ w + b)
 
     def sonar(self, pts_BN3: np.ndarray) -> np.ndarray:
+        """PointNet over each cloud's distinct points only: the max-pool is blind to repeats, and a sweep
+        with fewer echoes than `n_points` comes padded by repeating them (`sonar.fixed_count`), so a
+        sparse sweep costs what its echoes cost, not 1024 points' worth."""
         pts = np.asarray(pts_BN3, np.float32)
-        x = pts.reshape(-1, 3) / np.float32(self.cfg.sonar_scale_m)  # one 2-D product per layer (stacked ones are far slower)
+        distinct = [np.unique(p, axis=0) for p in pts]
+        starts = np.cumsum([0] + [len(d) for d in distinct[:-1]])
+        x = np.concatenate(distinct) / np.float32(self.cfg.sonar_scale_m)  # one 2-D product per layer (stacked ones are far slower)
         for w, b in self.pointnet:
             x = _relu(x @ w + b)
         w, b = self.sonar_head
-        return _relu(x.reshape(len(pts), -1, x.shape[-1]).max(axis=1) @ w + b)
+        return _relu(np.maximum.reduceat(x, starts, axis=0) @ w + b)
 
     def state(self, state_BS: np.ndarray) -> np.ndarray:
         x = np.asarray(state_BS, np.float32)
@@ -276,6 +288,60 @@ class NumpyEncoders:
 
     def __call__(self, img_BHW3: np.ndarray, pts_BN3: np.ndarray, state_BS: np.ndarray) -> np.ndarray:
         return np.concatenate([self.vision(img_BHW3), self.sonar(pts_BN3), self.state(state_BS)], axis=1)
+
+
+# ----------------------------------------------------------------------------- vision on ONNX Runtime
+
+RUNTIMES = ("torch", "numpy", "onnx")
+VISION_INPUT = "img"
+"""The exported vision net's input: (B, 3, H, W) float32, the camera image scaled to [-1, 1]."""
+VISION_SUFFIX = ".vision.onnx"
+VISION_FORMAT = "usv-fleet-vision-onnx-1"
+"""Written in every vision export record; change it when `export_vision_onnx` changes what it produces."""
+
+
+def export_vision_onnx(bundle: EncoderBundle) -> bytes:
+    """The bundle's vision net (BatchNorm folded) as an ONNX graph with a dynamic batch (needs torch)."""
+    import io
+    import warnings
+
+    import torch
+
+    net = _torch_modules()["fuse_resnet"](bundle.model.vision).to(memory_format=torch.contiguous_format).eval()
+    buf = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(net, (torch.zeros(1, 3, 64, 64),), buf, dynamo=False, input_names=[VISION_INPUT], output_names=["vision"],
+                          dynamic_axes={VISION_INPUT: {0: "B"}, "vision": {0: "B"}}, opset_version=17)  # fmt: skip
+    return buf.getvalue()
+
+
+def _vision_paths(path: Path) -> tuple[Path, Path]:
+    cache = path.with_name(path.stem + VISION_SUFFIX)
+    return cache, cache.with_name(cache.name + ".json")
+
+
+def read_vision_export(path: Path, spec: str) -> bytes | None:
+    """The vision export cached beside bundle file `path`, or None unless its record names this feature spec and its own bytes."""
+    cache, record = _vision_paths(Path(path))
+    try:
+        rec = json.loads(record.read_text())
+        model = cache.read_bytes()
+    except (OSError, ValueError):
+        return None
+    ok = isinstance(rec, dict) and rec.get("format") == VISION_FORMAT and rec.get("feature_spec") == spec
+    return model if ok and rec.get("onnx_sha256") == hashlib.sha256(model).hexdigest() else None
+
+
+def write_vision_export(bundle: EncoderBundle, path: Path | None = None) -> Path:
+    """Export the bundle's vision net and cache it beside the bundle file (the graph first, then its record)."""
+    path = Path(path or bundle.path)
+    model = export_vision_onnx(bundle)
+    cache, record = _vision_paths(path)
+    cache.write_bytes(model)
+    rec = {"format": VISION_FORMAT, "feature_spec": bundle.spec.id, "onnx_sha256": hashlib.sha256(model).hexdigest()}
+    record.write_text(json.dumps(rec, indent=2, sort_keys=True) + "\n")
+    return cache
 
 
 # ----------------------------------------------------------------------------- bundle
@@ -290,9 +356,15 @@ class EncoderBundle:
     spec: FeatureSpec
     card: dict
     runtime_name: str = "torch"
-    """Where `encode` runs: "torch" (fused copy of `model`) or "numpy" (`NumpyEncoders`: no torch in the process)."""
+    """Where `encode` runs: "torch" (fused copy of `model`), "numpy" (`NumpyEncoders`: no torch in the
+    process) or "onnx" (`NumpyEncoders` with the vision net on ONNX Runtime, from the export cached
+    beside the bundle; NumPy when there is no current export)."""
     runtime: object = None
     """The inference network; built on first use (`warm_up`)."""
+    path: Path | None = None
+    """The file the bundle was loaded from (where its vision export is cached)."""
+    runtime_note: str = ""
+    """What `warm_up` built, in words (a vessel logs it)."""
     _model: object = None
 
     @property
@@ -308,21 +380,34 @@ class EncoderBundle:
 
     def warm_up(self) -> None:
         """Build the inference network and run it once, so the first real decision is not the slow one."""
-        if self.runtime_name == "numpy":
+        if self.runtime_name == "onnx":
+            model = read_vision_export(self.path, self.spec.id) if self.path is not None else None
+            if model is None:
+                self.runtime_note = f"no current vision export beside {self.path}: NumPy convolutions (`./fleet perception export-onnx` makes it)"
+                self.runtime = NumpyEncoders(self.cfg, self.weights)
+            else:
+                import onnxruntime as ort
+
+                opts = ort.SessionOptions()
+                opts.intra_op_num_threads, opts.inter_op_num_threads = 1, 1  # one core per vessel process
+                sess = ort.InferenceSession(model, opts, providers=["CPUExecutionProvider"])
+                self.runtime_note = "vision on ONNX Runtime"
+                self.runtime = NumpyEncoders(self.cfg, self.weights, vision_session=sess)
+        elif self.runtime_name == "numpy":
             self.runtime = NumpyEncoders(self.cfg, self.weights)
         elif self.runtime_name == "torch":
             rt = copy.deepcopy(self.model).eval()
             rt.vision = _torch_modules()["fuse_resnet"](rt.vision)
             self.runtime = rt
         else:
-            raise EncoderBundleError(f"unknown encoder runtime {self.runtime_name!r}; expected torch or numpy")
+            raise EncoderBundleError(f"unknown encoder runtime {self.runtime_name!r}; expected {', '.join(RUNTIMES)}")
         self.encode(np.zeros((1, 64, 64, 3), np.uint8), np.zeros((1, self.cfg.n_points, 3), np.float32), np.zeros((1, STATE_DIM), np.float32))
 
     def encode(self, img_BHW3: np.ndarray, pts_BN3: np.ndarray, state_BS: np.ndarray) -> np.ndarray:
         """Batched Self features (B, F) as float32; fp32 inference, no autograd."""
         if self.runtime is None:
             self.warm_up()
-        if self.runtime_name == "numpy":
+        if self.runtime_name in ("numpy", "onnx"):
             return self.runtime(img_BHW3, pts_BN3, state_BS)
         import torch
 
@@ -413,9 +498,9 @@ def load_encoder_bundle(path: str | Path | None = None, runtime: str = "torch") 
     got = spec_id(cfg, tensors)
     if got != want:
         raise EncoderBundleError(f"encoder bundle {path} hashes to {got} but claims {want}: corrupt or edited; restore it")
-    if runtime not in ("torch", "numpy"):
-        raise EncoderBundleError(f"unknown encoder runtime {runtime!r}; expected torch or numpy")
-    bundle = EncoderBundle(cfg=cfg, weights=tensors, spec=FeatureSpec(id=want, dims=json.loads(meta["dims"])), card=card, runtime_name=runtime)
+    if runtime not in RUNTIMES:
+        raise EncoderBundleError(f"unknown encoder runtime {runtime!r}; expected {', '.join(RUNTIMES)}")
+    bundle = EncoderBundle(cfg=cfg, weights=tensors, spec=FeatureSpec(id=want, dims=json.loads(meta["dims"])), card=card, runtime_name=runtime, path=path)
     try:
         NumpyEncoders(cfg, bundle.weights)
     except (KeyError, ValueError) as exc:

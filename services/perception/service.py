@@ -96,7 +96,8 @@ class PerceptionService:
         self._token = s.liveliness().declare_token(k.alive("perception", i))
         self._thread = threading.Thread(target=self._loop, name=f"perception{i}", daemon=True)
         self._thread.start()
-        log.info("perception %d: reading %s, writing %s (feature spec %s)", i, k.sensors_of(i), k.entities(i), self.pipe.feature_spec.id)
+        log.info("perception %d: reading %s, writing %s (feature spec %s%s)", i, k.sensors_of(i), k.entities(i), self.pipe.feature_spec.id,
+                 f"; {self.pipe.encoders.runtime_note}" if self.pipe.encoders.runtime_note else "")  # fmt: skip
 
     def stop(self) -> None:
         if self._stopping.is_set() or self._session is None:

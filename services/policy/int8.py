@@ -220,12 +220,13 @@ def quantize(model_fp32: bytes, recipe: Int8Recipe | str, calibration: Frames | 
         src, dst = Path(tmp) / "fp32.onnx", Path(tmp) / "int8.onnx"
         src.write_bytes(model_fp32)
         if recipe.mode == "dynamic":
-            quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, per_channel=recipe.per_channel, op_types_to_quantize=list(WEIGHT_OPS), nodes_to_exclude=exclude)
+            quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, per_channel=recipe.per_channel, op_types_to_quantize=list(WEIGHT_OPS),
+                             nodes_to_exclude=exclude, reduce_range=onnx_runtime.int8_reduce_range())  # fmt: skip
         else:
             quantize_static(
                 str(src), str(dst), _Reader(calibration), quant_format=QuantFormat.QDQ, per_channel=recipe.per_channel,
                 activation_type=QuantType.QInt8, weight_type=QuantType.QInt8, op_types_to_quantize=list(WEIGHT_OPS),
-                nodes_to_exclude=exclude, calibrate_method=CalibrationMethod.MinMax,
+                nodes_to_exclude=exclude, calibrate_method=CalibrationMethod.MinMax, reduce_range=onnx_runtime.int8_reduce_range(),
             )
         out = dst.read_bytes()
     if recipe.error_feedback:

@@ -10,6 +10,7 @@ the process never imports torch. Only `export_onnx` needs torch.
 
 from __future__ import annotations
 
+import functools
 import io
 import logging
 import tempfile
@@ -90,6 +91,21 @@ def export_onnx(agent, opset: int = 17) -> bytes:
     return buf.getvalue()
 
 
+@functools.cache
+def int8_reduce_range() -> bool:
+    """True on a CPU without VNNI (`avx512_vnni` / `avx_vnni`): ONNX Runtime's u8 x s8 products there go
+    through pmaddubsw, whose int16 sums saturate with 8-bit weights; 7-bit weights (`reduce_range`, the
+    quantiser's documented remedy) keep them exact. Measured: on an AVX2-only AMD EPYC the full 8-bit
+    range failed the INT8 tests' bounds that a VNNI machine passed (the default recipe agreed on 47 of 48
+    held-out real frames; an untrained agent's |ΔQ| was 0.106 against the 0.1 bound); with 7-bit weights
+    they pass."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return True
+    return not ("avx512_vnni" in flags or "avx_vnni" in flags)
+
+
 def quantize_int8(model: bytes) -> bytes:
     """ONNX Runtime dynamic quantisation: int8 weights for MatMul/Gemm, activations quantised per call."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
@@ -101,7 +117,7 @@ def quantize_int8(model: bytes) -> bytes:
         with tempfile.TemporaryDirectory() as tmp:
             src, dst = Path(tmp) / "fp32.onnx", Path(tmp) / "int8.onnx"
             src.write_bytes(model)
-            quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8)
+            quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, reduce_range=int8_reduce_range())
             return dst.read_bytes()
     finally:
         root.setLevel(level)

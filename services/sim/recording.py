@@ -80,7 +80,9 @@ APPLIED_SCHEMA: dict[str, Any] = {
         "source": {"type": "array", "items": {"enum": ["policy", "kept", "hold"]}},
         "reward": {"type": "number"}, "collisions": {"type": "integer"},
         "done": {"type": "boolean"}, "truncated": {"type": "boolean"},
-        "tick_ms": {"type": "number", "description": "wall ms from the tick's sensor samples to its last action"},
+        "tick_ms": {"type": "number", "description": "wall ms from the tick's sensor samples to its last action (lockstep) or the tick's deadline (real time)"},
+        "schedule_slips": {"type": "integer", "description": "real-time ticks of this episode so far that started late and were given a full period from then"},
+        "last_action_ms": {"type": ["number", "null"], "description": "wall ms from the tick's first sensor sample going out to its last on-time action (null: none in time)"},
     },
     "required": ["step", "episode", "actions", "source", "reward", "collisions", "done", "truncated"],
 }

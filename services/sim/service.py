@@ -57,6 +57,10 @@ log = logging.getLogger("sim")
 POLL_S = 0.002
 
 
+SLIP_SHARE = 0.5
+"""A real-time tick that starts with less than this share of its period left is re-anchored to a full period."""
+
+
 @dataclass
 class SimServiceConfig:
     """How the sim service runs (the world itself is the ScenarioConfig)."""
@@ -92,6 +96,8 @@ class SimService:
         self.keys = Keys(cfg.run)
         self.sim = BatchedSim(scenario, batch=1, seed=cfg.seed, sensors=True)
         self.book = ActionBook(scenario.n_usv)
+        self._t_out = 0.0  # when this tick's first sensor sample went out
+        self._t_last_action = None  # when the tick's last on-time action came in
         self.faults = SensorFaults()
         self._settings = zenoh_settings
         self._inbox: queue.Queue = queue.Queue()
@@ -99,6 +105,7 @@ class SimService:
         self.recorder = McapRecorder(cfg.record, scenario, FoxgloveConfig(camera_images=cfg.record_images)) if cfg.record else None
         self.episode = 0
         self.failsafe_holds = 0
+        self.schedule_slips = 0  # real-time ticks re-anchored because the sim started them late
         self._session = None
         self._entities: list = []
         self._policies_alive: set[int] = set()
@@ -146,12 +153,13 @@ class SimService:
                 self.sim.reset()
             self.book = ActionBook(self.scenario.n_usv)
             self.failsafe_holds = 0
+            self.schedule_slips = 0
             metrics = self._episode(stop)
             if metrics is None:  # stopped mid-episode: report what it did so far
                 m = self.sim.episode_metrics(0)
                 print(f"[sim] episode {self.episode} stopped at step {m['steps']}: " + _fmt(m), flush=True)
                 break
-            metrics.update(episode=self.episode, failsafe_holds=self.failsafe_holds, **{f"actions_{k}": v for k, v in self.book.counts.items()})
+            metrics.update(episode=self.episode, failsafe_holds=self.failsafe_holds, schedule_slips=self.schedule_slips, **{f"actions_{k}": v for k, v in self.book.counts.items()})
             results.append(metrics)
             print(f"[sim] episode {self.episode}: " + _fmt(metrics), flush=True)
             self.episode += 1
@@ -183,6 +191,15 @@ class SimService:
             tick = self.sim.step_index
             tick_start = time.monotonic()
             deadline = (t0 + (tick + 1) * period) if self.cfg.mode == "realtime" else time.monotonic() + self.cfg.deadline_s
+            if self.cfg.mode == "realtime" and deadline - tick_start < SLIP_SHARE * period:
+                # Started late (the process was starved or stalled): give the tick a full period from now
+                # instead of firing the missed ones back to back, which no vessel could answer in time
+                # (a stall of a few seconds became tens of all-hold ticks in the soak).
+                t0 += tick_start + period - deadline
+                deadline = tick_start + period
+                self.schedule_slips += 1
+                if self.schedule_slips == 1:
+                    log.warning("sim: a real-time tick started late; re-anchored the schedule (further slips are only counted)")
             while time.monotonic() < deadline:
                 if stop.is_set():
                     return None
@@ -214,7 +231,8 @@ class SimService:
                     log.warning("sim: refused an action frame: %s (further ones are only counted)", exc)
                 return
             key_usv = _key_vessel(key)
-            self.book.offer(int(a.usv), int(a.seq), int(a.action), tick, key_usv=key_usv)
+            if self.book.offer(int(a.usv), int(a.seq), int(a.action), tick, key_usv=key_usv):
+                self._t_last_action = time.monotonic()
             if key_usv != int(a.usv) and self.book.counts["forged"] == 1:
                 log.warning("sim: refused an action for usv %d published on %s (further ones are only counted)", a.usv, key)
         elif kind == "control":
@@ -238,6 +256,7 @@ class SimService:
 
     def _publish(self, done: bool) -> None:
         sim, t = self.sim, self.sim.time_s
+        t_out = time.monotonic()
         for i, msgs in enumerate(sim.sensor_messages_batch(0)):
             for stream, msg in msgs.items():
                 if msg is not None and (msg := self.faults.filter(t, i, stream, msg)) is not None:
@@ -247,6 +266,7 @@ class SimService:
         truth = sim.truth(0)
         self._put(self._pub_truth, encode(truth))
         self._put(self._pub_clock, encode(Clock(step=sim.step_index, stamp_s=t, episode=self.episode, done=done)))
+        self._t_out, self._t_last_action = t_out, None
         heartbeat()  # the container is healthy while its clock advances (services.fleet.health)
         if self.recorder is not None:
             t_rec = self._record_time(t)
@@ -274,6 +294,10 @@ class SimService:
             "reward": float(res.reward_B[0]), "collisions": int(res.collisions_B[0]),
             "done": bool(res.done_B[0]), "truncated": bool(res.truncated_B[0]),
             "tick_ms": round(tick_ms, 3),  # wall time from this tick's sensor samples to its last action (or deadline)
+            # from the tick's first sensor sample going out to its last on-time action: the decision tick in
+            # either mode (in real time `tick_ms` is the period); null when no action came in time
+            "last_action_ms": None if self._t_last_action is None else round(1000.0 * (self._t_last_action - self._t_out), 3),
+            "schedule_slips": self.schedule_slips,  # real-time ticks of this episode so far that started late (re-anchored)
         }
         self.recorder.write_json(APPLIED_TOPIC, APPLIED_SCHEMA["title"], APPLIED_SCHEMA, rec, self._record_time(self.sim.time_s))
 
