@@ -168,10 +168,12 @@ def rows() -> list[tuple[str, str, str, str, str]]:
     if soak:
         growth = soak.get("rss_growth_pct", 100.0 * (soak["rss_second_half_mean_mb"] / soak["rss_first_half_mean_mb"] - 1))
         one_each = soak.get("ticks_with_several_applied_records", 1) == 0 and soak.get("clock_ticks_without_applied_record", 10**9) <= soak.get("episodes", 0) + 1
-        met = (soak["minutes"] >= 30 and soak["n_usv"] >= 8 and soak["faults_planned"] >= 150 and growth <= 2.0 and one_each
+        fired = soak.get("faults_fired", soak["faults_planned"])
+        met = (soak["minutes"] >= 30 and soak["n_usv"] >= 8 and fired >= 150 and growth <= 2.0 and one_each
                and soak["longest_blind_run_ticks"] <= 10)  # fmt: skip
         out.append((
-            f"soak: {soak['n_usv']} vessels, real time, {soak['minutes']:g} min, {soak['faults_planned']} random faults",
+            f"soak: {soak['n_usv']} vessels, real time, {soak['minutes']:g} min, "
+            + (f"{soak['faults_fired']} random faults fired ({soak['faults_planned']} planned)" if "faults_fired" in soak else f"{soak['faults_planned']} random faults"),
             f"RSS {soak['rss_first_half_mean_mb']:,.0f} → {soak['rss_second_half_mean_mb']:,.0f} MB ({growth:+.1f} %, first → second half), "
             f"{soak['steps_recorded']:,} applied-command records for {soak['clock_ticks_recorded']:,} clock ticks, "
             f"{soak['fault_events_recorded']} fault events recorded, longest blind run {soak['longest_blind_run_ticks']} ticks"
