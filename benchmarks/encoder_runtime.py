@@ -5,11 +5,14 @@ sensor messages are kept, then fed to one `PerceptionPipeline` per vessel for ea
 turn, interleaved over `--reps` rounds (so a change in machine load hits every row alike).
 CPU time (`time.process_time`, one thread) per vessel-step, the first 5 steps left out:
 
-* `before`: the vessel's encoders as they were — NumPy convolutions, the sonar PointNet over
-  all 1,024 points of the padded cloud (that pass is reproduced here as the baseline);
-* `numpy`: NumPy convolutions, the PointNet over each sweep's distinct points only;
-* `onnx` (what a vessel runs): the vision ResNet on ONNX Runtime from the export cached beside
-  the encoder bundle, the PointNet over distinct points.
+* `before`: the vessel's encoders as they were before the patch-gather convolutions — NumPy
+  convolutions through `sliding_window_view`, the sonar PointNet over `np.unique` rows of every
+  cloud at every step (both passes are reproduced here as the baseline);
+* `numpy` (what a vessel runs): convolutions over `np.take`-gathered patches with bias, residual
+  and ReLU in place; the PointNet over one period of the padded cloud, and not again while
+  perception holds the last ping's cloud (a ping comes every second step);
+* `onnx`: the vision ResNet on ONNX Runtime from the export cached beside the encoder bundle
+  (`--encoder-runtime onnx`), the sonar PointNet as `numpy`.
 
 The vision net alone is timed on the same camera images (NumPy convolutions against ONNX Runtime).
 The Self features of every row are compared with the `before` row's (max |Δ|). Prints a table
@@ -39,17 +42,48 @@ from services.sim.core import BatchedSim  # noqa: E402
 WARMUP_STEPS = 5
 
 
-def every_point_sonar(rt):
-    """The PointNet pass over every row of the padded cloud, repeats included (the code before distinct points)."""
+def unique_rows_sonar(rt):
+    """The PointNet pass over `np.unique` rows of each cloud, run at every call (the code before)."""
 
     def sonar(pts_BN3: np.ndarray) -> np.ndarray:
-        x = np.asarray(pts_BN3, np.float32).reshape(-1, 3) / np.float32(rt.cfg.sonar_scale_m)
+        pts = np.asarray(pts_BN3, np.float32)
+        distinct = [np.unique(p, axis=0) for p in pts]
+        starts = np.cumsum([0] + [len(d) for d in distinct[:-1]])
+        x = np.concatenate(distinct) / np.float32(rt.cfg.sonar_scale_m)
         for w, b in rt.pointnet:
             x = np.maximum(x @ w + b, np.float32(0))
         w, b = rt.sonar_head
-        return np.maximum(x.reshape(len(pts_BN3), -1, x.shape[-1]).max(axis=1) @ w + b, np.float32(0))
+        return np.maximum(np.maximum.reduceat(x, starts, axis=0) @ w + b, np.float32(0))
 
     return sonar
+
+
+def sliding_window_vision(rt):
+    """The ResNet through `sliding_window_view` patches, ReLU and residual as separate passes (the code before)."""
+
+    def conv(x, kernel, bias, k, stride, pad):
+        if pad:
+            x = np.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
+        win = np.lib.stride_tricks.sliding_window_view(x, (k, k), axis=(1, 2))[:, ::stride, ::stride]
+        b, ho, wo = win.shape[:3]
+        return (win.transpose(0, 1, 2, 4, 5, 3).reshape(b * ho * wo, -1) @ kernel + bias).reshape(b, ho, wo, -1)
+
+    def relu(x):
+        return np.maximum(x, np.float32(0))
+
+    def vision(img_BHW3: np.ndarray) -> np.ndarray:
+        x = np.asarray(img_BHW3).astype(np.float32) / np.float32(127.5) - np.float32(1.0)
+        x = relu(conv(x, *rt.stem, k=7, stride=2, pad=3))
+        x = np.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-np.inf)
+        x = np.lib.stride_tricks.sliding_window_view(x, (3, 3), axis=(1, 2))[:, ::2, ::2].max(axis=(-2, -1))
+        for conv1, conv2, down, stride in rt.blocks:
+            idn = x if down is None else conv(x, *down, k=1, stride=stride, pad=0)
+            y = relu(conv(x, *conv1, k=3, stride=stride, pad=1))
+            x = relu(conv(y, *conv2, k=3, stride=1, pad=1) + idn)
+        w, b = rt.vision_head
+        return relu(x.mean(axis=(1, 2)) @ w + b)
+
+    return vision
 
 
 def main() -> int:
@@ -73,7 +107,8 @@ def main() -> int:
     }
     for b in bundles.values():
         b.warm_up()
-    bundles["before"].runtime.sonar = every_point_sonar(bundles["before"].runtime)
+    bundles["before"].runtime.sonar = unique_rows_sonar(bundles["before"].runtime)
+    bundles["before"].runtime.vision = sliding_window_vision(bundles["before"].runtime)
     if bundles["onnx"].runtime.vision_session is None:
         print(f"warning: {bundles['onnx'].runtime_note}")
     cpu = {k: [] for k in bundles}
@@ -90,7 +125,7 @@ def main() -> int:
                     feats[name].append(np.stack([f.features for f in frames]))
     imgs = [m["camera"] for step_msgs in msgs for m in step_msgs if m.get("camera") is not None][:64]
     vision_ms = {}
-    for name in ("numpy", "onnx"):
+    for name in ("before", "numpy", "onnx"):
         rt = bundles[name].runtime
         batch = [np.asarray(c.image)[None] for c in imgs]
         t0 = time.process_time()
@@ -114,8 +149,8 @@ def main() -> int:
             f"{name:>8} {r['cpu_ms_mean']:>8.2f} {r['cpu_ms_p50']:>8.2f} {r['cpu_ms_p99']:>8.2f} {base / r['cpu_ms_mean']:>9.2f}x {r['max_abs_feature_diff_vs_before']:>10.1e}"
         )
     print(
-        f"vision net alone, CPU ms per camera image: NumPy {vision_ms['numpy']:.2f}, ONNX Runtime {vision_ms['onnx']:.2f} "
-        f"({vision_ms['numpy'] / vision_ms['onnx']:.1f}x)"
+        f"vision net alone, CPU ms per camera image: before {vision_ms['before']:.2f}, NumPy {vision_ms['numpy']:.2f}, "
+        f"ONNX Runtime {vision_ms['onnx']:.2f}"
     )
     out = {"vision_cpu_ms_per_image": vision_ms, "scenario": "complex", "n_usv": cfg.n_usv, "steps": args.steps, "warmup_steps": WARMUP_STEPS, "reps": args.reps,
            "threads_env": os.environ.get("OMP_NUM_THREADS"), "load_avg_1m": round(os.getloadavg()[0], 2), "rows": rows,

@@ -142,6 +142,10 @@ def test_numpy_sonar_encoder_skips_repeats_without_changing_a_feature():
     rt, n = bundle.runtime, bundle.cfg.n_points
     rng = np.random.default_rng(3)
     clouds = np.stack([fixed_count(rng.normal(0, 20, (m, 3)).astype(np.float32), n) for m in (0, 1, 37, 700, 3000)])
+    dup = rng.normal(0, 20, (40, 3)).astype(np.float32)
+    dup[0] = dup.min(axis=0) - 1.0
+    dup[5:9] = dup[0]  # repeated echoes, the smallest point among them: the cloud's period is not its first repeat
+    clouds = np.concatenate([clouds, fixed_count(dup, n)[None]])
 
     def every_point(pts):  # the plain pass over all rows, repeats included
         x = pts.reshape(-1, 3) / np.float32(bundle.cfg.sonar_scale_m)
@@ -151,6 +155,12 @@ def test_numpy_sonar_encoder_skips_repeats_without_changing_a_feature():
         return np.maximum(x.reshape(len(pts), -1, x.shape[-1]).max(axis=1) @ w + b, 0)
 
     np.testing.assert_allclose(rt.sonar(clouds), every_point(clouds), rtol=1e-5, atol=1e-6)
+    # The same clouds again (the held cloud between pings) give the same features; a new one its own.
+    np.testing.assert_array_equal(rt.sonar(clouds), rt.sonar(clouds.copy()))
+    moved = clouds.copy()
+    moved[2, :, 0] += 1.0
+    np.testing.assert_allclose(rt.sonar(moved), every_point(moved), rtol=1e-5, atol=1e-6)
+    assert not np.allclose(rt.sonar(moved)[2], rt.sonar(clouds)[2])
 
 
 def test_numpy_sonar_backend_gives_open3d_clouds_on_real_sweeps():

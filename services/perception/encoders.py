@@ -212,23 +212,78 @@ def _fold_bn(w: dict[str, np.ndarray], conv: str, bn: str, eps: float = 1e-5) ->
     return np.ascontiguousarray(kernel.transpose(2, 3, 1, 0).reshape(-1, len(kernel))), bias.astype(np.float32)
 
 
-def _conv(x_BHWC: np.ndarray, kernel_KO: np.ndarray, bias_O: np.ndarray, k: int, stride: int, pad: int) -> np.ndarray:
-    """2-D convolution, channels last, as one matrix product over the (kh, kw, C) patches."""
+@functools.lru_cache(maxsize=64)
+def _patch_index(h: int, w: int, c: int, k: int, stride: int, pad: int) -> tuple[np.ndarray, int, int, bool]:
+    """(gather index, Ho, Wo, per element) of a convolution's (kh, kw, C) patches in its padded input.
+
+    Narrow inputs (the RGB stem) are gathered element by element, wide ones a whole channel run
+    (one pixel) at a time; either way `np.take` copies each patch row once (fancy indexing with
+    `x[:, idx]` costs ~4x more, and `sliding_window_view` + reshape copies through a strided view).
+    """
+    hp, wp = h + 2 * pad, w + 2 * pad
+    ho, wo = (hp - k) // stride + 1, (wp - k) // stride + 1
+    oy, ox = np.meshgrid(np.arange(ho) * stride, np.arange(wo) * stride, indexing="ij")
+    dy, dx = np.meshgrid(np.arange(k), np.arange(k), indexing="ij")
+    pixel = ((oy.reshape(-1, 1) + dy.reshape(1, -1)) * wp + ox.reshape(-1, 1) + dx.reshape(1, -1)).reshape(-1)
+    per_element = c < 16
+    idx = (pixel[:, None] * c + np.arange(c)).reshape(-1) if per_element else pixel
+    idx = idx.astype(np.intp)
+    idx.flags.writeable = False
+    return idx, ho, wo, per_element
+
+
+def _conv(x_BHWC: np.ndarray, kernel_KO: np.ndarray, bias_O: np.ndarray, k: int, stride: int, pad: int, add: np.ndarray | None = None, relu: bool = True) -> np.ndarray:
+    """2-D convolution, channels last, as one matrix product over the (kh, kw, C) patches;
+    then + bias (+ `add`, the residual) and ReLU, in place on the product."""
+    b, h, w, c = x_BHWC.shape
+    idx, ho, wo, per_element = _patch_index(h, w, c, k, stride, pad)
     if pad:
-        x_BHWC = np.pad(x_BHWC, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
-    win = np.lib.stride_tricks.sliding_window_view(x_BHWC, (k, k), axis=(1, 2))[:, ::stride, ::stride]  # (B, Ho, Wo, C, k, k)
-    b, ho, wo = win.shape[:3]
-    patches = win.transpose(0, 1, 2, 4, 5, 3).reshape(b * ho * wo, -1)  # channels innermost: the copy moves whole runs
-    return (patches @ kernel_KO + bias_O).reshape(b, ho, wo, -1)
+        xp = np.zeros((b, h + 2 * pad, w + 2 * pad, c), np.float32)
+        xp[:, pad : pad + h, pad : pad + w] = x_BHWC
+    else:
+        xp = np.ascontiguousarray(x_BHWC)
+    src = xp.reshape(b, -1) if per_element else xp.reshape(b, -1, c)
+    out = np.take(src, idx, axis=1).reshape(b * ho * wo, k * k * c) @ kernel_KO
+    out += bias_O
+    if add is not None:
+        out += add.reshape(out.shape)
+    if relu:
+        np.maximum(out, np.float32(0.0), out=out)
+    return out.reshape(b, ho, wo, -1)
+
+
+def _distinct_rows(p_N3: np.ndarray) -> np.ndarray:
+    """Rows of one `sonar.fixed_count` cloud that include every distinct point, in few rows.
+
+    A sweep with fewer echoes than the cloud holds is its sorted echoes repeated cyclically, so
+    the first period has them all (checked: the rest must repeat it exactly); a denser one is
+    evenly spaced picks, all distinct; anything else goes through `np.unique`.
+    """
+    again = np.flatnonzero((p_N3[1:] == p_N3[0]).all(axis=1))
+    if not len(again):
+        return p_N3
+    m = int(again[0]) + 1
+    if np.array_equal(p_N3[m:], p_N3[: len(p_N3) - m]):
+        return p_N3[:m]
+    return np.unique(p_N3, axis=0)
 
 
 def _relu(x: np.ndarray) -> np.ndarray:
     return np.maximum(x, np.float32(0.0))
 
 
-def _max_pool(x_BHWC: np.ndarray, k: int = 3, stride: int = 2, pad: int = 1) -> np.ndarray:
-    x = np.pad(x_BHWC, ((0, 0), (pad, pad), (pad, pad), (0, 0)), constant_values=-np.inf)
-    return np.lib.stride_tricks.sliding_window_view(x, (k, k), axis=(1, 2))[:, ::stride, ::stride].max(axis=(-2, -1))
+def _max_pool(x_BHWC: np.ndarray) -> np.ndarray:
+    """3x3 max pool, stride 2, padding 1, of a non-negative (post-ReLU) input: zero padding is then exact."""
+    b, h, w, c = x_BHWC.shape
+    xp = np.zeros((b, h + 2, w + 2, c), np.float32)
+    xp[:, 1 : h + 1, 1 : w + 1] = x_BHWC
+    ho, wo = (h - 1) // 2 + 1, (w - 1) // 2 + 1
+    out = xp[:, 0 : 2 * ho : 2, 0 : 2 * wo : 2].copy()
+    for dy in range(3):
+        for dx in range(3):
+            if dy or dx:
+                np.maximum(out, xp[:, dy : dy + 2 * ho : 2, dx : dx + 2 * wo : 2], out=out)
+    return out
 
 
 class NumpyEncoders:
@@ -241,6 +296,7 @@ class NumpyEncoders:
         w = {k: np.asarray(v, np.float32) for k, v in weights.items() if not k.endswith("num_batches_tracked") and keep(k)}
         self.cfg = cfg
         self.vision_session = vision_session
+        self._sonar_last: tuple = (None, None)  # (clouds' shape and bytes, their features) of the last `sonar` call
         if vision_session is None:
             self.stem = _fold_bn(w, "vision.stem.0", "vision.stem.1")
             self.blocks = []  # (conv1, conv2, down or None, stride) per basic block
@@ -259,26 +315,33 @@ class NumpyEncoders:
         x = np.asarray(img_BHW3).astype(np.float32) / np.float32(127.5) - np.float32(1.0)
         if self.vision_session is not None:
             return self.vision_session.run(None, {VISION_INPUT: np.ascontiguousarray(x.transpose(0, 3, 1, 2))})[0]
-        x = _max_pool(_relu(_conv(x, *self.stem, k=7, stride=2, pad=3)))
+        x = _max_pool(_conv(x, *self.stem, k=7, stride=2, pad=3))
         for conv1, conv2, down, stride in self.blocks:
-            idn = x if down is None else _conv(x, *down, k=1, stride=stride, pad=0)
-            y = _relu(_conv(x, *conv1, k=3, stride=stride, pad=1))
-            x = _relu(_conv(y, *conv2, k=3, stride=1, pad=1) + idn)
+            idn = x if down is None else _conv(x, *down, k=1, stride=stride, pad=0, relu=False)
+            y = _conv(x, *conv1, k=3, stride=stride, pad=1)
+            x = _conv(y, *conv2, k=3, stride=1, pad=1, add=idn)
         w, b = self.vision_head
         return _relu(x.mean(axis=(1, 2)) @ w + b)
 
     def sonar(self, pts_BN3: np.ndarray) -> np.ndarray:
         """PointNet over each cloud's distinct points only: the max-pool is blind to repeats, and a sweep
         with fewer echoes than `n_points` comes padded by repeating them (`sonar.fixed_count`), so a
-        sparse sweep costs what its echoes cost, not 1024 points' worth."""
-        pts = np.asarray(pts_BN3, np.float32)
-        distinct = [np.unique(p, axis=0) for p in pts]
+        sparse sweep costs what its echoes cost, not 1024 points' worth. A ping comes every second
+        decision and perception holds the last cloud in between: the same clouds as the last call
+        give the last call's features without running the net again."""
+        pts = np.ascontiguousarray(pts_BN3, np.float32)
+        key = (pts.shape, pts.tobytes())
+        if key == self._sonar_last[0]:
+            return self._sonar_last[1].copy()
+        distinct = [_distinct_rows(p) for p in pts]
         starts = np.cumsum([0] + [len(d) for d in distinct[:-1]])
         x = np.concatenate(distinct) / np.float32(self.cfg.sonar_scale_m)  # one 2-D product per layer (stacked ones are far slower)
         for w, b in self.pointnet:
             x = _relu(x @ w + b)
         w, b = self.sonar_head
-        return _relu(np.maximum.reduceat(x, starts, axis=0) @ w + b)
+        out = _relu(np.maximum.reduceat(x, starts, axis=0) @ w + b)
+        self._sonar_last = (key, out.copy())
+        return out
 
     def state(self, state_BS: np.ndarray) -> np.ndarray:
         x = np.asarray(state_BS, np.float32)

@@ -25,6 +25,11 @@ coverage and log) is `source` `sim`.
 from __future__ import annotations
 
 import json
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -48,7 +53,9 @@ from services.sim.foxglove import (
 )
 from services.transport import parse_process_zid
 
-__all__ = ["McapRecorder", "coverage_grid", "record_time_s", "scene_update", "source_name"]
+log = logging.getLogger("sim")
+
+__all__ = ["BackgroundRecorder", "McapRecorder", "coverage_grid", "record_time_s", "scene_update", "source_name", "write_truth_views"]
 
 MAX_RAW_BYTES = 1024
 """Bit-packed beacons and status frames are <= 100 B; anything bigger that is not a fleet frame is junk."""
@@ -227,3 +234,77 @@ class McapRecorder:
             return
         self._writer.finish()
         self._file.close()
+
+
+class BackgroundRecorder:
+    """A `McapRecorder` on a thread of its own: the sim's tick only hands it work.
+
+    Decoding every bus sample, building its Foxglove views, JSON and compression took the sim's
+    loop ~100 ms per tick at 8 vessels (the tick's own work is ~35 ms), so a real-time tick
+    started late 123 of 150 times. Here the loop and the Zenoh callbacks enqueue, and one
+    writer thread does the rest in the order it was handed: `call(fn, ...)` runs
+    `fn(recorder, ...)`; `sample(...)` (from any thread) holds a bus sample until the next
+    `drain(t_s)`, which writes every sample that arrived before it stamped `t_s` (the sim
+    drains after each tick's publications, as it did when it wrote them itself).
+    """
+
+    def __init__(self, recorder: McapRecorder) -> None:
+        self.recorder = recorder
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._held: list[tuple[str, bytes, str]] = []  # writer thread only
+        self.last_sample_s = 0.0
+        """`time.monotonic()` of the latest bus sample handed over (0: none yet)."""
+        self.backlog_max = 0
+        """Most items waiting for the writer at any drain: how far it fell behind the loop."""
+        self.errors = 0
+        self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
+        self._thread.start()
+
+    def sample(self, key: str, payload: bytes, zid: str) -> None:
+        """A bus sample (`zid`: its publisher's Zenoh id, "" without source info); safe from any thread."""
+        self.last_sample_s = time.monotonic()
+        self._q.put(("sample", (key, payload, zid)))
+
+    def call(self, fn: Callable[..., Any], *args: Any) -> None:
+        """Run `fn(recorder, *args)` on the writer thread, after everything handed over before it."""
+        self._q.put(("call", (fn, args)))
+
+    def drain(self, t_s: float, own_zid: str) -> None:
+        """Write the samples that arrived before now at recording time `t_s`; `own_zid`'s are the sim's own."""
+        self.backlog_max = max(self.backlog_max, self._q.qsize())
+        self._q.put(("drain", (t_s, own_zid)))
+
+    def close(self) -> None:
+        """Write everything handed over, stop the thread and close the file (idempotent)."""
+        if self._thread.is_alive():
+            self._q.put(("stop", None))
+            self._thread.join()
+        self.recorder.close()
+
+    def _run(self) -> None:
+        while True:
+            kind, arg = self._q.get()
+            if kind == "stop":
+                return
+            try:
+                if kind == "sample":
+                    self._held.append(arg)
+                elif kind == "call":
+                    fn, args = arg
+                    fn(self.recorder, *args)
+                else:
+                    t_s, own = arg
+                    held, self._held = self._held, []
+                    for key, payload, zid in held:
+                        source = SIM_SOURCE if zid == own else source_name(zid)
+                        self.recorder.write_sample(key, payload, t_s, source=source, zid=zid or None)
+            except Exception:  # noqa: BLE001 - one bad record must not end the recording
+                self.errors += 1
+                if self.errors == 1:
+                    log.exception("recorder: a record could not be written (further failures are only counted)")
+
+
+def write_truth_views(recorder: McapRecorder, truth, t_s: float, usv_radius: float, cell_m: float) -> None:
+    """The sim's per-tick Foxglove scene and coverage grid, built from its `Truth` (on the writer thread)."""
+    recorder.write_json(SCENE_TOPIC, "foxglove.SceneUpdate", SCENE_UPDATE_SCHEMA, scene_update(truth, t_s, usv_radius), t_s)
+    recorder.write_json(COVERAGE_TOPIC, "foxglove.Grid", GRID_SCHEMA, coverage_grid(truth, t_s, cell_m), t_s)

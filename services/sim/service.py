@@ -14,7 +14,8 @@ Records (--record FILE.mcap) every sample under fleet/<run>/ with its publisher'
 Every sample the sim publishes carries Zenoh source info (its publisher's id), so a recording (and any
 subscriber) can tell the sim's clock, truth and sensor samples from anyone else's on the same keys.
 
-Zenoh callbacks only enqueue; the main loop does all the work.
+Zenoh callbacks only enqueue; the main loop does the tick's work and hands the recording to a writer
+thread (`BackgroundRecorder`), so recording does not make a real-time tick late.
 """
 
 from __future__ import annotations
@@ -38,18 +39,12 @@ from services.sim.lockstep import ActionBook, SensorFaults
 from services.sim.recording import (
     APPLIED_SCHEMA,
     APPLIED_TOPIC,
-    COVERAGE_TOPIC,
-    GRID_SCHEMA,
-    SCENE_TOPIC,
-    SCENE_UPDATE_SCHEMA,
-    SIM_SOURCE,
     STATE_SCHEMA,
     STATE_TOPIC,
+    BackgroundRecorder,
     McapRecorder,
-    coverage_grid,
     record_time_s,
-    scene_update,
-    source_name,
+    write_truth_views,
 )
 from services.transport import DECISION_QOS, ZenohSettings, heartbeat, open_session
 
@@ -101,8 +96,8 @@ class SimService:
         self.faults = SensorFaults()
         self._settings = zenoh_settings
         self._inbox: queue.Queue = queue.Queue()
-        self._rec_q: queue.Queue = queue.Queue()
         self.recorder = McapRecorder(cfg.record, scenario, FoxgloveConfig(camera_images=cfg.record_images)) if cfg.record else None
+        self._rec = BackgroundRecorder(self.recorder) if self.recorder is not None else None
         self.episode = 0
         self.failsafe_holds = 0
         self.schedule_slips = 0  # real-time ticks re-anchored because the sim started them late
@@ -129,8 +124,8 @@ class SimService:
             s.liveliness().declare_subscriber(k.alive_all(), lambda smp: self._inbox.put(("alive", (str(smp.key_expr), smp.kind))), history=True),
             s.liveliness().declare_token(k.alive("sim")),
         ]
-        if self.recorder is not None:
-            self._entities.append(s.declare_subscriber(f"{k.root}/**", lambda smp: self._rec_q.put((str(smp.key_expr), smp.payload.to_bytes(), _source_zid(smp)))))
+        if self._rec is not None:
+            self._entities.append(s.declare_subscriber(f"{k.root}/**", lambda smp: self._rec.sample(str(smp.key_expr), smp.payload.to_bytes(), _source_zid(smp))))
         log.info("sim: %s, %d vessels, %s mode, run %s", self.scenario.name, n, self.cfg.mode, self.cfg.run)
 
     def close(self) -> None:
@@ -140,8 +135,10 @@ class SimService:
                 ent.undeclare()
             self._session.close()
             self._session = None
-        if self.recorder is not None:
-            self.recorder.close()
+        if self._rec is not None:
+            self._rec.close()
+            if self._rec.backlog_max > 100:
+                log.info("sim: the recording's writer fell up to %d records behind the loop", self._rec.backlog_max)
 
     # ------------------------------------------------------------------ loop
     def run(self, stop: threading.Event) -> list[dict]:
@@ -250,9 +247,9 @@ class SimService:
                 (self._perception_alive.add if up else self._perception_alive.discard)(int(index))
             if service != "sim":
                 log.info("sim: %s %s %s", service, index, "up" if up else "lost")
-                if self.recorder is not None:
+                if self._rec is not None:
                     name = service if service == "shore" else f"{service}-{index}"
-                    self.recorder.log(self._record_time(self.sim.time_s), "INFO" if up else "WARNING", name, f"{name} {'up' if up else 'lost'} (liveliness)")
+                    self._rec.call(McapRecorder.log, self._record_time(self.sim.time_s), "INFO" if up else "WARNING", name, f"{name} {'up' if up else 'lost'} (liveliness)")
 
     def _publish(self, done: bool) -> None:
         sim, t = self.sim, self.sim.time_s
@@ -268,13 +265,12 @@ class SimService:
         self._put(self._pub_clock, encode(Clock(step=sim.step_index, stamp_s=t, episode=self.episode, done=done)))
         self._t_out, self._t_last_action = t_out, None
         heartbeat()  # the container is healthy while its clock advances (services.fleet.health)
-        if self.recorder is not None:
+        if self._rec is not None:
             t_rec = self._record_time(t)
-            self.recorder.write_json(SCENE_TOPIC, "foxglove.SceneUpdate", SCENE_UPDATE_SCHEMA, scene_update(truth, t_rec, self.scenario.usv_radius), t_rec)
-            self.recorder.write_json(COVERAGE_TOPIC, "foxglove.Grid", GRID_SCHEMA, coverage_grid(truth, t_rec, self.scenario.cell_m), t_rec)
+            self._rec.call(write_truth_views, truth, t_rec, self.scenario.usv_radius, self.scenario.cell_m)
             state = {"step": sim.step_index, "episode": self.episode, "state": sim.global_state()[0].astype(float).tolist()}
-            self.recorder.write_json(STATE_TOPIC, STATE_SCHEMA["title"], STATE_SCHEMA, state, t_rec)
-            self._drain_recording()
+            self._rec.call(McapRecorder.write_json, STATE_TOPIC, STATE_SCHEMA["title"], STATE_SCHEMA, state, t_rec)
+            self._rec.drain(t_rec, self._zid)
 
     def _put(self, pub, data: bytes) -> None:
         self._sn += 1
@@ -299,39 +295,23 @@ class SimService:
             "last_action_ms": None if self._t_last_action is None else round(1000.0 * (self._t_last_action - self._t_out), 3),
             "schedule_slips": self.schedule_slips,  # real-time ticks of this episode so far that started late (re-anchored)
         }
-        self.recorder.write_json(APPLIED_TOPIC, APPLIED_SCHEMA["title"], APPLIED_SCHEMA, rec, self._record_time(self.sim.time_s))
+        self._rec.call(McapRecorder.write_json, APPLIED_TOPIC, APPLIED_SCHEMA["title"], APPLIED_SCHEMA, rec, self._record_time(self.sim.time_s))
 
     def _record_time(self, t_s: float) -> float:
         """Recording time: sim time, episodes laid end to end so the log never runs backwards."""
         return record_time_s(self.scenario, self.episode, t_s)
 
     def _settle_recording(self, quiet_s: float = 0.25, max_s: float = 3.0) -> None:
-        """Drain the recording until nothing has arrived for `quiet_s` (at most `max_s`).
+        """Wait until no sample has arrived for `quiet_s` (at most `max_s`), then write what came.
 
         The recorder hears the sim's own publications back through the router; on a loaded
         machine the last step's samples can still be in flight when the run ends."""
-        if self.recorder is None:
+        if self._rec is None:
             return
         t_end = time.monotonic() + max_s
-        quiet_until = time.monotonic() + quiet_s
-        while time.monotonic() < min(t_end, quiet_until):
-            if not self._rec_q.empty():
-                self._drain_recording()
-                quiet_until = time.monotonic() + quiet_s
+        while time.monotonic() < t_end and time.monotonic() - self._rec.last_sample_s < quiet_s:
             time.sleep(0.02)
-        self._drain_recording()
-
-    def _drain_recording(self) -> None:
-        if self.recorder is None:
-            return
-        t_rec = self._record_time(self.sim.time_s)
-        while True:
-            try:
-                key, payload, zid = self._rec_q.get_nowait()
-            except queue.Empty:
-                return
-            source = SIM_SOURCE if zid == self._zid else source_name(zid)
-            self.recorder.write_sample(key, payload, t_rec, source=source, zid=zid or None)
+        self._rec.drain(self._record_time(self.sim.time_s), self._zid)
 
 
 def _source_zid(sample: zenoh.Sample) -> str:
