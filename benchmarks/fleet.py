@@ -1,7 +1,8 @@
 """Fleet load and soak: the whole twin as real processes over Zenoh on this machine.
 
 Scale: for each fleet size, a lockstep run of `--steps` steps (complex scenario, the given
-bundle); reports lockstep steps/s, tick latency (sensor samples out -> last action in) p50/p99,
+bundle, recorded without camera images); reports lockstep steps per wall second (from the sim's
+wall clock in its applied records, start-up left out), tick latency (sensor samples out -> last action in) p50/p99,
 the policy's decision latency p50/p99 from the actions, and memory of the whole process tree.
 Real time holds at 5 steps/s when the tick p99 stays under 200 ms; the largest such size is
 reported. The baseline row is the bare sim stepping the same world in-process (no Zenoh, no
@@ -146,7 +147,7 @@ def bare_sim_steps_per_s(n_usv: int, steps: int) -> float:
 
 def scale_row(n_usv: int, steps: int, bundle: str, out: Path) -> dict:
     run = f"bench{n_usv}"
-    cmd = fleet_cmd(run, out, n_usv, ["--mode", "lockstep", "--episodes", "1", "--set", f"episode_steps={steps}", "--bundle", bundle])
+    cmd = fleet_cmd(run, out, n_usv, ["--mode", "lockstep", "--episodes", "1", "--set", f"episode_steps={steps}", "--bundle", bundle, "--record-no-images"])
     t0 = time.monotonic()
     load_before = os.getloadavg()
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ, OMP_NUM_THREADS="1"))
@@ -159,15 +160,17 @@ def scale_row(n_usv: int, steps: int, bundle: str, out: Path) -> dict:
     wall = time.monotonic() - t0
     topics = read_recording(out / f"{run}.mcap")
     applied = [m for _, m in topics.get("sim/applied", [])]
-    tick_ms = np.array([a["tick_ms"] for a in applied[1:]]) if len(applied) > 1 else np.array([np.nan])  # tick 0 includes warm-up
+    # From a tick's first sensor sample out to its last action in (tick 0 includes warm-up).
+    tick_ms = np.array([a["last_action_ms"] if a.get("last_action_ms") is not None else a["tick_ms"] for a in applied[1:]] or [np.nan])
+    applied_s = np.array([a["wall_s"] for a in applied[1:]])
     lat = np.array([m["latency_ms"] for i in range(n_usv) for _, m in topics.get(f"fleet/{run}/usv/{i}/action", [])] or [np.nan])
     src = np.array([a["source"] for a in applied]) if applied else np.zeros((0, n_usv))
-    ticks_wall = tick_ms.sum() / 1000.0
+    ticks_wall = float(applied_s[-1] - applied_s[0]) if len(applied_s) > 1 else 0.0  # steps per wall second of the sim, start-up left out
     return {
         "n_usv": n_usv,
         "processes": 2 * n_usv + 2,
         "steps": len(applied),
-        "lockstep_steps_per_s": len(applied) / ticks_wall if ticks_wall > 0 else float("nan"),
+        "lockstep_steps_per_s": (len(applied_s) - 1) / ticks_wall if ticks_wall > 0 else float("nan"),
         "tick_p50_ms": float(np.nanpercentile(tick_ms, 50)),
         "tick_p99_ms": float(np.nanpercentile(tick_ms, 99)),
         "decision_p50_ms": float(np.nanpercentile(lat, 50)),

@@ -85,3 +85,39 @@ def test_decide_refuses_frames_from_an_unknown_vessel():
     cfg = make_config("simple")
     with pytest.raises(ValueError, match="usv 9"):
         Frontier(cfg).decide([_frame(9, np.zeros(7), np.zeros((15, N_KIN)), np.zeros(15, bool))])
+
+
+def _contact_frame(cfg, v_over_ground: tuple[float, float]):
+    """A vessel at rest at (100, 100) heading east with one surface contact 20 m east, moving at `v_over_ground`."""
+    nav = np.array([[100.0, 100.0, 0.0, 0.0, 0.0, 0.0, 1.0]])
+    kin = np.zeros((1, N_TOKENS, N_KIN))
+    mask = np.zeros((1, N_TOKENS), dtype=bool)
+    kin[0, 0] = [20.0, 0.0, v_over_ground[0], v_over_ground[1], 6.0, TokenType.OBSTACLE_SURFACE, 1.0]  # own v = 0: rel_v = v
+    mask[0, 0] = True
+    return nav, kin, mask
+
+
+def test_frontier_closes_a_still_contacts_cells_for_good_and_a_drifting_ones_only_while_there():
+    cfg = make_config("simple")
+    cell = (int(100 // cfg.cell_m), int(120 // cfg.cell_m))  # (row, col) under the contact
+    for v, for_good in (((0.0, 0.0), True), ((0.5, 0.0), False)):
+        planner = Frontier(cfg)
+        nav, kin, mask = _contact_frame(cfg, v)
+        planner.act(np.array([0]), nav, kin, mask)
+        assert (planner.blocked[0][cell] or planner.occupied[0][cell])  # closed now, either way
+        assert planner.blocked[0][cell] == for_good
+        planner.act(np.array([0]), nav, kin, np.zeros_like(mask))  # the contact is gone from the frame
+        assert planner.blocked[0][cell] == for_good and not planner.occupied[0][cell]
+
+
+def test_frontier_aims_into_open_water_not_along_the_edge_of_its_swath():
+    cfg = make_config("simple", n_usv=1)
+    planner = Frontier(cfg)
+    H, W = cfg.grid_shape
+    planner.belief[0, : H // 2] = True  # the south half is covered; the vessel sits on its edge heading north
+    nav = np.array([[100.0, H // 2 * cfg.cell_m - 2.5, np.pi / 2, 0.0, 2.5, 0.0, 1.0]])
+    open_ = (~planner.belief[0] & ~planner.blocked[0]).reshape(1, -1)
+    target = planner._choose(np.array([0]), nav, open_)[0]
+    row = target // W
+    assert row >= H // 2 + 1  # not the first open row, which a swath centred there half wastes on covered water
+    assert planner._swath_gain(open_)[0, target] == 9

@@ -15,7 +15,11 @@ through the same 9 motion primitives, dynamics and noise as the learned policy.
   it fills the gaps its detours leave; it keeps DARP's main idea — an equal-area, fixed
   division of the map known to every vessel from its index alone (a near-square block
   grid) — and only leaves its own region for uncovered cells elsewhere once it believes its
-  region done, avoiding cells near teammates it sees.
+  region done, avoiding cells near teammates it sees. A target is the open cell nearest ahead,
+  less `GAIN_M` metres for each open cell its swath would cover: it aims into open water, not
+  along the edge of what it covered (which overlaps half the swath). Cells under a moving
+  contact (debris riding the current) are closed only while it is there; a still contact's
+  cells are closed for good.
 
 Two entry points share one core (`act`): `act_sim(sim)` for the batched in-sim path of
 `./fleet sim`, and `decide(frames)` over entity frames for the policy service.
@@ -50,6 +54,10 @@ PROGRESS_M = 1.0
 """Coming this much closer to a target counts as progress."""
 MEMORY_STEPS = 4
 """Contacts are remembered this many steps (8 s): past abeam, and across a missed sonar ping."""
+GAIN_M = 8.0
+"""A frontier target is worth this many metres of travel for each open cell its swath would cover."""
+STILL_M_S = 0.25
+"""A contact slower than this over ground (moored, or a slow hazard) closes its cells for good; a faster one only while it is there."""
 
 
 def avoid(desired_A: np.ndarray, nav_A7: np.ndarray, kin_AK7: np.ndarray, mask_AK: np.ndarray, cfg: ScenarioConfig) -> np.ndarray:
@@ -132,7 +140,8 @@ class _Planner:
         self.memory = ContactMemory(self.slots, N_TOKENS, cfg.dt)
         H, W = cfg.grid_shape
         self.belief = np.zeros((self.slots, H, W), dtype=bool)
-        self.blocked = np.zeros((self.slots, H, W), dtype=bool)
+        self.blocked = np.zeros((self.slots, H, W), dtype=bool)  # closed for good: under still contacts, given-up targets
+        self.occupied = np.zeros((self.slots, H, W), dtype=bool)  # closed now: under moving contacts this step
         cy = (np.arange(H) + 0.5) * cfg.cell_m
         cx = (np.arange(W) + 0.5) * cfg.cell_m
         self.cell_xy = np.stack(np.meshgrid(cx, cy), axis=-1).reshape(-1, 2)  # (H*W, 2)
@@ -140,10 +149,11 @@ class _Planner:
     def reset(self) -> None:
         self.belief[:] = False
         self.blocked[:] = False
+        self.occupied[:] = False
         self.memory.reset()
 
     def _observe(self, slot: np.ndarray, nav: np.ndarray, kin: np.ndarray, mask: np.ndarray) -> None:
-        """Mark the own swath and seen teammates' swaths covered; cells under obstacles blocked."""
+        """Mark the own swath and seen teammates' swaths covered; cells under still obstacles blocked, under moving ones occupied."""
         team = mask & (kin[:, :, 5] == TokenType.TEAMMATE)
         pts = np.concatenate([nav[:, None, 0:2], nav[:, None, 0:2] + kin[:, :, 0:2]], axis=1)  # (A, 1+K, 2)
         valid = np.concatenate([np.ones((len(slot), 1), bool), team], axis=1)
@@ -152,13 +162,17 @@ class _Planner:
         rows = np.broadcast_to(slot[:, None, None], flat.shape)
         self.belief.reshape(self.slots, -1)[rows[ok], flat[ok]] = True
         obst = mask & (kin[:, :, 5] != TokenType.TEAMMATE)
+        self.occupied[slot] = False
         if obst.any():
             a, k = np.nonzero(obst)
             centre = nav[a, 0:2] + kin[a, k, 0:2]
             flat, ok, cx, cy = self.obstacle_stencil.cells(centre[None])  # (1, P, K')
             ok &= (cx - centre[None, :, 0:1]) ** 2 + (cy - centre[None, :, 1:2]) ** 2 < kin[a, k, 4][None, :, None] ** 2
             rows = np.broadcast_to(slot[a][None, :, None], flat.shape)
-            self.blocked.reshape(self.slots, -1)[rows[ok], flat[ok]] = True
+            speed = np.hypot(kin[a, k, 2] + nav[a, 4], kin[a, k, 3] + nav[a, 5])  # over ground: rel_v + own v
+            still = np.broadcast_to((speed < STILL_M_S)[None, :, None], flat.shape)
+            self.blocked.reshape(self.slots, -1)[rows[ok & still], flat[ok & still]] = True
+            self.occupied.reshape(self.slots, -1)[rows[ok & ~still], flat[ok & ~still]] = True
 
     def act(self, slot: np.ndarray, nav: np.ndarray, kin: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """Actions (A,) for vessels in `slot` (A,) from nav (A, 7), contacts (A, K, 7), mask (A, K)."""
@@ -276,8 +290,8 @@ class Frontier(_Planner):
 
     def _desired_heading(self, slot: np.ndarray, nav: np.ndarray) -> np.ndarray:
         belief = self.belief[slot].reshape(len(slot), -1)
-        blocked = self.blocked[slot].reshape(len(slot), -1)
-        open_ = ~belief & ~blocked  # (A, H*W)
+        occupied = self.occupied[slot].reshape(len(slot), -1)
+        open_ = ~belief & ~self.blocked[slot].reshape(len(slot), -1) & ~occupied  # (A, H*W)
         cur = self.target[slot]
         have = cur >= 0
         dist = np.linalg.norm(self.cell_xy[np.maximum(cur, 0)] - nav[:, 0:2], axis=1)
@@ -285,8 +299,9 @@ class Frontier(_Planner):
         self.best[slot] = np.where(closer, dist, self.best[slot])
         self.age[slot] = np.where(closer, 0, self.age[slot] + 1)
         still = have & open_[np.arange(len(slot)), np.maximum(cur, 0)] & (self.age[slot] < STUCK_STEPS)
-        stale = have & ~still & (self.age[slot] >= STUCK_STEPS)
-        if stale.any():  # a target we stopped closing on (behind an obstacle) is given up
+        # A target we stopped closing on (behind an obstacle) is given up, unless a moving contact is on it now.
+        stale = have & ~still & (self.age[slot] >= STUCK_STEPS) & ~occupied[np.arange(len(slot)), np.maximum(cur, 0)]
+        if stale.any():
             self.blocked.reshape(self.slots, -1)[slot[stale], cur[stale]] = True
         need = ~still
         if need.any():
@@ -301,17 +316,29 @@ class Frontier(_Planner):
         return np.where(tgt >= 0, hdg, nav[:, 2])
 
     def _choose(self, slot: np.ndarray, nav: np.ndarray, open_: np.ndarray) -> np.ndarray:
-        """Nearest open cell, own region first, preferring cells ahead (fewer turns)."""
+        """Nearest open cell, own region first, preferring cells ahead (fewer turns) and in open water."""
         usv = slot % self.n_usv
         rel = self.cell_xy[None] - nav[:, None, 0:2]  # (A, C, 2)
         dist = np.hypot(rel[..., 0], rel[..., 1])
         turn = np.abs((np.arctan2(rel[..., 1], rel[..., 0]) - nav[:, 2:3] + np.pi) % (2 * np.pi) - np.pi)
-        cost = dist + 8.0 * turn + np.where(self.regions[usv], 0.0, 1e4)
+        cost = dist + 8.0 * turn - GAIN_M * self._swath_gain(open_) + np.where(self.regions[usv], 0.0, 1e4)
         # A cell the swath would cover from here is no goal; aim a little beyond it.
         cost = np.where(open_ & (dist > self.cfg.swath_radius * 0.5), cost, np.inf)
         best = cost.argmin(axis=1)
         found = np.isfinite(cost[np.arange(len(slot)), best])
         return np.where(found, best, -1)
+
+    def _swath_gain(self, open_: np.ndarray) -> np.ndarray:
+        """(A, H*W): how many open cells a swath centred on each cell would cover (cell centres within the swath radius)."""
+        H, W = self.cfg.grid_shape
+        r = int(self.cfg.swath_radius // self.cfg.cell_m)
+        grid = np.pad(open_.reshape(len(open_), H, W).astype(np.float32), ((0, 0), (r, r), (r, r)))
+        gain = np.zeros((len(open_), H, W), np.float32)
+        for dy in range(-r, r + 1):
+            for dx in range(-r, r + 1):
+                if math.hypot(dx, dy) * self.cfg.cell_m <= self.cfg.swath_radius:
+                    gain += grid[:, r + dy : r + dy + H, r + dx : r + dx + W]
+        return gain.reshape(len(open_), -1)
 
 
 class RandomPolicy:

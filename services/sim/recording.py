@@ -90,6 +90,7 @@ APPLIED_SCHEMA: dict[str, Any] = {
         "tick_ms": {"type": "number", "description": "wall ms from the tick's sensor samples to its last action (lockstep) or the tick's deadline (real time)"},
         "schedule_slips": {"type": "integer", "description": "real-time ticks of this episode so far that started late and were given a full period from then"},
         "last_action_ms": {"type": ["number", "null"], "description": "wall ms from the tick's first sensor sample going out to its last on-time action (null: none in time)"},
+        "wall_s": {"type": "number", "description": "the sim's wall clock (monotonic seconds since it started) when the step was applied: steps per wall second"},
     },
     "required": ["step", "episode", "actions", "source", "reward", "collisions", "done", "truncated"],
 }

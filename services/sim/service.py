@@ -93,6 +93,7 @@ class SimService:
         self.book = ActionBook(scenario.n_usv)
         self._t_out = 0.0  # when this tick's first sensor sample went out
         self._t_last_action = None  # when the tick's last on-time action came in
+        self._t_start = time.monotonic()  # `wall_s` of the applied records counts from here
         self.faults = SensorFaults()
         self._settings = zenoh_settings
         self._inbox: queue.Queue = queue.Queue()
@@ -294,6 +295,7 @@ class SimService:
             # either mode (in real time `tick_ms` is the period); null when no action came in time
             "last_action_ms": None if self._t_last_action is None else round(1000.0 * (self._t_last_action - self._t_out), 3),
             "schedule_slips": self.schedule_slips,  # real-time ticks of this episode so far that started late (re-anchored)
+            "wall_s": round(time.monotonic() - self._t_start, 4),  # the sim's wall clock when the step was applied
         }
         self._rec.call(McapRecorder.write_json, APPLIED_TOPIC, APPLIED_SCHEMA["title"], APPLIED_SCHEMA, rec, self._record_time(self.sim.time_s))
 
