@@ -186,6 +186,14 @@ def scale_row(n_usv: int, steps: int, bundle: str, out: Path) -> dict:
     }
 
 
+ROW_PAUSE_S = 15.0
+"""Quiet time before each fleet run: the previous fleet's processes have exited, but the machine is still settling (page cache, exiting routers)."""
+
+
+def settle() -> None:
+    time.sleep(ROW_PAUSE_S)
+
+
 REALTIME_WARMUP_TICKS = 10
 """Real-time rows leave out the first 2 s (processes' first frames, page faults); the rest is steady state."""
 
@@ -381,7 +389,10 @@ def main() -> int:
     out = ROOT / args.out
     out.mkdir(parents=True, exist_ok=True)
     result: dict = {"machine": {"cpus": os.cpu_count(), "mem_gb": round(psutil.virtual_memory().total / 2**30, 1)}, "bundle": args.bundle}
-    rows = [scale_row(n, args.steps, args.bundle, out) for n in args.sizes]
+    rows = []
+    for n in args.sizes:
+        settle()
+        rows.append(scale_row(n, args.steps, args.bundle, out))
     result["scale"] = rows
     ok = [r["n_usv"] for r in rows if r["holds_realtime"]]
     result["largest_realtime_fleet"] = max(ok) if ok else None
@@ -398,7 +409,10 @@ def main() -> int:
         before, after = r["load_avg_1m_before_after"]
         print(f"{r['n_usv']:>4} " + " ".join(cells) + f" {f'{before:.1f} -> {after:.1f}':>12}")
     if args.realtime_s:
-        result["realtime"] = rt = [realtime_row(n, args.realtime_s, args.bundle, out) for n in (args.realtime_sizes or args.sizes)]
+        result["realtime"] = rt = []
+        for n in args.realtime_sizes or args.sizes:
+            settle()
+            rt.append(realtime_row(n, args.realtime_s, args.bundle, out))
         print(f"\nreal time, {args.realtime_s:.0f} s per size (first {REALTIME_WARMUP_TICKS} ticks left out): first sensor sample out -> last on-time action")
         print(f"{'usv':>4} {'ticks':>6} {'slips':>6} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'on time':>8} {'all on time':>12} {'holds':>6} {'load 1m':>12}")
         for r in rt:
