@@ -281,6 +281,22 @@ CAUSE_WINDOW_S = 60.0
 """A blind run is put down to a fault of its vessel that came at most this long (sim time) before it."""
 
 
+def sim_times(applied: list[dict], dt: float) -> list[float]:
+    """Sim time of each applied record's tick, episodes laid end to end as the fault player clocks them.
+
+    The player adds each episode's last clock stamp, which the sim publishes after the episode's
+    last step: one step past the last applied record (an offset of that record's step alone fell
+    one step behind per episode, 44 s after 22 episodes, and moved every fault window).
+    """
+    times, offset, last_ep, last_step = [], 0.0, None, 0
+    for a in applied:
+        if last_ep is not None and a["episode"] != last_ep:
+            offset += (last_step + 1) * dt
+        last_ep, last_step = a["episode"], int(a["step"])
+        times.append(offset + int(a["step"]) * dt)
+    return times
+
+
 def blind_runs(applied: list[dict], faults: list[dict], n_usv: int, dt: float) -> list[dict]:
     """Every run of ticks in which the sim applied no on-time decision of a vessel, with its cause.
 
@@ -290,12 +306,7 @@ def blind_runs(applied: list[dict], faults: list[dict], n_usv: int, dt: float) -
     after the cut ends (its recovery). A kill has no window: the whole time to recover counts.
     Sim time runs across episodes laid end to end, as the fault player clocks faults.
     """
-    times, offset, last_ep, last_step = [], 0.0, None, 0
-    for a in applied:
-        if last_ep is not None and a["episode"] != last_ep:
-            offset += last_step * dt
-        last_ep, last_step = a["episode"], int(a["step"])
-        times.append(offset + int(a["step"]) * dt)
+    times = sim_times(applied, dt)
     windows: dict[int, list[tuple[float, float]]] = {i: [] for i in range(n_usv)}
     for f in faults:
         if f["kind"] == "vessel_cut":
@@ -335,6 +346,23 @@ def soak(minutes: float, n_usv: int, bundle: str, out: Path) -> dict:
     while proc.poll() is None:
         samples.append((time.monotonic() - t0, tree_rss_mb(proc.pid)))
         time.sleep(5)
+    rss = np.array([m for _, m in samples]) if samples else np.array([0.0])
+    half = len(rss) // 2
+    first, second = (float(rss[:half].mean()) if half else float(rss.mean())), float(rss[half:].mean())
+    return {
+        "minutes": minutes,
+        "n_usv": n_usv,
+        **soak_recording(out, run, faults["faults"], n_usv),
+        "rss_first_half_mean_mb": first,
+        "rss_second_half_mean_mb": second,
+        "rss_growth_pct": 100.0 * (second - first) / first if first else float("nan"),
+        "rss_max_mb": float(rss.max()),
+        "exit_code": proc.returncode,
+    }
+
+
+def soak_recording(out: Path, run: str, faults: list[dict], n_usv: int) -> dict:
+    """What the soak's recording says: faults fired, one applied record per tick, blind runs."""
     topics = read_recording(out / f"{run}.mcap")
     applied = [m for _, m in topics.get("sim/applied", [])]
     clocks = [m for _, m in topics.get(f"fleet/{run}/sim/clock", [])]
@@ -342,18 +370,13 @@ def soak(minutes: float, n_usv: int, bundle: str, out: Path) -> dict:
     per_tick = {}
     for a in applied:
         per_tick[(a["episode"], a["step"])] = per_tick.get((a["episode"], a["step"]), 0) + 1
-    runs = blind_runs(applied, faults["faults"], n_usv, dt=2.0)
+    runs = blind_runs(applied, faults, n_usv, dt=2.0)
     longest = max(runs, key=lambda r: r["ticks"], default={"ticks": 0, "cause": "none"})
     lengths = np.array([r["ticks"] for r in runs]) if runs else np.zeros(1)
-    rss = np.array([m for _, m in samples]) if samples else np.array([0.0])
-    half = len(rss) // 2
-    first, second = (float(rss[:half].mean()) if half else float(rss.mean())), float(rss[half:].mean())
     events = [m for _, m in topics.get(f"fleet/{run}/faults", [])]
     return {
-        "minutes": minutes,
-        "n_usv": n_usv,
-        "faults_planned": len(faults["faults"]),
-        "faults_by_kind": {k: sum(f["kind"] == k for f in faults["faults"]) for k in sorted({f["kind"] for f in faults["faults"]})},
+        "faults_planned": len(faults),
+        "faults_by_kind": {k: sum(f["kind"] == k for f in faults) for k in sorted({f["kind"] for f in faults})},
         "fault_events_recorded": len(events),
         "faults_fired": sum(e.get("phase") == "start" for e in events),
         "steps_recorded": len(applied),
@@ -362,16 +385,11 @@ def soak(minutes: float, n_usv: int, bundle: str, out: Path) -> dict:
         "ticks_with_several_applied_records": sum(v > 1 for v in per_tick.values()),
         "clock_ticks_without_applied_record": len(ticks - set(per_tick)),  # each episode's last clock (done) has none
         "episodes": len({a["episode"] for a in applied}),
-        "rss_first_half_mean_mb": first,
-        "rss_second_half_mean_mb": second,
-        "rss_growth_pct": 100.0 * (second - first) / first if first else float("nan"),
-        "rss_max_mb": float(rss.max()),
         "longest_blind_run_ticks": int(longest["ticks"]),
         "longest_blind_run_cause": longest["cause"],
         "blind_runs": len(runs),
         "blind_run_ticks_p50_p90_p99": [float(np.percentile(lengths, q)) for q in (50, 90, 99)],
         "worst_blind_runs": sorted(runs, key=lambda r: -r["ticks"])[:10],
-        "exit_code": proc.returncode,
     }
 
 
@@ -385,9 +403,22 @@ def main() -> int:
     p.add_argument("--soak-minutes", type=float, default=0.0)
     p.add_argument("--n-usv", type=int, default=4, help="soak fleet size")
     p.add_argument("--out", default="runs/bench-fleet")
+    p.add_argument("--soak-reanalyse", action="store_true",
+                   help="recompute the soak's recording-derived figures (faults, records per tick, blind runs) from <out>/soak.mcap "
+                        "and <out>/soak-faults.yaml into fleet_soak.json, keeping its RSS samples")  # fmt: skip
     args = p.parse_args()
     out = ROOT / args.out
     out.mkdir(parents=True, exist_ok=True)
+    if args.soak_reanalyse:
+        path = RESULTS / "fleet_soak.json"
+        result = json.loads(path.read_text())
+        s = result["soak"]
+        faults = yaml.safe_load((out / "soak-faults.yaml").read_text())["faults"]
+        s.update(soak_recording(out, "soak", faults, int(s["n_usv"])), reanalysed_from_recording=True)
+        path.write_text(json.dumps(result, indent=2) + "\n")
+        print(json.dumps({k: v for k, v in s.items() if k != "worst_blind_runs"}, indent=2))
+        print(f"wrote {path}")
+        return 0
     result: dict = {"machine": {"cpus": os.cpu_count(), "mem_gb": round(psutil.virtual_memory().total / 2**30, 1)}, "bundle": args.bundle}
     rows = []
     for n in args.sizes:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from protocol.faults import FaultFileError, load_faults, parse_faults
@@ -65,3 +67,25 @@ def test_fault_times_run_on_across_episodes():
     player._episode, player._offset_s, player._last_stamp_s = 0, 0.0, 0.0
     times = [player.mission_time(Clock(step=k, stamp_s=2.0 * k, episode=e, done=False)) for e, k in ((0, 0), (0, 399), (1, 0), (1, 10), (2, 1))]
     assert times == [0.0, 798.0, 798.0, 818.0, 820.0]
+
+
+def test_the_soak_benchmark_clocks_ticks_as_the_fault_player_does():
+    """The soak's blind runs are matched to fault windows: both must put a tick at the same sim time."""
+    import importlib.util
+
+    from protocol.messages import Clock
+    from services.fleet.fault_player import FaultPlayer
+
+    spec = importlib.util.spec_from_file_location("bench_fleet", Path(__file__).resolve().parents[1] / "benchmarks" / "fleet.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    player = FaultPlayer.__new__(FaultPlayer)
+    player._episode, player._offset_s, player._last_stamp_s = 0, 0.0, 0.0
+    steps = 5
+    applied, clock_t = [], {}
+    for e in range(3):  # the sim publishes clock k before tick k, and a final clock (done) after the last step
+        for k in range(steps + 1):
+            clock_t[(e, k)] = player.mission_time(Clock(step=k, stamp_s=2.0 * k, episode=e, done=k == steps))
+            if k < steps:
+                applied.append({"episode": e, "step": k})
+    assert bench.sim_times(applied, dt=2.0) == [clock_t[(a["episode"], a["step"])] for a in applied]
