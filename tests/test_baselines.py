@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from protocol.actions import ACTION_DIRS
 from protocol.messages import N_KIN, N_TOKENS, EntityFrame, TokenType
-from services.policy.baselines import Boustrophedon, Frontier, avoid, block_regions, make_policy
+from services.policy.baselines import Boustrophedon, Frontier, avoid, block_regions, make_policy, route_field
 from services.sim.config import make_config
 from services.sim.core import BatchedSim
 
@@ -76,7 +77,7 @@ def test_decide_on_entity_frames_matches_the_in_sim_path(cls):
     for _ in range(40):
         nav, kin, mask = sim.vessel_view()
         a_sim = in_sim.act_sim(sim)[0]
-        a_frames = on_frames.decide([_frame(i, nav[i], kin[i], mask[i]) for i in range(cfg.n_usv)])
+        a_frames = on_frames.decide([_frame(i, nav[i], kin[i], mask[i]) for i in range(cfg.n_usv)], tracked=False)  # the sim's view: untracked
         assert np.array_equal(a_sim, a_frames)
         sim.step(a_sim[None])
 
@@ -108,6 +109,10 @@ def test_frontier_closes_a_still_contacts_cells_for_good_and_a_drifting_ones_onl
         assert planner.blocked[0][cell] == for_good
         planner.act(np.array([0]), nav, kin, np.zeros_like(mask))  # the contact is gone from the frame
         assert planner.blocked[0][cell] == for_good and not planner.occupied[0][cell]
+        assert planner.still[0][cell] == for_good  # routes keep clear of a moored hazard's cells for good
+    untracked = Frontier(cfg)  # the sim's own view has no velocities: every contact looks still, none is taken as moored
+    untracked.act(np.array([0]), *_contact_frame(cfg, (0.0, 0.0)), tracked=False)
+    assert untracked.blocked[0][cell] and not untracked.still.any()
 
 
 def test_frontier_aims_into_open_water_not_along_the_edge_of_its_swath():
@@ -121,3 +126,70 @@ def test_frontier_aims_into_open_water_not_along_the_edge_of_its_swath():
     row = target // W
     assert row >= H // 2 + 1  # not the first open row, which a swath centred there half wastes on covered water
     assert planner._swath_gain(open_)[0, target] == 9
+
+
+def test_frontier_routes_round_an_obstacle_that_walls_it_in_against_a_quay():
+    """A still contact 5 m off the north quay, the vessel in the gap east of it, the open water west of it.
+
+    Heading straight for the target, reactive avoidance turns it back every step until the
+    target is given up (here it shuttles north-south for 6 steps first; in a held-out episode
+    it shuttled along that quay for 100); routing over the grid round the contact's hazard
+    cells takes it south about the contact at once and on west.
+    """
+    cfg = make_config("complex", n_usv=1)
+    planner = Frontier(cfg)
+    H, W = cfg.grid_shape
+    planner.belief[0] = True
+    planner.belief[0, H - 6 :, : int(150 // cfg.cell_m)] = False  # open water only in the north-west
+    obstacle, radius = np.array([202.0, 288.0]), 7.2
+    pos, heading = np.array([217.0, 294.0]), np.pi
+    for _ in range(14):
+        v = 2.5 * np.array([np.cos(heading), np.sin(heading)])
+        nav = np.array([[pos[0], pos[1], heading, 2.5, v[0], v[1], 1.0]])
+        kin = np.zeros((1, N_TOKENS - 1, N_KIN))
+        mask = np.zeros((1, N_TOKENS - 1), dtype=bool)
+        rel = obstacle - pos
+        if np.hypot(*rel) < 30.0:
+            kin[0, 0] = [rel[0], rel[1], -v[0], -v[1], radius, TokenType.OBSTACLE_SURFACE, 1.0]
+            mask[0, 0] = True
+        a = int(planner.act(np.array([0]), nav, kin, mask)[0])
+        heading = float(np.arctan2(*ACTION_DIRS[a][::-1])) if a else heading
+        pos = np.clip(pos + 5.0 * ACTION_DIRS[a], 3.0, cfg.map_w - 3.0)
+        assert np.hypot(*(pos - obstacle)) > radius + cfg.usv_radius  # never through it
+        if pos[0] < obstacle[0] - radius - 5.0:
+            break
+    assert pos[0] < obstacle[0] - radius - 5.0, f"still east of the contact at {pos}"
+
+
+def test_route_field_is_the_exact_8_connected_travel_cost():
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    rng = np.random.default_rng(0)
+    H, W, cell = 18, 25, 5.0
+    cost = np.where(rng.random((2, H, W)) < 0.3, 10.0, 1.0)  # a maze of hazard cells
+    src = np.array([[2, 3], [15, 20]])
+    field = route_field(cost, src, cell, max_rounds=100)
+    r, c = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
+    for a in range(2):
+        rows, cols, w = [], [], []
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                ok = bool(dy or dx) & (r + dy >= 0) & (r + dy < H) & (c + dx >= 0) & (c + dx < W)
+                rows.append((r * W + c)[ok])
+                cols.append(((r + dy) * W + c + dx)[ok])
+                w.append(cell * np.hypot(dy, dx) * cost[a][r[ok] + dy, c[ok] + dx])  # entering the cell costs its cost
+        graph = coo_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))), shape=(H * W, H * W)).tocsr()
+        ref = dijkstra(graph, indices=src[a, 0] * W + src[a, 1]).reshape(H, W)
+        np.testing.assert_allclose(field[a], ref, atol=1e-9)
+
+
+def test_frontier_keeps_deciding_through_a_nav_dropout():
+    cfg = make_config("complex", n_usv=2)
+    planner = Frontier(cfg)
+    nav = np.array([[100.0, 100.0, 0.5, 2.5, 2.0, 1.0, 1.0], [np.nan, np.nan, np.nan, np.nan, np.nan, np.nan, 0.0]])
+    kin = np.zeros((2, N_TOKENS - 1, N_KIN))
+    mask = np.zeros((2, N_TOKENS - 1), dtype=bool)
+    for _ in range(3):
+        actions = planner.act(np.array([0, 1]), nav, kin, mask)
+        assert actions.shape == (2,) and np.all((actions >= 0) & (actions < 9))

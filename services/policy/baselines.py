@@ -19,7 +19,12 @@ through the same 9 motion primitives, dynamics and noise as the learned policy.
   less `GAIN_M` metres for each open cell its swath would cover: it aims into open water, not
   along the edge of what it covered (which overlaps half the swath). Cells under a moving
   contact (debris riding the current) are closed only while it is there; a still contact's
-  cells are closed for good.
+  cells are closed for good. Distances are travel over the grid, not straight lines: cells
+  near a contact (this step's, the last few steps' remembered, and every still one seen) cost
+  `HAZARD_COST` times open water (`route_field`), so a target behind a contact is as far as
+  the way round it, and with no straight line clear of hazard cells the vessel steers for the
+  point of its route `ROUTE_AHEAD_M` on (`route_waypoint`) — reactive avoidance alone turned
+  it back and forth in the gap between a contact and a quay.
 
 Two entry points share one core (`act`): `act_sim(sim)` for the batched in-sim path of
 `./fleet sim`, and `decide(frames)` over entity frames for the policy service.
@@ -27,6 +32,7 @@ Two entry points share one core (`act`): `act_sim(sim)` for the batched in-sim p
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import replace
 
@@ -58,6 +64,15 @@ GAIN_M = 8.0
 """A frontier target is worth this many metres of travel for each open cell its swath would cover."""
 STILL_M_S = 0.25
 """A contact slower than this over ground (moored, or a slow hazard) closes its cells for good; a faster one only while it is there."""
+HAZARD_MARGIN_M = 1.5
+"""A route keeps this much water beyond hull and contact radius: cells closer are hazard cells."""
+HAZARD_COST = 10.0
+"""Entering a hazard cell costs this many times open water: routes go round contacts, never through."""
+ROUTE_AHEAD_M = 15.0
+"""With no straight line to the target, steer for the point of its route this far (travel) from the vessel."""
+SQRT2 = math.sqrt(2.0)
+OFF_MAP_M = -1e6
+"""Where a point without a position fix is put: outside every grid."""
 
 
 def avoid(desired_A: np.ndarray, nav_A7: np.ndarray, kin_AK7: np.ndarray, mask_AK: np.ndarray, cfg: ScenarioConfig) -> np.ndarray:
@@ -86,6 +101,86 @@ def avoid(desired_A: np.ndarray, nav_A7: np.ndarray, kin_AK7: np.ndarray, mask_A
     blocked = (gap < CLEARANCE_M) | ~inside
     cost = turn + np.where(blocked, 10.0 + np.clip(CLEARANCE_M - gap, 0, 20), 0.0)
     return cost.argmin(axis=1) + 1
+
+
+@functools.lru_cache(maxsize=4)
+def _diagonals(H: int, W: int) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+    """The grid's two diagonal families as (flat cell index (D, L), valid (D, L)): cells of one diagonal in order, padded."""
+    L = min(H, W)
+    out = []
+    for sign in (1, -1):  # c - r constant (north-east), c + r constant (north-west)
+        r, c = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
+        key = (c - sign * r).ravel()
+        order = np.lexsort((r.ravel(), key))
+        keys = key[order]
+        starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
+        pos = np.arange(H * W) - np.repeat(starts, np.diff(np.r_[starts, H * W]))
+        diag = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, H * W]))
+        idx = np.zeros((len(starts), L), np.int64)
+        valid = np.zeros((len(starts), L), bool)
+        idx[diag, pos], valid[diag, pos] = order, True
+        out.append((idx, valid))
+    return tuple(out)
+
+
+def _sweeps(d: np.ndarray, total: np.ndarray, back: np.ndarray, axis: int) -> np.ndarray:
+    """Exact min-plus passes both ways along `axis`: d[i] = min over j of d[j] + the cost of entering the cells from j to i."""
+    d = total + np.minimum.accumulate(d - total, axis=axis)
+    return back + np.flip(np.minimum.accumulate(np.flip(d - back, axis), axis=axis), axis)
+
+
+def route_field(cost_AHW: np.ndarray, src_rc_A2: np.ndarray, cell_m: float, max_rounds: int = 12) -> np.ndarray:
+    """(A, H, W) travel cost, metres of open water, from each source cell to every cell (8-connected grid).
+
+    Entering a cell costs its `cost` times the step (cell_m, or √2·cell_m on a diagonal). A
+    round is exact min-plus sweeps both ways along rows, columns and both diagonals (along a
+    line, d[i] = min over j of d[j] + the cost of entering the cells from j to i: a running
+    minimum of d − cumulative cost); rounds repeat until no cell improves by a millimetre
+    (one round per turn of the route: 2–4 round a few contacts).
+    """
+    A, H, W = cost_AHW.shape
+    step = (cost_AHW * cell_m).reshape(A, H * W)
+    lines = []
+    for axis in (1, 2):
+        grid = step.reshape(A, H, W)
+        lines.append((None, axis, np.cumsum(grid, axis=axis), np.flip(np.cumsum(np.flip(grid, axis), axis=axis), axis)))
+    for idx, valid in _diagonals(H, W):
+        g = np.where(valid, step[:, idx] * SQRT2, 0.0)  # (A, D, L)
+        lines.append(((idx, valid), 2, np.cumsum(g, axis=2), np.flip(np.cumsum(np.flip(g, 2), axis=2), 2)))
+    d = np.full((A, H * W), np.inf)
+    d[np.arange(A), src_rc_A2[:, 0] * W + src_rc_A2[:, 1]] = 0.0
+    for _ in range(max_rounds):
+        before = d
+        for diag, axis, total, back in lines:
+            if diag is None:
+                d = _sweeps(d.reshape(A, H, W), total, back, axis).reshape(A, H * W)
+            else:
+                idx, valid = diag
+                g = np.where(valid, d[:, idx], np.inf)
+                out = _sweeps(g, total, back, axis)
+                d = d.copy()
+                d[:, idx[valid]] = out[:, valid]
+        if np.all(d >= before - 1e-3):
+            break
+    return d.reshape(A, H, W)
+
+
+def route_waypoint(field_AHW: np.ndarray, target_A: np.ndarray, ahead_m: float) -> np.ndarray:
+    """(A,) flat cell: walk back from each target down the field towards its source, stop `ahead_m` from it."""
+    A, H, W = field_AHW.shape
+    pad = np.pad(field_AHW, ((0, 0), (1, 1), (1, 1)), constant_values=np.inf)
+    r, c = target_A // W, target_A % W
+    rows = np.arange(A)
+    offsets = np.array([(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx])
+    for _ in range(H + W):
+        walking = field_AHW[rows, r, c] > ahead_m
+        if not walking.any():
+            break
+        nb = pad[rows[:, None], r[:, None] + 1 + offsets[:, 0], c[:, None] + 1 + offsets[:, 1]]  # (A, 8)
+        k = nb.argmin(1)
+        down = walking & (nb[rows, k] < field_AHW[rows, r, c])
+        r, c = np.where(down, r + offsets[k, 0], r), np.where(down, c + offsets[k, 1], c)
+    return r * W + c
 
 
 class ContactMemory:
@@ -142,6 +237,8 @@ class _Planner:
         self.belief = np.zeros((self.slots, H, W), dtype=bool)
         self.blocked = np.zeros((self.slots, H, W), dtype=bool)  # closed for good: under still contacts, given-up targets
         self.occupied = np.zeros((self.slots, H, W), dtype=bool)  # closed now: under moving contacts this step
+        self.still = np.zeros((self.slots, H, W), dtype=bool)  # under a still contact once: routes go round it
+        self.hazard_stencil = CoverageStencil(replace(cfg, swath_radius=cfg.obstacle_radius_max + cfg.usv_radius + HAZARD_MARGIN_M))
         cy = (np.arange(H) + 0.5) * cfg.cell_m
         cx = (np.arange(W) + 0.5) * cfg.cell_m
         self.cell_xy = np.stack(np.meshgrid(cx, cy), axis=-1).reshape(-1, 2)  # (H*W, 2)
@@ -150,12 +247,18 @@ class _Planner:
         self.belief[:] = False
         self.blocked[:] = False
         self.occupied[:] = False
+        self.still[:] = False
         self.memory.reset()
 
-    def _observe(self, slot: np.ndarray, nav: np.ndarray, kin: np.ndarray, mask: np.ndarray) -> None:
-        """Mark the own swath and seen teammates' swaths covered; cells under still obstacles blocked, under moving ones occupied."""
+    def _observe(self, slot: np.ndarray, nav: np.ndarray, kin: np.ndarray, mask: np.ndarray, tracked: bool = True) -> None:
+        """Mark the own swath and seen teammates' swaths covered; cells under still obstacles blocked, under moving ones occupied.
+
+        `tracked`: the contacts carry tracked velocities (entity frames), so a still one is a moored
+        hazard whose cells routes avoid for good; untracked contacts (`act_sim`) all look still.
+        """
         team = mask & (kin[:, :, 5] == TokenType.TEAMMATE)
         pts = np.concatenate([nav[:, None, 0:2], nav[:, None, 0:2] + kin[:, :, 0:2]], axis=1)  # (A, 1+K, 2)
+        pts = np.where(np.isfinite(pts), pts, OFF_MAP_M)  # a nav dropout marks nothing
         valid = np.concatenate([np.ones((len(slot), 1), bool), team], axis=1)
         flat, ok, _, _ = self.stencil.cells(pts)
         ok &= valid[..., None]
@@ -165,17 +268,22 @@ class _Planner:
         self.occupied[slot] = False
         if obst.any():
             a, k = np.nonzero(obst)
-            centre = nav[a, 0:2] + kin[a, k, 0:2]
+            centre = np.where(np.isfinite(nav[a, 0:2]), nav[a, 0:2] + kin[a, k, 0:2], OFF_MAP_M)
             flat, ok, cx, cy = self.obstacle_stencil.cells(centre[None])  # (1, P, K')
             ok &= (cx - centre[None, :, 0:1]) ** 2 + (cy - centre[None, :, 1:2]) ** 2 < kin[a, k, 4][None, :, None] ** 2
             rows = np.broadcast_to(slot[a][None, :, None], flat.shape)
             speed = np.hypot(kin[a, k, 2] + nav[a, 4], kin[a, k, 3] + nav[a, 5])  # over ground: rel_v + own v
             still = np.broadcast_to((speed < STILL_M_S)[None, :, None], flat.shape)
             self.blocked.reshape(self.slots, -1)[rows[ok & still], flat[ok & still]] = True
+            if tracked:
+                self.still.reshape(self.slots, -1)[rows[ok & still], flat[ok & still]] = True
             self.occupied.reshape(self.slots, -1)[rows[ok & ~still], flat[ok & ~still]] = True
 
-    def act(self, slot: np.ndarray, nav: np.ndarray, kin: np.ndarray, mask: np.ndarray) -> np.ndarray:
-        """Actions (A,) for vessels in `slot` (A,) from nav (A, 7), contacts (A, K, 7), mask (A, K)."""
+    def act(self, slot: np.ndarray, nav: np.ndarray, kin: np.ndarray, mask: np.ndarray, tracked: bool = True) -> np.ndarray:
+        """Actions (A,) for vessels in `slot` (A,) from nav (A, 7), contacts (A, K, 7), mask (A, K).
+
+        `tracked=False`: the contacts' velocities are unknown (taken as static), as in `act_sim`.
+        """
         slot = np.asarray(slot, dtype=np.int64)
         nav = np.asarray(nav, dtype=np.float64)
         kin = np.asarray(kin, dtype=np.float64)
@@ -184,10 +292,34 @@ class _Planner:
             pad = N_TOKENS - kin.shape[1]
             kin = np.concatenate([kin, np.zeros((len(kin), pad, N_KIN))], axis=1)
             mask = np.concatenate([mask, np.zeros((len(mask), pad), dtype=bool)], axis=1)
-        self._observe(slot, nav, kin, mask)
-        desired = self._desired_heading(slot, nav)
+        self._observe(slot, nav, kin, mask, tracked)
         all_kin, all_mask = self.memory.update(slot, nav, kin, mask)
+        self._contacts = (all_kin, all_mask)
+        desired = self._desired_heading(slot, nav)
         return avoid(desired, nav, all_kin, all_mask, self.cfg)
+
+    def _hazard(self, slot: np.ndarray, nav: np.ndarray) -> np.ndarray:
+        """(A, H, W) bool: cells a hull cannot enter with `HAZARD_MARGIN_M` to spare — near this step's and remembered
+        obstacle contacts, and next to cells still contacts were ever seen on."""
+        kin, mask = self._contacts
+        H, W = self.cfg.grid_shape
+        A = len(slot)
+        still = self.still[slot]
+        hazard = still.copy()
+        hazard[:, 1:] |= still[:, :-1]
+        hazard[:, :-1] |= still[:, 1:]
+        hazard[:, :, 1:] |= still[:, :, :-1]
+        hazard[:, :, :-1] |= still[:, :, 1:]
+        obst = mask & (kin[:, :, 5] != TokenType.TEAMMATE)
+        if obst.any():
+            a, k = np.nonzero(obst)
+            centre = np.where(np.isfinite(nav[a, 0:2]), nav[a, 0:2] + kin[a, k, 0:2], OFF_MAP_M)
+            flat, ok, cx, cy = self.hazard_stencil.cells(centre[None])  # (1, P, K')
+            reach = kin[a, k, 4] + self.cfg.usv_radius + HAZARD_MARGIN_M
+            ok &= (cx - centre[None, :, 0:1]) ** 2 + (cy - centre[None, :, 1:2]) ** 2 < reach[None, :, None] ** 2
+            rows = np.broadcast_to(a[None, :, None], flat.shape)
+            hazard.reshape(A, -1)[rows[ok], flat[ok]] = True
+        return hazard
 
     def _desired_heading(self, slot: np.ndarray, nav: np.ndarray) -> np.ndarray:
         raise NotImplementedError
@@ -197,10 +329,10 @@ class _Planner:
         """Batched in-sim path: actions (B, n_usv) from what every vessel of `sim` knows now."""
         nav, kin, mask = sim.vessel_view()
         slot = np.arange(sim.batch * sim.n_usv)
-        return self.act(slot, nav, kin, mask).reshape(sim.batch, sim.n_usv)
+        return self.act(slot, nav, kin, mask, tracked=False).reshape(sim.batch, sim.n_usv)
 
-    def decide(self, frames: list[EntityFrame]) -> np.ndarray:
-        """Actions (len(frames),) from entity frames of vessels of one world (slot = frame.usv)."""
+    def decide(self, frames: list[EntityFrame], tracked: bool = True) -> np.ndarray:
+        """Actions (len(frames),) from entity frames of vessels of one world (slot = frame.usv); `tracked` as for `act`."""
         if not frames:
             return np.zeros(0, dtype=np.int64)
         slot = np.array([f.usv for f in frames], dtype=np.int64)
@@ -212,7 +344,7 @@ class _Planner:
         mask = np.stack([np.asarray(f.mask, bool) for f in frames]) & (types != TokenType.SELF) & (types != TokenType.PAD)
         kin = kin.copy()
         kin[:, :, 5] = types  # the token type is authoritative
-        return self.act(slot, nav, kin, mask)
+        return self.act(slot, nav, kin, mask, tracked)
 
 
 class Boustrophedon(_Planner):
@@ -289,37 +421,64 @@ class Frontier(_Planner):
         self.best[:] = np.inf
 
     def _desired_heading(self, slot: np.ndarray, nav: np.ndarray) -> np.ndarray:
-        belief = self.belief[slot].reshape(len(slot), -1)
-        occupied = self.occupied[slot].reshape(len(slot), -1)
-        open_ = ~belief & ~self.blocked[slot].reshape(len(slot), -1) & ~occupied  # (A, H*W)
+        A = len(slot)
+        rows = np.arange(A)
+        belief = self.belief[slot].reshape(A, -1)
+        occupied = self.occupied[slot].reshape(A, -1)
+        open_ = ~belief & ~self.blocked[slot].reshape(A, -1) & ~occupied  # (A, H*W)
+        hazard = self._hazard(slot, nav)
+        H, W = self.cfg.grid_shape
+        fix = np.isfinite(nav[:, 0:2]).all(1)  # a nav dropout: no position to route from (the heading is kept)
+        xy0 = np.where(fix[:, None], nav[:, 0:2], 0.0)
+        here = np.stack([np.clip(xy0[:, 1] // self.cfg.cell_m, 0, H - 1), np.clip(xy0[:, 0] // self.cfg.cell_m, 0, W - 1)], 1).astype(np.int64)
+        field = route_field(1.0 + (HAZARD_COST - 1.0) * hazard, here, self.cfg.cell_m)  # (A, H, W) travel from here
+        route = field.reshape(A, -1)
         cur = self.target[slot]
         have = cur >= 0
-        dist = np.linalg.norm(self.cell_xy[np.maximum(cur, 0)] - nav[:, 0:2], axis=1)
-        closer = dist < self.best[slot] - PROGRESS_M
+        dist = route[rows, np.maximum(cur, 0)]
+        closer = fix & (dist < self.best[slot] - PROGRESS_M)
         self.best[slot] = np.where(closer, dist, self.best[slot])
-        self.age[slot] = np.where(closer, 0, self.age[slot] + 1)
-        still = have & open_[np.arange(len(slot)), np.maximum(cur, 0)] & (self.age[slot] < STUCK_STEPS)
+        self.age[slot] = np.where(closer, 0, self.age[slot] + fix)  # no fix, no progress to judge
+        still = have & open_[rows, np.maximum(cur, 0)] & (self.age[slot] < STUCK_STEPS)
         # A target we stopped closing on (behind an obstacle) is given up, unless a moving contact is on it now.
-        stale = have & ~still & (self.age[slot] >= STUCK_STEPS) & ~occupied[np.arange(len(slot)), np.maximum(cur, 0)]
+        stale = have & ~still & (self.age[slot] >= STUCK_STEPS) & ~occupied[rows, np.maximum(cur, 0)]
         if stale.any():
             self.blocked.reshape(self.slots, -1)[slot[stale], cur[stale]] = True
-        need = ~still
+        need = ~still & fix
         if need.any():
             s = np.flatnonzero(need)
-            self.target[slot[s]] = self._choose(slot[s], nav[s], open_[s])
+            self.target[slot[s]] = self._choose(slot[s], nav[s], open_[s], route[s])
             self.age[slot[s]] = 0
             self.best[slot[s]] = np.inf
         tgt = self.target[slot]
         xy = np.where((tgt >= 0)[:, None], self.cell_xy[np.maximum(tgt, 0)], nav[:, 0:2])
+        # No straight line clear of hazard cells: steer for the point of the route `ROUTE_AHEAD_M` on.
+        blocked = fix & (tgt >= 0) & ~self._line_clear(xy0, np.where(fix[:, None], xy, 0.0), hazard)
+        if blocked.any():
+            b = np.flatnonzero(blocked)
+            xy[b] = self.cell_xy[route_waypoint(field[b], tgt[b], ROUTE_AHEAD_M)]
         to = xy - nav[:, 0:2]
         hdg = np.arctan2(to[:, 1], to[:, 0])
-        return np.where(tgt >= 0, hdg, nav[:, 2])
+        return np.where(fix & (tgt >= 0) & (np.hypot(to[:, 0], to[:, 1]) > 1e-6), hdg, nav[:, 2])
 
-    def _choose(self, slot: np.ndarray, nav: np.ndarray, open_: np.ndarray) -> np.ndarray:
-        """Nearest open cell, own region first, preferring cells ahead (fewer turns) and in open water."""
+    def _line_clear(self, a_A2: np.ndarray, b_A2: np.ndarray, hazard_AHW: np.ndarray) -> np.ndarray:
+        """(A,) True where the segment a→b (sampled every half cell, the start cell left out) crosses no hazard cell."""
+        H, W = self.cfg.grid_shape
+        n = int(math.ceil(math.hypot(self.cfg.map_w, self.cfg.map_h) / (0.5 * self.cfg.cell_m))) + 1
+        f = np.linspace(0.0, 1.0, n)
+        p = a_A2[:, None] + (b_A2 - a_A2)[:, None] * f[None, :, None]  # (A, n, 2)
+        r = np.clip((p[..., 1] // self.cfg.cell_m).astype(np.int64), 0, H - 1)
+        c = np.clip((p[..., 0] // self.cfg.cell_m).astype(np.int64), 0, W - 1)
+        hit = hazard_AHW[np.arange(len(a_A2))[:, None], r, c]
+        start = (r == r[:, :1]) & (c == c[:, :1])
+        return ~(hit & ~start).any(1)
+
+    def _choose(self, slot: np.ndarray, nav: np.ndarray, open_: np.ndarray, route: np.ndarray | None = None) -> np.ndarray:
+        """Nearest open cell by route (`route`: (A, H*W) travel to each cell; None: straight lines), own region first,
+        preferring cells ahead (fewer turns) and in open water."""
         usv = slot % self.n_usv
         rel = self.cell_xy[None] - nav[:, None, 0:2]  # (A, C, 2)
-        dist = np.hypot(rel[..., 0], rel[..., 1])
+        dist = np.hypot(rel[..., 0], rel[..., 1]) if route is None else route
         turn = np.abs((np.arctan2(rel[..., 1], rel[..., 0]) - nav[:, 2:3] + np.pi) % (2 * np.pi) - np.pi)
         cost = dist + 8.0 * turn - GAIN_M * self._swath_gain(open_) + np.where(self.regions[usv], 0.0, 1e4)
         # A cell the swath would cover from here is no goal; aim a little beyond it.
