@@ -127,9 +127,15 @@ def rows() -> list[tuple[str, str, str, str, str]]:
             target, verdict = "coverage ≥ 93 %, ≤ 1.5 collisions", _met(cov["mean"] >= 0.93 and col["mean"] <= 1.5)
         elif name == "baseline-frontier-deployed-truth":
             target = "the bound perfect perception gives (same seeds)"
+        measured = f"coverage {cov['mean']:.1%} ± {cov['std']:.1%}, collisions {col['mean']:.2f} ± {col['std']:.2f}"
+        if "reached_90" in s:  # milestone metrics (docs/metrics.md): over the episodes that reached 90 % coverage
+            n90, n = round(s["reached_90"]["mean"] * len(ev["episodes"])), len(ev["episodes"])
+            measured += f"; 90 % in {n90} of {n}"
+            if "time_to_90_s" in s:
+                measured += f", after {s['time_to_90_s']['mean']:.0f} s (κ {s['synergy_to_90']['mean']:.2f}, path efficiency {s['path_efficiency_to_90']['mean']:.2f} up to then)"
         out.append((
             f"{ev['policy']}{mode}, {len(ev['episodes'])} held-out {ev.get('scenario', 'complex')} episodes",
-            f"coverage {cov['mean']:.1%} ± {cov['std']:.1%}, collisions {col['mean']:.2f} ± {col['std']:.2f}",
+            measured,
             target, verdict, f"eval/{name}.json",
         ))
 

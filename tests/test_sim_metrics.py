@@ -84,3 +84,25 @@ def test_running_fleet_scores_synergy_and_efficiency_between_zero_and_one():
     m = sim.episode_metrics(0)
     assert 0.5 < m["synergy"] <= 1.0  # four parallel lanes into fresh water
     assert 0.3 < m["path_efficiency"] <= 1.2
+
+
+def test_milestone_metrics_are_taken_when_coverage_first_reaches_90_percent():
+    from services.policy.baselines import make_policy
+
+    cfg = make_config("simple", n_obstacles=0, map_w=100.0, map_h=100.0, done_coverage=1.0)
+    sim = BatchedSim(cfg, batch=1, seed=0, sensors=("nav", "radar", "sonar"))
+    planner = make_policy("frontier", cfg)
+    first = None
+    for _ in range(200):
+        res = sim.step(planner.act_sim(sim))
+        if first is None and res.coverage_B[0] >= 0.9:
+            first = sim.step_index
+            at = sim.episode_metrics(0)
+    assert first is not None, "the frontier planner should cover 90 % of a 100 m empty harbour in 200 steps"
+    m = sim.episode_metrics(0)
+    assert m["reached_90"] == 1.0 and m["time_to_90_s"] == first * cfg.dt
+    assert m["synergy_to_90"] == at["synergy"] and m["path_efficiency_to_90"] == at["path_efficiency"]  # frozen then
+    assert m["path_efficiency"] < m["path_efficiency_to_90"]  # sweeping covered water after it only lengthens the path
+    holding = BatchedSim(cfg, batch=1, seed=0, sensors=False)
+    holding.step(np.zeros((1, cfg.n_usv), dtype=int))
+    assert holding.episode_metrics(0)["reached_90"] == 0.0 and "time_to_90_s" not in holding.episode_metrics(0)

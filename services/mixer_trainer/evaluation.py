@@ -14,10 +14,10 @@ import torch
 
 from protocol.messages import EntityFrame
 from services.policy.model import frames_to_batch
-from services.sim.metrics import EPISODE_METRICS
+from services.sim.metrics import EPISODE_METRICS, MILESTONE_METRICS
 
-METRICS = (*EPISODE_METRICS, "return", "steps")
-"""Columns of the evaluation table (docs/metrics.md defines the first five)."""
+METRICS = (*EPISODE_METRICS, *MILESTONE_METRICS, "return", "steps")
+"""Columns of the evaluation table (docs/metrics.md defines the first five and the milestone ones)."""
 
 ActFn = Callable[[list[EntityFrame]], np.ndarray]
 
@@ -121,8 +121,9 @@ def markdown_table(name: str, summary: dict[str, dict[str, float]], n_episodes: 
     """One Markdown row per metric, `mean ± std`."""
     lines = [f"| {name} ({n_episodes} episodes) | mean ± std |", "|---|---|"]
     for m, s in summary.items():
-        scale, unit = (100.0, " %") if m == "coverage_rate" else (1.0, "")
-        lines.append(f"| {m} | {s['mean'] * scale:.3g} ± {s['std'] * scale:.2g}{unit} |")
+        scale, unit = (100.0, " %") if m in ("coverage_rate", "reached_90") else (1.0, "")
+        over = f" (the {s['n']} episodes that reached 90 %)" if s.get("n", n_episodes) < n_episodes else ""
+        lines.append(f"| {m} | {s['mean'] * scale:.3g} ± {s['std'] * scale:.2g}{unit}{over} |")
     return "\n".join(lines)
 
 

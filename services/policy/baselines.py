@@ -71,6 +71,8 @@ HAZARD_COST = 10.0
 ROUTE_AHEAD_M = 15.0
 """With no straight line to the target, steer for the point of its route this far (travel) from the vessel."""
 SQRT2 = math.sqrt(2.0)
+ROUTE_CHUNK = 16
+"""Vessels per `route_field` pass: larger batches leave the cache (a 512-vessel field is 15 MB a sweep)."""
 OFF_MAP_M = -1e6
 """Where a point without a position fix is put: outside every grid."""
 
@@ -139,6 +141,8 @@ def route_field(cost_AHW: np.ndarray, src_rc_A2: np.ndarray, cell_m: float, max_
     (one round per turn of the route: 2–4 round a few contacts).
     """
     A, H, W = cost_AHW.shape
+    if A > ROUTE_CHUNK:  # many worlds' vessels at once (training): in cache-sized chunks, 2-3x faster per vessel at 512
+        return np.concatenate([route_field(cost_AHW[i : i + ROUTE_CHUNK], src_rc_A2[i : i + ROUTE_CHUNK], cell_m, max_rounds) for i in range(0, A, ROUTE_CHUNK)])
     step = (cost_AHW * cell_m).reshape(A, H * W)
     lines = []
     for axis in (1, 2):

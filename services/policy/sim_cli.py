@@ -115,7 +115,7 @@ def plot_episodes(out: dict, path: Path, title: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from services.sim.config import parse_overrides
-    from services.sim.metrics import summarise
+    from services.sim.metrics import EPISODE_METRICS, MILESTONE_METRICS, summarise
 
     try:
         overrides = parse_overrides(args.overrides)
@@ -126,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
         print("fleet sim: --episodes must be >= 1")
         return 2
     out = run_planner_episodes(args.scenario, args.policy, args.episodes, args.seed, overrides)
-    summary = summarise(out["episodes"])
+    summary = summarise(out["episodes"], (*EPISODE_METRICS, *MILESTONE_METRICS))
     title = f"{args.scenario} / {args.policy}: {args.episodes} episodes, seed {args.seed}, {out['steps']} steps"
     print(format_table(summary, title))
     agent_steps = args.episodes * out["cfg"].n_usv * out["steps"]

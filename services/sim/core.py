@@ -108,6 +108,11 @@ class BatchedSim:
         self._coop = np.zeros((self.batch, self.n_usv), dtype=np.int64)
         self._energy = np.zeros(self.batch)
         self._collisions = np.zeros(self.batch, dtype=np.int64)
+        # The step coverage first reached `MILESTONE_COVERAGE`, and κ's and the path's sums then (metrics "..._to_90").
+        self._milestone_step = np.full(self.batch, -1, dtype=np.int64)
+        self._milestone_coop = np.zeros(self.batch, dtype=np.int64)
+        self._milestone_cells = np.zeros(self.batch, dtype=np.int64)
+        self._milestone_path = np.zeros(self.batch)
         self._sst = sensors.new_sensor_state(self.cfg, self.w, self._srng)
         self._contacts: dict[str, tuple[np.ndarray, np.ndarray, float] | None] = {"radar": None, "sonar": None}
         self._render()
@@ -155,6 +160,12 @@ class BatchedSim:
         self.step_index += 1
         self.time_s = self.step_index * cfg.dt
         cov = self.coverage_rate()
+        first = (self._milestone_step < 0) & (cov >= metrics.MILESTONE_COVERAGE)
+        if first.any():
+            self._milestone_step[first] = self.step_index
+            self._milestone_coop[first] = self._coop[first].sum(axis=1)
+            self._milestone_cells[first] = (self._count - self._initial_cells)[first]
+            self._milestone_path[first] = w.path_len_BN[first].sum(axis=1)
         done = cov >= cfg.done_coverage
         truncated = (self.step_index >= cfg.episode_steps) & ~done
         self._render()
@@ -348,4 +359,18 @@ class BatchedSim:
             "energy": float(self._energy[b]),
             "steps": int(self.step_index),
             "path_length_m": path,
+            **self._milestone_metrics(b),
+        }
+
+    def _milestone_metrics(self, b: int) -> dict[str, float]:
+        """`reached_90` (0/1); once reached, the sim seconds to 90 % coverage and κ and path efficiency up to that step."""
+        k = int(self._milestone_step[b])
+        if k < 0:
+            return {"reached_90": 0.0}
+        cells, path = np.array(float(self._milestone_cells[b])), np.array(float(self._milestone_path[b]))
+        return {
+            "reached_90": 1.0,
+            "time_to_90_s": k * self.cfg.dt,
+            "synergy_to_90": float(self._milestone_coop[b] / (k * self.n_usv)),
+            "path_efficiency_to_90": float(metrics.path_efficiency(self.cfg, cells, path)),
         }

@@ -9,15 +9,21 @@ from services.sim.world import CoverageStencil
 
 EPISODE_METRICS: tuple[str, ...] = ("coverage_rate", "collisions", "synergy", "path_efficiency", "energy")
 """The five episode metrics, in table order (docs/metrics.md gives the formulas)."""
+MILESTONE_COVERAGE = 0.9
+"""Coverage at which an episode's milestone metrics are taken: after it, an episode that runs on to its last step
+drags κ and path efficiency down for every policy alike."""
+MILESTONE_METRICS: tuple[str, ...] = ("reached_90", "time_to_90_s", "synergy_to_90", "path_efficiency_to_90")
+"""Share of episodes that reach 90 % coverage; over those, sim seconds to it and κ and path efficiency up to it."""
 
 
 def summarise(rows: list[dict], metrics: tuple[str, ...] = EPISODE_METRICS) -> dict[str, dict[str, float]]:
-    """{metric: {mean, std, min, max}} over episodes (population std, ddof 0); absent metrics are left out."""
+    """{metric: {mean, std, min, max, n}} over the episodes that have the metric (population std, ddof 0; n of them:
+    the milestone metrics exist only for episodes that reached the milestone); absent metrics are left out."""
     out = {}
     for m in metrics:
         v = np.array([r[m] for r in rows if m in r], dtype=np.float64)
         if len(v):
-            out[m] = {"mean": float(v.mean()), "std": float(v.std()), "min": float(v.min()), "max": float(v.max())}
+            out[m] = {"mean": float(v.mean()), "std": float(v.std()), "min": float(v.min()), "max": float(v.max()), "n": int(len(v))}
     return out
 
 
