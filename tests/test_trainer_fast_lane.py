@@ -151,3 +151,23 @@ def test_fast_lane_run_with_a_learner_process_makes_every_update_and_ends_with_i
     assert b.history[0] == a.history[0]  # same replay, rng and weights: the process's first update is the in-process one
     assert np.isfinite(b.history).all()
     assert any(not torch.equal(before[k], v) for k, v in b.learner.agent.state_dict().items())
+
+
+def test_real_lane_demonstrations_act_on_the_entity_frames_the_agent_stores(encoders):
+    """The demonstrator reads what the vessel's perception made of its sensors, as a deployed planner does."""
+    from services.policy.baselines import make_policy
+
+    cfg = make_config("simple", episode_steps=6)
+    col = Collector(cfg, 2, encoders)
+    demo, mirror, sim_view = (make_policy("frontier", cfg, batch=2) for _ in range(3))
+    col.begin(5)
+    differs = 0
+    for _ in range(5):
+        frames = list(col.frames)
+        assert len(frames) == 2 * cfg.n_usv and frames[cfg.n_usv].usv == 0  # world-major: world 1 starts over at usv 0
+        actions = col.demo_actions(demo)
+        expected = mirror.decide(frames, slots=np.arange(2 * cfg.n_usv)).reshape(2, cfg.n_usv)
+        assert np.array_equal(actions, expected)
+        differs += int(not np.array_equal(actions, sim_view.act_sim(col.sim)))
+        col.step(None, 0.0, np.random.default_rng(0), actions_EN=actions)
+    assert differs  # the same planner on the sim's own (raw, untracked) view steers otherwise at least once

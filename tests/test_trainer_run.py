@@ -173,15 +173,15 @@ def test_demonstrator_rounds_are_flagged_pretrained_on_and_resumed_exactly(tmp_p
     assert tags[:12] == ["baseline:frontier"] * 12 and set(tags[12:]) == {f"training:{ref.out.name}"}
     assert int(ref.replay.cols["demo"][: len(ref.replay)].sum()) == 12
     assert ref.pretrained and [e["demo"] for e in ref.episodes] == [True, True, False, False, False, False]
-    # the demo actions are the planner's: replaying the planner on the same seed gives the same actions
+    # the demo actions are the planner's on the entity frames: replaying it on the same seed's frames gives the same actions
+    from services.mixer_trainer.collector import Collector
     from services.mixer_trainer.trainer import round_seed
     from services.policy.baselines import make_policy
-    from services.sim.core import BatchedSim
 
-    sim = BatchedSim(ref.scenario, batch=2, seed=0, sensors=True)
-    sim.reset(seed=round_seed(0, 0))
+    col = Collector(ref.scenario, 2, encoders)
+    col.begin(round_seed(0, 0))
     planner = make_policy("frontier", ref.scenario, batch=2)
-    first = planner.act_sim(sim)
+    first = planner.decide(col.frames, slots=np.arange(2 * ref.scenario.n_usv)).reshape(2, -1)
     assert np.array_equal(recs[0].actions, first[0]) and np.array_equal(recs[1].actions, first[1])
     # updates = during the demo round after learning_starts + 5 pretraining updates + the online ones
     plain = Trainer(tiny_config(), tmp_path / "plain", encoders=encoders)

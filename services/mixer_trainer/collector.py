@@ -79,6 +79,7 @@ class Collector:
         self.episode_id = 0
         """Id of the next episode to begin; a checkpoint saves it, resume restores it."""
         self.obs: dict[str, np.ndarray] = {}
+        self.frames: list = []
 
     # ------------------------------------------------------------------ episodes
     def begin(self, seed: int) -> None:
@@ -96,8 +97,9 @@ class Collector:
 
     def _observe(self) -> dict[str, np.ndarray]:
         msgs = [m for b in range(self.n_envs) for m in self.sim.sensor_messages_batch(b)]
-        frames = self.perception.step(float(self.sim.time_s), msgs)
-        return frames_to_arrays(frames, self.sim.global_state(), self.n_envs, self.n_agents)
+        # The E·N entity frames of this step (world-major), as the agent stores them and the demonstrator reads them.
+        self.frames = self.perception.step(float(self.sim.time_s), msgs)
+        return frames_to_arrays(self.frames, self.sim.global_state(), self.n_envs, self.n_agents)
 
     def step(self, q_fn: QFunction, epsilon: float, rng: np.random.Generator, actions_EN: np.ndarray | None = None) -> StepOut:
         """Act in every world, step, observe; transitions of the worlds that were live.
@@ -129,8 +131,10 @@ class Collector:
             return q_fn(agent_batch(obs)).numpy()
 
     def demo_actions(self, demonstrator) -> np.ndarray:
-        """(E, N) actions of a classical planner (`services.policy.baselines`) from what each vessel knows now."""
-        return demonstrator.act_sim(self.sim)
+        """(E, N) actions of a classical planner (`services.policy.baselines`) on the entity frames the agent stores:
+        what the vessel's perception made of its sensors, as a deployed planner sees them (not the sim's own view)."""
+        slots = np.arange(self.n_envs * self.n_agents)
+        return np.asarray(demonstrator.decide(self.frames, slots=slots), dtype=np.int64).reshape(self.n_envs, self.n_agents)
 
     # ------------------------------------------------------------------ shards
     def _write_shards(self, obs, nxt, tr, live) -> None:

@@ -335,11 +335,17 @@ class _Planner:
         slot = np.arange(sim.batch * sim.n_usv)
         return self.act(slot, nav, kin, mask, tracked=False).reshape(sim.batch, sim.n_usv)
 
-    def decide(self, frames: list[EntityFrame], tracked: bool = True) -> np.ndarray:
-        """Actions (len(frames),) from entity frames of vessels of one world (slot = frame.usv); `tracked` as for `act`."""
+    def decide(self, frames: list[EntityFrame], tracked: bool = True, slots: np.ndarray | None = None) -> np.ndarray:
+        """Actions (len(frames),) from entity frames; `tracked` as for `act`.
+
+        `slots`: each frame's vessel slot (b·n_usv + usv) when the frames come from several worlds
+        (training collectors); default: one world, slot = frame.usv.
+        """
         if not frames:
             return np.zeros(0, dtype=np.int64)
-        slot = np.array([f.usv for f in frames], dtype=np.int64)
+        slot = np.array([f.usv for f in frames], dtype=np.int64) if slots is None else np.asarray(slots, dtype=np.int64)
+        if len(slot) != len(frames):
+            raise ValueError(f"{len(slot)} slots for {len(frames)} frames")
         if slot.max() >= self.slots:
             raise ValueError(f"frame from usv {slot.max()} but this planner was built for {self.n_usv} vessels")
         nav = np.stack([np.asarray(f.nav, np.float64) for f in frames])
@@ -519,7 +525,7 @@ class RandomPolicy:
     def act_sim(self, sim) -> np.ndarray:
         return self.rng.integers(0, N_ACTIONS, size=(sim.batch, sim.n_usv))
 
-    def decide(self, frames: list[EntityFrame]) -> np.ndarray:
+    def decide(self, frames: list[EntityFrame], tracked: bool = True, slots: np.ndarray | None = None) -> np.ndarray:
         return self.rng.integers(0, N_ACTIONS, size=len(frames))
 
 
@@ -537,7 +543,7 @@ class HoldPolicy:
     def act_sim(self, sim) -> np.ndarray:
         return np.zeros((sim.batch, sim.n_usv), dtype=np.int64)
 
-    def decide(self, frames: list[EntityFrame]) -> np.ndarray:
+    def decide(self, frames: list[EntityFrame], tracked: bool = True, slots: np.ndarray | None = None) -> np.ndarray:
         return np.zeros(len(frames), dtype=np.int64)
 
 
