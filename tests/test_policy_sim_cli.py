@@ -20,7 +20,9 @@ def test_fleet_sim_writes_metrics_json_and_png(tmp_path, capsys):
     assert "coverage_rate" in out and "± std" in out
     record = json.loads((tmp_path / "simple-frontier-s3.json").read_text())
     assert record["steps"] == 25 and len(record["episodes"]) == 2 and record["overrides"] == {"episode_steps": 25}
-    assert set(record["summary"]) == {"coverage_rate", "collisions", "synergy", "path_efficiency", "energy"}
+    five = {"coverage_rate", "collisions", "synergy", "path_efficiency", "energy"}
+    milestone = {"reached_90", "time_to_90_s", "synergy_to_90", "path_efficiency_to_90"}
+    assert five | {"reached_90"} <= set(record["summary"]) <= five | milestone  # the time and κ to 90 % only once reached
     assert record["summary"]["coverage_rate"]["mean"] > 0.05
     assert (tmp_path / "simple-frontier-s3.png").stat().st_size > 10_000
 

@@ -171,3 +171,30 @@ def test_real_lane_demonstrations_act_on_the_entity_frames_the_agent_stores(enco
         differs += int(not np.array_equal(actions, sim_view.act_sim(col.sim)))
         col.step(None, 0.0, np.random.default_rng(0), actions_EN=actions)
     assert differs  # the same planner on the sim's own (raw, untracked) view steers otherwise at least once
+
+
+@pytest.mark.parametrize("lane", ["real", "fast"])
+def test_collected_actions_pass_the_shield_as_deployed(encoders, lane):
+    """With `task.shield`, a vessel told to run south onto the quay it launched beside is turned away, and the
+    transition stores the action it took."""
+    from services.policy.shield import ShieldConfig
+
+    cfg = make_config("simple", episode_steps=6)
+    col = Collector(cfg, 2, encoders) if lane == "real" else FastCollector(cfg, 2, encoders, ErrorModelConfig())
+    col.shield = ShieldConfig.from_scenario(cfg)
+    col.begin(5)
+    south = np.full((2, cfg.n_usv), 7)  # action 7 heads 270°: straight at the south quay, 8 m off
+    turned = 0
+    for _ in range(4):
+        out = col.step(None, 0.0, np.random.default_rng(0), actions_EN=south)
+        taken = out.transitions["actions"].reshape(2, cfg.n_usv)
+        turned += int((taken != 7).sum())
+        assert col.shield_vetoes == turned  # the replay holds the action taken, not the one asked for
+        assert np.all(col.sim.w.pos_BN2[..., 1] > cfg.usv_radius)  # never onto the quay
+    assert turned > 0
+
+
+def test_a_shielded_fast_lane_run_trains_and_counts_its_vetoes(encoders, model_file, tmp_path):
+    t = Trainer(tiny(model_file, "task.shield=true"), tmp_path / "run", encoders=encoders)
+    t.train()
+    assert t.env_steps > 0 and t.collector.shield is not None and t.collector.shield_vetoes >= 0

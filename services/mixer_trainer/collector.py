@@ -80,6 +80,12 @@ class Collector:
         """Id of the next episode to begin; a checkpoint saves it, resume restores it."""
         self.obs: dict[str, np.ndarray] = {}
         self.frames: list = []
+        self.shield = None
+        """`ShieldConfig` when collected actions pass the runtime shield (`task.shield`); None: as the agent chose."""
+        self.shield_vetoes = 0
+        """Collected actions the shield changed."""
+        self.failsafe_holds = 0
+        """Collected actions that were failsafe holds (with `shield`: nav missing, blind, non-finite input)."""
 
     # ------------------------------------------------------------------ episodes
     def begin(self, seed: int) -> None:
@@ -106,9 +112,12 @@ class Collector:
 
         `actions_EN` (E, N), when given, is what a demonstrator chose: `q_fn` and ε are not used."""
         obs = self.obs
+        q = None
         if actions_EN is None:
             q = self._q_values(q_fn, obs)
             actions_EN = epsilon_greedy(q, epsilon, rng).reshape(self.n_envs, self.n_agents)
+        if self.shield is not None:
+            actions_EN = self.shielded(actions_EN, q)
         res = self.sim.step(actions_EN.astype(np.int64))
         nxt = self._observe()
         live = self.live_E.copy()
@@ -129,6 +138,43 @@ class Collector:
         """Q (E·N, 9) of every vessel's frame."""
         with torch.no_grad():
             return q_fn(agent_batch(obs)).numpy()
+
+    def shielded(self, actions_EN: np.ndarray, q_AA: np.ndarray | None) -> np.ndarray:
+        """(E, N) the actions a deployed vessel's shield lets through: the chosen one when safe, else the best-ranked safe one.
+
+        Ranked as deployed: an agent's actions by its Q-values (the chosen one first, so an ε action is judged as
+        chosen), a demonstrator's by closeness to its heading (`decide.baseline_scores`).
+        """
+        from services.policy.decide import baseline_scores
+        from services.policy.shield import shield_batch
+
+        chosen = actions_EN.reshape(-1).astype(np.int64)
+        rows = np.arange(len(chosen))
+        if q_AA is None:
+            scores = baseline_scores(chosen)
+        else:
+            scores = np.asarray(q_AA, np.float32).copy()
+            scores[rows, chosen] = scores.max(axis=1) + 1.0
+        kin = self.obs["kinematics"].reshape(len(chosen), *self.obs["kinematics"].shape[2:])
+        mask = self.obs["mask"].reshape(len(chosen), -1)
+        hold = self._failsafe()  # as deployed: a vessel that cannot see or place itself holds, unshielded
+        out = np.zeros_like(chosen)
+        steer = np.flatnonzero(~hold)
+        if steer.size:
+            out[steer] = shield_batch(scores[steer], kin[steer], mask[steer], self._own_xy()[steer], self.shield).actions_B
+        self.shield_vetoes += int((out[steer] != chosen[steer]).sum())
+        self.failsafe_holds += int(hold.sum())
+        return out.reshape(actions_EN.shape)
+
+    def _failsafe(self) -> np.ndarray:
+        """(E·N,) the frames a deployed vessel's Decider would answer with a failsafe hold (`decide.failsafe_reason`)."""
+        from services.policy.decide import failsafe_reason
+
+        return np.array([failsafe_reason(f, None, None) is not None for f in self.frames], bool)
+
+    def _own_xy(self) -> np.ndarray:
+        """(E·N, 2) each vessel's own position estimate (frame nav), for the shield's quays."""
+        return np.array([f.nav[:2] for f in self.frames], np.float64)
 
     def demo_actions(self, demonstrator) -> np.ndarray:
         """(E, N) actions of a classical planner (`services.policy.baselines`) on the entity frames the agent stores:

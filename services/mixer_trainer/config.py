@@ -92,6 +92,9 @@ class TaskConfig:
     (~50x the env steps per CPU-second; the agent then reads only the state slice of the Self feature, docs/training.md)."""
     error_model: str = ""
     """Fast lane: the error model's JSON; empty means models/perception_error/<scenario>.json (made by its `calibrate`)."""
+    shield: bool = False
+    """Every collected action (the agent's, ε's and the demonstrator's) passes the runtime safety shield, as a deployed
+    vessel's does (`services.policy.shield.shield_batch`); the replay stores the action the vessel took."""
 
 
 @dataclass

@@ -62,6 +62,9 @@ class FastCollector(Collector):
         self.episode_id = 0
         self.obs: dict[str, np.ndarray] = {}
         self._frame: dict[str, np.ndarray] = {}
+        self.shield = None
+        self.shield_vetoes = 0
+        self.failsafe_holds = 0
 
     def _reset_perception(self, seed: int) -> None:
         self.perception.reset(seed)  # the round seed: a checkpoint at a round boundary stays exact
@@ -79,6 +82,18 @@ class FastCollector(Collector):
             return super()._q_values(q_fn, obs)
         with torch.no_grad():
             return trimmed_q(q_fn, agent_batch(obs)).numpy()
+
+    def _own_xy(self) -> np.ndarray:
+        return self._frame["nav"].reshape(self.n_envs * self.n_agents, -1)[:, :2].astype(np.float64)
+
+    def _failsafe(self) -> np.ndarray:
+        from protocol.messages import StreamFlag
+        from services.policy.decide import EXTEROCEPTION_MISSING
+
+        flags = self._frame["flags"].reshape(-1).astype(np.int64)
+        nav = self._frame["nav"].reshape(len(flags), -1)
+        blind = (flags & int(EXTEROCEPTION_MISSING)) == int(EXTEROCEPTION_MISSING)
+        return ((flags & int(StreamFlag.NAV_MISSING)) != 0) | blind | ~np.isfinite(nav).all(1)
 
     def demo_actions(self, demonstrator) -> np.ndarray:
         """The planner acts on the lane's frames (the sim renders no nav, radar or sonar for `act_sim`)."""

@@ -102,6 +102,10 @@ class Trainer:
             )
         else:
             raise ValueError(f"task.lane={cfg.task.lane!r} must be 'real' (sensors + perception) or 'fast' (perception-error model)")
+        if cfg.task.shield:
+            from services.policy.shield import ShieldConfig
+
+            self.collector.shield = ShieldConfig.from_scenario(self.scenario)  # the scenario's, as `python -m services.policy` builds it
         spec = self.collector.feature_spec
         crop = self.collector.crop_cells
         self.agent_cfg = AgentConfig(feature_dims=dict(spec.dims), feature_spec=spec.id, crop_size=crop, **agent_overrides)

@@ -21,7 +21,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
@@ -29,7 +29,7 @@ import numpy as np
 from protocol.actions import HEADINGS_RAD, N_ACTIONS
 from protocol.messages import Action, ActionFlag, Command, EntityFrame, StreamFlag
 from services.policy.onnx_runtime import frames_to_arrays
-from services.policy.shield import ShieldConfig, in_contact, plan_slack, quay_margins, shield_decide, shield_margins
+from services.policy.shield import ShieldConfig, shield_batch
 
 if TYPE_CHECKING:
     from services.policy.bundle import LoadedBundle
@@ -267,11 +267,7 @@ class Decider:
                 cfg = self.cfg.shield
                 sb = batch if learned == idx.tolist() else frames_to_arrays([frames[i] for i in idx])
                 own_xy = np.array([frames[i].nav[:2] for i in idx], np.float64)
-                contact, normal = in_contact(sb["kinematics"], sb["mask"], cfg)
-                quay = quay_margins(sb["kinematics"], own_xy, cfg)
-                escape_quay = quay_margins(sb["kinematics"], own_xy, replace(cfg, horizon_s=cfg.escape_horizon_s)) if contact.any() else None
-                plan = plan_slack(sb["kinematics"], sb["mask"], own_xy, cfg) if cfg.lookahead_s > 0 else None
-                d = shield_decide(sel, shield_margins(sb["kinematics"], sb["mask"], cfg), quay, contact, normal, cfg, escape_quay, plan)
+                d = shield_batch(sel, sb["kinematics"], sb["mask"], own_xy, cfg)
                 chosen = d.actions_B
                 flags[idx] |= d.flags_B
                 vetoed_bits[idx] = d.vetoed_B

@@ -324,3 +324,14 @@ def shield_decide(
     vetoed = (~safe).astype(np.int64) @ (1 << np.arange(N_ACTIONS, dtype=np.int64))
     margin = np.minimum(margins_BA[rows, chosen], quay_BA[rows, chosen]) if B else np.zeros(0)
     return ShieldDecision(actions_B=chosen.astype(np.int64), flags_B=flags, vetoed_B=vetoed, margin_B=margin)
+
+
+def shield_batch(scores_BA: np.ndarray, kin_BTK: np.ndarray, valid_BT: np.ndarray, own_xy_B2: np.ndarray, cfg: ShieldConfig) -> ShieldDecision:
+    """The shield's decision for B frames from their arrays: what a deployed vessel's Decider runs, and what the
+    training collectors run with `task.shield` (one definition: margins, quays, contact escape, two-step plans)."""
+    contact, normal = in_contact(kin_BTK, valid_BT, cfg)
+    quay = quay_margins(kin_BTK, own_xy_B2, cfg)
+    escape_quay = quay_margins(kin_BTK, own_xy_B2, replace(cfg, horizon_s=cfg.escape_horizon_s)) if contact.any() else None
+    plan = plan_slack(kin_BTK, valid_BT, own_xy_B2, cfg) if cfg.lookahead_s > 0 else None
+    return shield_decide(scores_BA, shield_margins(kin_BTK, valid_BT, cfg), quay, contact, normal, cfg, escape_quay, plan)
+
