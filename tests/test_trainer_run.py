@@ -202,3 +202,21 @@ def test_preloaded_baseline_recordings_count_as_demonstrations(tmp_path, encoder
     other = Trainer(tiny_config(), tmp_path / "other", encoders=encoders)
     rep = other.preload([ref.out / "shards"])
     assert rep.records == 12 and int(other.replay.cols["demo"][: len(other.replay)].sum()) == 12
+
+
+def test_the_published_network_is_the_best_validation_snapshot(tmp_path, encoders):
+    t = Trainer(tiny_config("experiment.select_every=12", "experiment.select_episodes=2"), tmp_path / "run", encoders=encoders)
+    t.train()
+    rows = t.selections
+    assert [r["env_steps"] for r in rows] == [12, 24, 36]  # after every round once learning runs; the last is the final network
+    best = max(rows, key=lambda r: r["score"])
+    assert t.best_snapshot["row"] == best
+    published = t.published_agent().state_dict()
+    assert all(torch.equal(published[k], v) for k, v in t.best_snapshot["weights"].items())
+    if best is not rows[-1]:
+        assert any(not torch.equal(published[k], v) for k, v in t.learner.agent.state_dict().items())
+    assert t.summary()["published"] == {"best validation snapshot": best}
+    # a checkpoint carries the selections: a resumed run publishes the same snapshot
+    t.save_checkpoint()
+    again = Trainer(tiny_config("experiment.select_every=12", "experiment.select_episodes=2"), tmp_path / "run", encoders=encoders)
+    assert again.resume() and again.selections == rows and again.best_snapshot["row"] == best

@@ -115,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
         from services.policy.bundle import Registry
 
         ref = Registry(cfg.experiment.registry).publish(
-            trainer.learner.agent, cfg.experiment.bundle_name, provenance=trainer.summary(), eval_card=card
+            trainer.published_agent(), cfg.experiment.bundle_name, provenance=trainer.summary(), eval_card=card
         )
         save_json(out / "bundle.json", {"bundle": ref, "registry": cfg.experiment.registry})
         print(f"train: published {ref} in {cfg.experiment.registry}", file=sys.stderr)
@@ -130,7 +130,7 @@ def evaluation_card(trainer) -> dict:
 
     ex = trainer.cfg.experiment
     seeds = list(range(ex.eval_seed, ex.eval_seed + ex.eval_episodes))
-    agent = trainer.learner.agent.eval()
+    agent = trainer.published_agent().eval()  # the card describes what is published
     t0 = time.perf_counter()
     rows = run_episodes(greedy_actions(agent), trainer.scenario, seeds, trainer.collector.perception.encoders) if seeds else []
     return {

@@ -136,6 +136,15 @@ class ExperimentConfig:
     """Run the learner in its own process (Ape-X): collection and updates overlap on two cores; not bit-reproducible."""
     weights_every: int = 20
     """Learner-process updates between the agent weights it ships to the acting copy (~2 s of learning)."""
+    select_every: int = 0
+    """Environment steps between greedy validation evaluations of the learning agent; the best snapshot (and the final
+    network, evaluated too) is what gets published. 0: off, the last network is published."""
+    select_episodes: int = 3
+    """Greedy episodes per validation evaluation, through the real pipeline (sim sensors -> perception)."""
+    select_seed: int = 900
+    """First validation seed: below the held-out 1000..., apart from the training rounds' seeds (>= 2**20)."""
+    select_collision_cost: float = 0.01
+    """A snapshot's score is mean coverage minus this per mean collision (0.01: a collision costs one point)."""
 
 
 RECIPES: dict[str, list[str]] = {

@@ -32,6 +32,7 @@ exactly the run that was never interrupted (tested).
 
 from __future__ import annotations
 
+import copy
 import json
 import time
 from pathlib import Path
@@ -133,6 +134,11 @@ class Trainer:
         self.agreement: list[float] = []
         self.episodes: list[dict] = []
         self.wall_s = 0.0
+        self.selections: list[dict] = []
+        """Validation evaluations (`experiment.select_every`): env_steps, updates, coverage, collisions, score."""
+        self.best_snapshot: dict | None = None
+        """The best-scoring evaluation's agent weights (CPU copies) and its row of `selections`."""
+        self._last_select = 0
         cfg.save(self.out / "config.json")
 
     # ------------------------------------------------------------------ the loop
@@ -204,6 +210,8 @@ class Trainer:
                 self.in_round = False
                 self.round += 1
                 self.wall_s = time.perf_counter() - t0
+                if ex.select_every and not self.round_is_demo and self.env_steps - self._last_select >= ex.select_every:
+                    self.select_snapshot()
                 if self.env_steps - last_ckpt >= ex.checkpoint_every or stop_after_rounds == self.round:
                     self.save_checkpoint()
                     last_ckpt = self.env_steps
@@ -211,6 +219,39 @@ class Trainer:
                     return
         self.wall_s = time.perf_counter() - t0
         self.collector.close()
+        if ex.select_every and (not self.selections or self.selections[-1]["env_steps"] != self.env_steps):
+            self.select_snapshot()  # the final network is a candidate too
+
+    def select_snapshot(self) -> dict:
+        """Evaluate the agent greedily on the validation seeds through the real pipeline; keep it if it scores best."""
+        from services.mixer_trainer.evaluation import greedy_actions, run_episodes
+
+        ex = self.cfg.experiment
+        if self.remote is not None:
+            self._drain(self.remote)
+        seeds = list(range(ex.select_seed, ex.select_seed + ex.select_episodes))
+        agent = self.learner.agent.eval()
+        rows = run_episodes(greedy_actions(agent), self.scenario, seeds, self.collector.perception.encoders)
+        cov = float(np.mean([r["coverage_rate"] for r in rows]))
+        col = float(np.mean([r["collisions"] for r in rows]))
+        row = {"env_steps": self.env_steps, "updates": self.learner.updates, "coverage": cov, "collisions": col,
+               "score": cov - ex.select_collision_cost * col}  # fmt: skip
+        self.selections.append(row)
+        self._last_select = self.env_steps
+        if self.best_snapshot is None or row["score"] > self.best_snapshot["row"]["score"]:
+            self.best_snapshot = {"row": row, "weights": {k: v.detach().clone() for k, v in agent.state_dict().items()}}
+        if self.logger is not None:
+            for k in ("coverage", "collisions", "score"):
+                self.logger.scalar(f"select/{k}", row[k], self.env_steps)
+        return row
+
+    def published_agent(self) -> torch.nn.Module:
+        """What `./fleet train` publishes: the best validation snapshot with `experiment.select_every`, else the last network."""
+        if self.best_snapshot is None:
+            return self.learner.agent
+        agent = copy.deepcopy(self.learner.agent)
+        agent.load_state_dict(self.best_snapshot["weights"])
+        return agent.eval()
 
     def _pretrain(self, progress=None) -> None:
         """`pretrain_updates` updates on the demonstrations alone (all the replay holds now), once."""
@@ -292,6 +333,9 @@ class Trainer:
             "shard_index": self.collector.shard_index,
             "episode_id": self.collector.episode_id,
             "shards": self.cfg.task.shards,
+            "selections": list(self.selections),
+            "best_snapshot": self.best_snapshot,
+            "last_select": self._last_select,
         }
         if not self.cfg.task.shards:
             self.replay.save_columns(self.out / "replay_columns.npz")
@@ -317,6 +361,8 @@ class Trainer:
         self.history, self.episodes = list(state["history"]), list(state["episodes"])
         self.agreement, self.pretrained = list(state.get("agreement", [])), bool(state.get("pretrained", False))
         self.collector.shard_index, self.collector.episode_id = state["shard_index"], state["episode_id"]
+        self.selections, self.best_snapshot = list(state.get("selections", [])), state.get("best_snapshot")
+        self._last_select = int(state.get("last_select", 0))
         self._rebuild_replay(state)
         self.replay.load_state_dict(state["replay"])
         return True
@@ -379,6 +425,8 @@ class Trainer:
             "episodes": len(self.episodes),
             "wall_s": round(self.wall_s, 1),
             "config": self.cfg.to_dict(),
+            "selections": list(self.selections),
+            "published": "last network" if self.best_snapshot is None else {"best validation snapshot": self.best_snapshot["row"]},
         }
 
 
