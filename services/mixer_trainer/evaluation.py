@@ -122,7 +122,8 @@ def markdown_table(name: str, summary: dict[str, dict[str, float]], n_episodes: 
     lines = [f"| {name} ({n_episodes} episodes) | mean ± std |", "|---|---|"]
     for m, s in summary.items():
         scale, unit = (100.0, " %") if m in ("coverage_rate", "reached_90") else (1.0, "")
-        over = f" (the {s['n']} episodes that reached 90 %)" if s.get("n", n_episodes) < n_episodes else ""
+        k = s.get("n", n_episodes)
+        over = f" (the {k} episode{'s' if k != 1 else ''} that reached 90 %)" if k < n_episodes else ""
         lines.append(f"| {m} | {s['mean'] * scale:.3g} ± {s['std'] * scale:.2g}{unit}{over} |")
     return "\n".join(lines)
 
