@@ -46,7 +46,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from protocol.messages import N_KIN, N_TOKENS, NAV_COLUMNS, EntityFrame, TokenType  # noqa: E402
+from protocol.messages import GLOBAL_CHANNELS, GLOBAL_SIZE, N_KIN, N_TOKENS, NAV_COLUMNS, EntityFrame, TokenType  # noqa: E402
 from services.policy.bundle import BundleError, LoadedBundle, Registry  # noqa: E402
 from services.policy.decide import Decider, LearnedPolicy  # noqa: E402
 from services.policy.model import VARIANTS, AgentConfig, build_agent, count_parameters, frames_to_batch  # noqa: E402
@@ -137,6 +137,7 @@ def synthetic_frames(n: int, dims: dict[str, int], spec: str, seed: int = 0) -> 
                 nav=nav,
                 coverage_crop=rng.choice([0.0, 1.0, -1.0], p=[0.5, 0.4, 0.1], size=(16, 16)).astype(np.float32),
                 stream_stamps_s=np.full(4, 2.0 * i),
+                coverage_global=rng.random((GLOBAL_CHANNELS, GLOBAL_SIZE, GLOBAL_SIZE)).astype(np.float32),
             )
         )
     return frames

@@ -12,6 +12,8 @@ import numpy as np
 
 from protocol.codec import encode
 from protocol.messages import (
+    GLOBAL_CHANNELS,
+    GLOBAL_SIZE,
     N_KIN,
     N_TOKENS,
     NAV_COLUMNS,
@@ -45,7 +47,7 @@ def typical_messages() -> dict[str, object]:
     ef = dict(
         features=_z(f), kinematics=_z(N_TOKENS, N_KIN), mask=_z(N_TOKENS, dtype=bool),
         types=_z(N_TOKENS, dtype=np.uint8), nav=_z(len(NAV_COLUMNS)), coverage_crop=_z(TYPICAL_CROP, TYPICAL_CROP),
-        stream_stamps_s=_z(4, dtype=np.float64),
+        stream_stamps_s=_z(4, dtype=np.float64), coverage_global=_z(GLOBAL_CHANNELS, GLOBAL_SIZE, GLOBAL_SIZE),
     )
     return {
         "nav": Nav(usv=0, seq=0, stamp_s=0.0, x=0, y=0, heading=0, speed=0, vx=0, vy=0, energy=0, gps_valid=True),
@@ -66,6 +68,7 @@ def typical_messages() -> dict[str, object]:
             obs_mask=_z(n, N_TOKENS, dtype=bool), obs_flags=_z(n, dtype=np.uint16), obs_crop=_z(n, TYPICAL_CROP, TYPICAL_CROP),
             state=_z(200), next_features=_z(n, f), next_kinematics=_z(n, N_TOKENS, N_KIN), next_mask=_z(n, N_TOKENS, dtype=bool),
             next_flags=_z(n, dtype=np.uint16), next_crop=_z(n, TYPICAL_CROP, TYPICAL_CROP), next_state=_z(200),
+            obs_global=_z(n, GLOBAL_CHANNELS, GLOBAL_SIZE, GLOBAL_SIZE), next_global=_z(n, GLOBAL_CHANNELS, GLOBAL_SIZE, GLOBAL_SIZE),
         ),
     }
 

@@ -21,6 +21,10 @@ N_TOKENS = 16
 MAX_TEAMMATES = 5
 MAX_OBSTACLES = 10
 ENTITY_RANGE_M = 30.0
+GLOBAL_SIZE = 24
+"""Blocks per side of an entity frame's `coverage_global` (the whole harbour in view from anywhere in it)."""
+GLOBAL_CHANNELS = 2
+"""Channels of `coverage_global`: believed-uncovered share, in-harbour share of each block."""
 
 KINEMATICS_COLUMNS: tuple[str, ...] = ("rel_x", "rel_y", "rel_vx", "rel_vy", "radius", "type", "confidence")
 """Raw per-token kinematics the policy's graph needs: relative to Self, metres and m/s."""
@@ -182,7 +186,7 @@ class Action:
     """Bit k set: the safety shield found action k unsafe (v2)."""
 
 
-@message(type_id=11, version=1, name="entity_frame")
+@message(type_id=11, version=2, name="entity_frame")
 class EntityFrame:
     """Perception's output for one vessel and decision: 16 tokens, features, kinematics, mask.
 
@@ -190,8 +194,10 @@ class EntityFrame:
     spec as [vision | sonar | state]; teammates and obstacles are described by `kinematics`;
     `kinematics` (16, 7) per `KINEMATICS_COLUMNS`; `mask` True for valid tokens;
     `types` per `TokenType`; `nav` per `NAV_COLUMNS`; `coverage_crop` the egocentric crop of
-    the vessel's own coverage belief (1 = believed covered); `stream_stamps_s` the sim time of
-    the nav, camera, sonar, radar sample used (NaN when none).
+    the vessel's own coverage belief (1 = believed covered); `coverage_global` (v2) the same
+    belief over the whole harbour, coarse and centred on the vessel (`GLOBAL_CHANNELS` ×
+    `GLOBAL_SIZE`², `services.perception.entities.global_views`); `stream_stamps_s` the sim time
+    of the nav, camera, sonar, radar sample used (NaN when none).
     """
 
     usv: int = wire("u16")
@@ -206,6 +212,7 @@ class EntityFrame:
     nav: np.ndarray = wire(Array("float32", (len(NAV_COLUMNS),)))
     coverage_crop: np.ndarray = wire(Array("float32", (None, None)))
     stream_stamps_s: np.ndarray = wire(Array("float64", (4,)))
+    coverage_global: np.ndarray = wire(Array("float32", (None, None, None)))
 
 
 @message(type_id=12, version=1, name="shore_command")
@@ -218,7 +225,7 @@ class ShoreCommand:
     command: int = wire("u8")
 
 
-@message(type_id=13, version=1, name="transition")
+@message(type_id=13, version=2, name="transition")
 class TransitionRecord:
     """One multi-agent transition for the centralised trainer (N agents, stacked entity frames).
 
@@ -246,6 +253,8 @@ class TransitionRecord:
     next_flags: np.ndarray = wire(Array("uint16", (None,)))
     next_crop: np.ndarray = wire(Array("float32", (None, None, None)))
     next_state: np.ndarray = wire(Array("float32", (None,)))
+    obs_global: np.ndarray = wire(Array("float32", (None, None, None, None)))
+    next_global: np.ndarray = wire(Array("float32", (None, None, None, None)))
 
 
 ALL_MESSAGES: tuple[type, ...] = (Nav, Camera, Sonar, Radar, Truth, Clock, Action, EntityFrame, ShoreCommand, TransitionRecord)

@@ -47,6 +47,7 @@ def make_frame(
         nav=nav,
         coverage_crop=crop if crop is not None else np.zeros((16, 16), np.float32),
         stream_stamps_s=np.full(4, 2.0 * seq),
+        coverage_global=np.zeros((2, 24, 24), np.float32),
     )
 
 

@@ -65,7 +65,7 @@ def _frame(usv: int, nav: np.ndarray, kin: np.ndarray, mask: np.ndarray) -> Enti
     return EntityFrame(
         usv=usv, seq=0, stamp_s=0.0, feature_spec="test", flags=0, features=np.zeros(4, np.float32),
         kinematics=k, mask=m, types=t, nav=nav.astype(np.float32), coverage_crop=np.zeros((16, 16), np.float32),
-        stream_stamps_s=np.zeros(4),
+        stream_stamps_s=np.zeros(4), coverage_global=np.zeros((2, 24, 24), np.float32),
     )
 
 

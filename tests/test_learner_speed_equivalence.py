@@ -31,7 +31,7 @@ CASES: dict[str, dict] = {
 """Agent × mixer × imitation-loss cases; each its own seed."""
 AGENT_FIELDS = {
     "feature_dims": {"vision": 4, "sonar": 2, "state": 2}, "crop_size": 8, "d_model": 8, "n_layers": 2, "n_heads": 2,
-    "ff_dim": 16, "kin_hidden": 8, "q_hidden": 8, "mlp_hidden": 8,
+    "ff_dim": 16, "kin_hidden": 8, "q_hidden": 8, "mlp_hidden": 8, "use_global": False,  # the reference predates the global view
 }
 """A small network keeps the reference file small (< 200 kB); the code paths are the full-size ones."""
 

@@ -116,7 +116,8 @@ def frame_with(rel_xy, types, heading_truth: float):
     n = len(rel)
     kin, mask, tok = build_entities(rel, np.zeros((n, 2)), np.full(n, 5.0), np.asarray(types, np.uint8), np.ones(n), np.zeros(2), 2.0)
     f = EntityFrame(usv=0, seq=1, stamp_s=0.0, feature_spec="enc-test", flags=0, features=np.zeros(4, np.float32), kinematics=kin, mask=mask, types=tok,
-                    nav=np.zeros(len(NAV_COLUMNS), np.float32), coverage_crop=np.zeros((16, 16), np.float32), stream_stamps_s=np.zeros(4))
+                    nav=np.zeros(len(NAV_COLUMNS), np.float32), coverage_crop=np.zeros((16, 16), np.float32), stream_stamps_s=np.zeros(4),
+                    coverage_global=np.zeros((2, 24, 24), np.float32))
     usv = np.array([[100.0, 100.0, heading_truth, 2.5, 0.0, 2.5, 0.0]], np.float32)
     obstacles = np.array([[100.0, 80.0, 5.0, 0.0, 0.0, 1.0], [100.0, 120.0, 5.0, 0.0, 0.0, 1.0]], np.float32)  # 20 m astern, 20 m ahead
     truth = Truth(step=0, stamp_s=0.0, scenario="t", seed=0, usv=usv, obstacles=obstacles, coverage=np.zeros((2, 2), np.uint8), collisions=np.zeros(1, np.uint32), coverage_rate=0.0)

@@ -16,7 +16,8 @@ from tests.policy_frames import DIMS, make_frame, random_frame
 
 def _ggt_params(cfg: AgentConfig, feature_width: int) -> int:
     d, ff, kh, qh, c = cfg.d_model, cfg.ff_dim, cfg.kin_hidden, cfg.q_hidden, cfg.crop_size
-    embed = (feature_width * d + d) + (c * c * d + d) + (7 * kh + kh + kh * d + d) + 5 * d
+    glob = (cfg.global_channels * cfg.global_size**2 * 2 * kh + 2 * kh) + (2 * kh * d + d) if cfg.use_global else 0
+    embed = (feature_width * d + d) + (c * c * d + d) + (7 * kh + kh + kh * d + d) + 5 * d + glob
     block = 2 * d + (3 * d * d + 3 * d) + (d * d + d) + 2 * d + (d * ff + ff + ff * d + d)
     head = 2 * d + (d * qh + qh) + (qh * 9 + 9)
     return embed + cfg.n_layers * block + 2 * d + head
@@ -25,7 +26,8 @@ def _ggt_params(cfg: AgentConfig, feature_width: int) -> int:
 def test_parameter_counts_of_every_variant_at_default_widths():
     cfg = AgentConfig()
     counts = {v: count_parameters(build_agent(v, cfg)) for v in VARIANTS}
-    assert counts["ggt"] == _ggt_params(cfg, 224) == 619_273
+    assert counts["ggt"] == _ggt_params(cfg, 224) == 783_369
+    assert _ggt_params(dataclasses.replace(cfg, use_global=False), 224) == 619_273 == count_parameters(build_agent("ggt", dataclasses.replace(cfg, use_global=False)))
     assert counts["transformer"] == counts["ggt"]  # same network, only the mask differs
     assert 0.55e6 <= counts["mlp"] <= 0.65e6  # paper: QMIX agent ≈0.6 M
     d = cfg.d_model

@@ -185,9 +185,9 @@ def test_entity_frame_arrays_are_raw_buffers_not_lists():
         usv=3, seq=9, stamp_s=18.0, feature_spec="fs-abc", flags=0,
         features=np.arange(288, dtype=np.float32), kinematics=np.zeros((16, 7), np.float32),
         mask=np.ones(16, bool), types=np.zeros(16, np.uint8), nav=np.zeros(7, np.float32),
-        coverage_crop=np.zeros((16, 16), np.float32), stream_stamps_s=np.zeros(4),
+        coverage_crop=np.zeros((16, 16), np.float32), stream_stamps_s=np.zeros(4), coverage_global=np.zeros((2, 24, 24), np.float32),
     )
     frame = encode(ef)
     # Header + scalars + arrays: the payload is within a few dozen bytes of the raw data size.
-    raw = 288 * 4 + 16 * 7 * 4 + 16 + 16 + 7 * 4 + 256 * 4 + 4 * 8
+    raw = 288 * 4 + 16 * 7 * 4 + 16 + 16 + 7 * 4 + 256 * 4 + 4 * 8 + 2 * 24 * 24 * 4
     assert raw < len(frame) < raw + 120

@@ -22,6 +22,7 @@ def sample_cols(b: int = 5, seed: int = 0) -> dict[str, np.ndarray]:
     for name, (s, dtype) in shape.columns().items():
         cols[name] = rng.random((b, *s)) > 0.3 if dtype == np.bool_ else rng.normal(size=(b, *s)).astype(dtype)
     cols["actions"] = rng.integers(0, 9, (b, N)).astype(np.uint8)
+    cols["proposed"] = cols["actions"].copy()  # nothing vetoed
     cols["discount"] = np.array([0.9, 0.0, 0.81, 0.9, 0.5], np.float32)[:b]
     return cols
 
@@ -159,6 +160,35 @@ def test_demo_rows_teach_the_greedy_policy_the_demonstrators_actions():
     off = Learner(AlgorithmConfig(mixer="qmix", demo_weight=0.0), "mlp", AGENT_CFG, N, S)
     cols["demo"][:] = True
     assert off.update(cols, w)["margin_loss"] == 0.0
+
+
+def test_shield_veto_term_pushes_a_vetoed_action_below_the_one_the_shield_took():
+    from services.mixer_trainer.learner import shield_veto_loss
+
+    q = torch.zeros(1, 9)
+    q[0, 4] = 1.0  # the vetoed action 4 leads the taken action 0 by 1.0: loss 1.0 + 0.8
+    assert float(shield_veto_loss(q, torch.tensor([4]), torch.tensor([0]), 0.8)) == pytest.approx(1.8)
+    q[0, 0] = 2.0  # the taken one leads by 1.0 > margin
+    assert float(shield_veto_loss(q, torch.tensor([4]), torch.tensor([0]), 0.8)) == 0.0
+
+    torch.manual_seed(0)
+    learner = Learner(AlgorithmConfig(mixer="qmix", lr=3e-3), "mlp", AGENT_CFG, N, S)
+    cols = sample_cols(b=5, seed=9)
+    cols["proposed"] = ((cols["actions"].astype(int) + 3) % 9).astype(np.uint8)
+    cols["proposed"][3:] = cols["actions"][3:]  # rows 3, 4: nothing vetoed
+    w = np.ones(5, np.float32)
+    b = agent_batch(cols)
+    pick = lambda q, a: q.view(5, N, -1).gather(-1, torch.as_tensor(a.astype(np.int64)).unsqueeze(-1)).squeeze(-1)  # noqa: E731
+    out = learner.update(cols, w)
+    assert out["vetoed_share"] == pytest.approx(9 / 15) and out["veto_loss"] > 0
+    for _ in range(150):
+        out = learner.update(cols, w)
+    with torch.no_grad():
+        q = learner.agent(b)
+    gap = (pick(q, cols["actions"]) - pick(q, cols["proposed"]))[:3]
+    assert bool((gap > 0.5).all()) and out["veto_loss"] < 0.1  # the greedy choice left the vetoed actions
+    off = Learner(AlgorithmConfig(mixer="qmix", veto_weight=0.0), "mlp", AGENT_CFG, N, S)
+    assert off.update(cols, w)["veto_loss"] == 0.0
 
 
 def test_named_recipe_applies_before_explicit_overrides():

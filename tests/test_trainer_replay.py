@@ -82,8 +82,8 @@ def test_replay_over_the_ram_budget_goes_to_memmap(tmp_path):
 
 def test_bytes_per_transition_counts_every_column():
     shape = TransitionShape(n_agents=8, feature_dim=288, state_dim=100)
-    per_frame = 8 * (288 * 4 + 16 * 7 * 4 + 16 + 16 * 16 * 2) + 100 * 4
-    assert shape.bytes_per_transition == 2 * per_frame + 8 + 4 + 4 + 1
+    per_frame = 8 * (288 * 4 + 16 * 7 * 4 + 16 + 16 * 16 * 2 + 2 * 24 * 24 * 2) + 100 * 4  # ... crop f16, global view f16
+    assert shape.bytes_per_transition == 2 * per_frame + 8 + 8 + 4 + 4 + 1  # actions, proposed, reward, discount, demo
 
 
 def episode_steps(rewards, done_at=None, truncated_at=None):
@@ -115,6 +115,21 @@ def test_n_step_returns_on_a_constructed_episode():
     assert tr["features"][:, 0, 0].tolist() == [0, 1, 2, 3, 4]
     assert tr["next_features"][:, 0, 0].tolist() == [3, 4, 5, 5, 5]
     assert tr["actions"][:, 0].tolist() == [0, 1, 2, 3, 4]
+    assert tr["proposed"].tolist() == tr["actions"].tolist()  # steps without the column: nothing vetoed
+
+
+def test_the_action_chosen_before_the_shield_rides_with_the_first_step():
+    acc = NStepAccumulator(n_envs=1, n_step=2, gamma=0.5)
+    steps = episode_steps([1.0, 1.0, 1.0], done_at=2)
+    for t, s in enumerate(steps):
+        s["proposed"] = np.full((1, 2), 7 if t == 1 else t, np.uint8)  # step 1's choice was vetoed (7 → 1)
+    got = [acc.push(s) for s in steps]
+    tr = {k: np.concatenate([g[k] for g in got if g]) for k in got[-1]}
+    assert tr["actions"][:, 0].tolist() == [0, 1, 2] and tr["proposed"][:, 0].tolist() == [0, 7, 2]
+    replay = ReplayBuffer(SHAPE, capacity=8)
+    without = {k: v for k, v in tr.items() if k != "proposed"}
+    slots = replay.add(without)
+    np.testing.assert_array_equal(replay.cols["proposed"][slots], tr["actions"])  # a batch without it: nothing vetoed
 
 
 def test_truncated_episode_bootstraps_from_its_last_frame():

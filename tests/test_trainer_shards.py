@@ -41,6 +41,7 @@ def make_record(i: int, n: int = 3, f: int = 8, s: int = 5) -> TransitionRecord:
         next_kinematics=rng.normal(size=(n, N_TOKENS, N_KIN)).astype(np.float32),
         next_mask=rng.random((n, N_TOKENS)) > 0.5, next_flags=np.ones(n, np.uint16),
         next_crop=rng.random((n, 4, 4)).astype(np.float32), next_state=rng.normal(size=s).astype(np.float32),
+        obs_global=rng.random((n, 2, 3, 3)).astype(np.float32), next_global=rng.random((n, 2, 3, 3)).astype(np.float32),
     )
 
 
@@ -141,21 +142,22 @@ def _as_version(frame: bytes, version: int) -> bytes:
 
 
 def test_unknown_schema_version_is_skipped_and_counted(tmp_path, caplog):
+    now, later = TransitionRecord.VERSION, TransitionRecord.VERSION + 1
     v1 = [encode(make_record(i)) for i in range(5)]
-    v2 = [_as_version(encode(make_record(i)), 2) for i in range(5, 9)]
-    _raw_shard(tmp_path / "v.mcap", [(SCHEMA_NAME, 2, MESSAGE_ENCODING, v2), (SCHEMA_NAME, 1, MESSAGE_ENCODING, v1)])
+    v2 = [_as_version(encode(make_record(i)), later) for i in range(5, 9)]
+    _raw_shard(tmp_path / "v.mcap", [(SCHEMA_NAME, later, MESSAGE_ENCODING, v2), (SCHEMA_NAME, now, MESSAGE_ENCODING, v1)])
     report = ShardReport()
     with caplog.at_level(logging.WARNING):
         got = list(read_shard(tmp_path / "v.mcap", report))
     assert got == [make_record(i) for i in range(5)]
     assert report.unknown_version == 4
-    assert "schema version 2" in caplog.text
+    assert f"schema version {later}" in caplog.text
 
 
-def test_frame_of_unknown_version_inside_a_v1_channel_is_skipped(tmp_path):
+def test_frame_of_unknown_version_inside_a_current_channel_is_skipped(tmp_path):
     frames = [encode(make_record(i)) for i in range(4)]
     frames[2] = _as_version(frames[2], 7)
-    _raw_shard(tmp_path / "v.mcap", [(SCHEMA_NAME, 1, MESSAGE_ENCODING, frames)])
+    _raw_shard(tmp_path / "v.mcap", [(SCHEMA_NAME, TransitionRecord.VERSION, MESSAGE_ENCODING, frames)])
     report = ShardReport()
     got = list(read_shard(tmp_path / "v.mcap", report))
     assert steps(got) == steps(make_record(i) for i in (0, 1, 3))
@@ -194,7 +196,7 @@ def test_foreign_channel_is_skipped_and_json_channel_is_read(tmp_path):
     json_frames = [json.dumps(to_json(make_record(i))).encode() for i in range(3)]
     _raw_shard(
         tmp_path / "m.mcap",
-        [("foxglove.LocationFix", 1, "json", [b"{}", b"{}"]), (SCHEMA_NAME, 1, "json", json_frames)],
+        [("foxglove.LocationFix", 1, "json", [b"{}", b"{}"]), (SCHEMA_NAME, TransitionRecord.VERSION, "json", json_frames)],
     )
     report = ShardReport()
     got = list(read_shards([tmp_path], report))
@@ -204,7 +206,7 @@ def test_foreign_channel_is_skipped_and_json_channel_is_read(tmp_path):
 
 def test_a_shard_record_fills_exactly_the_replays_columns(tmp_path):
     write_shard(tmp_path / "a.mcap", n=10)
-    shape = TransitionShape(n_agents=3, feature_dim=8, state_dim=5, crop_size=4)
+    shape = TransitionShape(n_agents=3, feature_dim=8, state_dim=5, crop_size=4, global_size=3)
     buf, acc = ReplayBuffer(shape, capacity=10), NStepAccumulator(n_envs=1, n_step=3, gamma=0.9)
     for rec in read_shard(tmp_path / "a.mcap"):
         rows = acc.push(record_to_step(rec))

@@ -116,13 +116,14 @@ class Collector:
         if actions_EN is None:
             q = self._q_values(q_fn, obs)
             actions_EN = epsilon_greedy(q, epsilon, rng).reshape(self.n_envs, self.n_agents)
+        proposed_EN = actions_EN
         if self.shield is not None:
             actions_EN = self.shielded(actions_EN, q)
         res = self.sim.step(actions_EN.astype(np.int64))
         nxt = self._observe()
         live = self.live_E.copy()
         demo_E = np.full(self.n_envs, is_demo_bundle(self.bundle_tag))
-        tr = step_columns(obs, nxt, actions_EN, res.reward_B, res.done_B, res.truncated_B, demo_E)
+        tr = step_columns(obs, nxt, actions_EN, res.reward_B, res.done_B, res.truncated_B, demo_E, proposed_EN)
         self.returns_E += np.where(live, res.reward_B, 0.0)
         if self.shard_dir is not None:
             self._write_shards(obs, nxt, tr, live)

@@ -67,6 +67,12 @@ class AlgorithmConfig:
     """Temperature of the `ce` term: Q_i / T are the logits (T in Q units)."""
     pretrain_updates: int = 0
     """Updates on the demonstrations alone (TD + margin) after the demo phase, before ε-greedy collection."""
+    veto_weight: float = 1.0
+    """With `task.shield`: λ of the veto term, mean over the agents whose chosen action the shield replaced of
+    max(0, Q_i(o, a_chosen) − Q_i(o, a_taken) + veto_margin): the replay holds only actions the shield let
+    through, so without it nothing ever lowers the Q-value of an unsafe action; 0 turns it off."""
+    veto_margin: float = 0.8
+    """How far below the action the shield took a vetoed action's Q-value must lie (as `demo_margin`)."""
 
 
 @dataclass

@@ -74,6 +74,7 @@ class FastCollector(Collector):
         self._frame = f
         return {
             "features": f["features"], "kinematics": f["kinematics"], "mask": f["mask"], "crop": f["crop"], "flags": f["flags"],
+            "global": f["global"],
             "state": self.sim.global_state(),
         }
 

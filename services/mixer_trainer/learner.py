@@ -35,7 +35,7 @@ from torch.nn import functional as F
 
 from services.mixer_trainer.config import AlgorithmConfig
 from services.mixer_trainer.mixers import build_mixer
-from services.mixer_trainer.transitions import NEXT, OPTIONAL_COLUMNS
+from services.mixer_trainer.transitions import NEXT, OPTIONAL_COLUMNS, proposed_of
 from services.policy.model import AgentConfig, AttentionAgent, batch_from_arrays, build_agent
 
 QFunction = Callable[[dict[str, torch.Tensor]], torch.Tensor]
@@ -50,11 +50,13 @@ def agent_batch(cols: dict[str, np.ndarray], prefix: str = "") -> dict[str, torc
     """The agent's input dict for every agent of B transitions (or E worlds): leading dim B·N; `prefix=NEXT`: next frames."""
     feats = cols[prefix + "features"]
     b, n = feats.shape[:2]
+    glob = cols.get(prefix + "global")
     return batch_from_arrays(
         feats.reshape(b * n, -1),
         cols[prefix + "kinematics"].reshape(b * n, *cols[prefix + "kinematics"].shape[2:]),
         cols[prefix + "mask"].reshape(b * n, -1),
         cols[prefix + "crop"].astype(np.float32).reshape(b * n, *cols[prefix + "crop"].shape[2:]),
+        None if glob is None else glob.astype(np.float32).reshape(b * n, *glob.shape[2:]),
     )
 
 
@@ -173,6 +175,12 @@ class Learner:
             else:
                 margin_loss = large_margin_loss(q_BNA[demo_B], actions_BN[demo_B], cfg.demo_margin)
             loss = loss + cfg.demo_weight * margin_loss * demo_B.float().mean()
+        veto_loss = torch.zeros(())
+        proposed_BN = torch.as_tensor(proposed_of(cols).astype(np.int64))
+        vetoed_BN = proposed_BN != actions_BN
+        if cfg.veto_weight > 0 and bool(vetoed_BN.any()):
+            veto_loss = shield_veto_loss(q_BNA[vetoed_BN], proposed_BN[vetoed_BN], actions_BN[vetoed_BN], cfg.veto_margin)
+            loss = loss + cfg.veto_weight * veto_loss * vetoed_BN.float().mean()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = nn.utils.clip_grad_norm_(self._online_params(), cfg.grad_clip_norm)
@@ -182,6 +190,7 @@ class Learner:
         return {
             "td_loss": float(loss.detach()), "q_mean": float(q_mean), "grad_norm": float(grad_norm), "td_abs": td_abs.numpy(),
             "margin_loss": float(margin_loss.detach()), "demo_agreement": demo_agreement(q_BNA.detach(), actions_BN, demo_B),
+            "veto_loss": float(veto_loss.detach()), "vetoed_share": float(vetoed_BN.float().mean()),
         }
 
     @torch.no_grad()
@@ -323,6 +332,13 @@ def large_margin_loss(q_DNA: torch.Tensor, actions_DN: torch.Tensor, margin: flo
     bonus = torch.full_like(q_DNA, margin).scatter(-1, actions_DN.unsqueeze(-1), 0.0)
     q_demo = q_DNA.gather(-1, actions_DN.unsqueeze(-1)).squeeze(-1)
     return ((q_DNA + bonus).max(-1).values - q_demo).mean()
+
+
+def shield_veto_loss(q_VA: torch.Tensor, proposed_V: torch.Tensor, taken_V: torch.Tensor, margin: float) -> torch.Tensor:
+    """Mean over V vetoed agent-steps of max(0, Q(a_chosen) − Q(a_taken) + margin): the shield's choice must beat the vetoed one."""
+    q_vetoed = q_VA.gather(-1, proposed_V.unsqueeze(-1)).squeeze(-1)
+    q_taken = q_VA.gather(-1, taken_V.unsqueeze(-1)).squeeze(-1)
+    return F.relu(q_vetoed - q_taken + margin).mean()
 
 
 def demo_agreement(q_BNA: torch.Tensor, actions_BN: torch.Tensor, demo_B: torch.Tensor) -> float:

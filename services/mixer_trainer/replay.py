@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.mixer_trainer.transitions import OPTIONAL_COLUMNS, TransitionShape, next_side, pair
+from services.mixer_trainer.transitions import OPTIONAL_COLUMNS, TransitionShape, next_side, pair, proposed_of
 
 
 class SumTree:
@@ -103,7 +103,7 @@ class ReplayBuffer:
         m = len(batch["reward"]) if batch else 0
         if m == 0:
             return np.zeros(0, dtype=np.int64)
-        batch = {**{k: np.full(m, v) for k, v in OPTIONAL_COLUMNS.items()}, **batch}
+        batch = {**{k: np.full(m, v) for k, v in OPTIONAL_COLUMNS.items()}, "proposed": proposed_of(batch), **batch}
         missing = set(self.cols) - set(batch)
         if missing:
             raise ValueError(f"replay batch lacks columns {sorted(missing)}")
@@ -205,6 +205,7 @@ class NStepAccumulator:
         first = q[0]
         tr = pair(first, next_side(last))
         tr["actions"] = first["actions"]
+        tr["proposed"] = proposed_of(first)
         tr["reward"] = np.float32(ret)
         tr["discount"] = np.float32(disc)
         tr["demo"] = np.bool_(first.get("demo", OPTIONAL_COLUMNS["demo"]))

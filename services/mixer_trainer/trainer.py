@@ -289,6 +289,9 @@ class Trainer:
         if self.logger is not None and out.get("updates", self.learner.updates) % 50 == 0:
             self.logger.scalar("losses/q_values", out["q_mean"], self.env_steps)
             self.logger.scalar("losses/grad_norm", out["grad_norm"], self.env_steps)
+            if self.cfg.task.shield and "veto_loss" in out:
+                self.logger.scalar("losses/veto_loss", out["veto_loss"], self.env_steps)
+                self.logger.scalar("charts/vetoed_share", out["vetoed_share"], self.env_steps)
             if self.demonstrator is not None:
                 self.logger.scalar("losses/margin_loss", out["margin_loss"], self.env_steps)
                 if np.isfinite(self.recent_agreement()):

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol.messages import EntityFrame, TransitionRecord
+from protocol.messages import GLOBAL_CHANNELS, GLOBAL_SIZE, EntityFrame, TransitionRecord
 
 log = logging.getLogger("services.mixer_trainer.shards")  # the record readers' warnings keep the logger they had
 
@@ -50,6 +50,8 @@ FRAME: dict[str, FrameColumn] = {
     "mask": FrameColumn("obs_mask", ("n_agents", "n_tokens"), np.bool_, np.bool_, "mask"),
     # the replay's crop is f16: its values -1/0/1 are exact there, at half the bytes
     "crop": FrameColumn("obs_crop", ("n_agents", "crop_size", "crop_size"), np.float32, np.float16, "coverage_crop"),
+    # the global view's shares are multiples of 1/k² (k ≤ 15 here): f16 holds them to 3 digits
+    "global": FrameColumn("obs_global", ("n_agents", "global_channels", "global_size", "global_size"), np.float32, np.float16, "coverage_global"),
     "flags": FrameColumn("obs_flags", ("n_agents",), np.uint16, None, "flags"),
     "state": FrameColumn("state", ("state_dim",), np.float32, np.float32),
 }
@@ -57,17 +59,25 @@ FRAME: dict[str, FrameColumn] = {
 FRAME_COLUMNS: tuple[str, ...] = tuple(name for name, col in FRAME.items() if col.replay_dtype is not None)
 """Per side, the frame columns a step and the replay keep (all but `flags`)."""
 
-STEP_COLUMNS: dict[str, type] = {"actions": np.uint8, "reward": np.float32, "done": np.bool_, "truncated": np.bool_, "demo": np.bool_}
-"""A step's columns beside its frame pair: (E, N) actions, (E,) the rest."""
+STEP_COLUMNS: dict[str, type] = {
+    "actions": np.uint8, "proposed": np.uint8, "reward": np.float32, "done": np.bool_, "truncated": np.bool_, "demo": np.bool_,
+}
+"""A step's columns beside its frame pair: (E, N) actions (taken) and proposed (chosen before the shield), (E,) the rest."""
 REPLAY_COLUMNS: dict[str, tuple[tuple[str, ...], type]] = {
     "actions": (("n_agents",), np.uint8),
+    "proposed": (("n_agents",), np.uint8),
     "reward": ((), np.float32),
     "discount": ((), np.float32),
     "demo": ((), np.bool_),
 }
 """A replay row's columns beside its frame pair: shape (as `TransitionShape` fields) and dtype; `reward` is the n-step return, `discount` γ^k or 0."""
 OPTIONAL_COLUMNS = {"demo": False}
-"""Columns a step or a replay batch may leave out, and the value they then take."""
+"""Columns a step or a replay batch may leave out, and the value they then take (`proposed`: see `proposed_of`)."""
+
+
+def proposed_of(cols: dict[str, np.ndarray]) -> np.ndarray:
+    """The actions chosen before the shield; where a step, record or batch has none, the actions taken (nothing vetoed)."""
+    return cols["proposed"] if "proposed" in cols else cols["actions"]
 
 
 def is_demo_bundle(bundle: str) -> bool:
@@ -85,6 +95,8 @@ class TransitionShape:
     crop_size: int = 16
     n_tokens: int = 16
     n_kin: int = 7
+    global_channels: int = GLOBAL_CHANNELS
+    global_size: int = GLOBAL_SIZE
 
     def _shape(self, dims: tuple[str, ...]) -> tuple[int, ...]:
         return tuple(getattr(self, d) for d in dims)
@@ -129,11 +141,12 @@ def frames_to_arrays(frames: list[EntityFrame], state_ES: np.ndarray, n_envs: in
 
 def step_columns(
     obs: dict[str, np.ndarray], nxt: dict[str, np.ndarray], actions_EN: np.ndarray, reward_E: np.ndarray,
-    done_E: np.ndarray, truncated_E: np.ndarray, demo_E: np.ndarray,
+    done_E: np.ndarray, truncated_E: np.ndarray, demo_E: np.ndarray, proposed_EN: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
-    """E worlds' 1-step transitions, the input of `NStepAccumulator.push`."""
+    """E worlds' 1-step transitions, the input of `NStepAccumulator.push`; `proposed_EN` None: nothing was vetoed."""
     step = pair(obs, nxt)
-    given = {"actions": actions_EN, "reward": reward_E, "done": done_E, "truncated": truncated_E, "demo": demo_E}
+    proposed = actions_EN if proposed_EN is None else proposed_EN
+    given = {"actions": actions_EN, "proposed": proposed, "reward": reward_E, "done": done_E, "truncated": truncated_E, "demo": demo_E}
     step.update({name: np.asarray(given[name]).astype(dtype) for name, dtype in STEP_COLUMNS.items()})
     return step
 

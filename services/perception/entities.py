@@ -1,4 +1,4 @@
-"""Entity builder and coverage belief: tracks -> 16 tokens with mask; own egocentric coverage crop.
+"""Entity builder and coverage belief: tracks -> 16 tokens with mask; own egocentric coverage crop and global view.
 
 Pure logic. Token 0 is Self: rel_x = rel_y = 0, (rel_vx, rel_vy) = own velocity estimate,
 radius = own hull radius, type SELF, confidence 1. Then up to 5 teammates and up to 10
@@ -11,7 +11,16 @@ from __future__ import annotations
 import numpy as np
 
 from protocol.coverage import CELL_M, SWATH_RADIUS_M, CoverageGrid
-from protocol.messages import ENTITY_RANGE_M, MAX_OBSTACLES, MAX_TEAMMATES, N_KIN, N_TOKENS, TokenType
+from protocol.messages import (
+    ENTITY_RANGE_M,
+    GLOBAL_CHANNELS,
+    GLOBAL_SIZE,
+    MAX_OBSTACLES,
+    MAX_TEAMMATES,
+    N_KIN,
+    N_TOKENS,
+    TokenType,
+)
 
 
 def build_entities(
@@ -39,6 +48,48 @@ def build_entities(
         kin[row] = (*rel_xy_T2[i], *rel_v_T2[i], radius_T[i], types_T[i], conf_T[i])
         mask[row], types[row] = True, types_T[i]
     return kin, mask, types
+
+
+def global_block_cells(rows: int, cols: int, size: int = GLOBAL_SIZE) -> int:
+    """Cells per side of one block of the global view: the smallest with the whole harbour in view from any position in it
+    (the own cell sits k//2 cells into the centre block, so (G − G//2)·k − k//2 cells lie ahead of it; complex: 6 cells, 30 m)."""
+    k, extent = 1, max(rows, cols)
+    while (size - size // 2) * k - k // 2 < extent:
+        k += 1
+    return k
+
+
+def global_views(grid_BHW: np.ndarray, xy_B2: np.ndarray, cell_m: float, size: int = GLOBAL_SIZE) -> np.ndarray:
+    """(B, 2, G, G) egocentric global views of B belief grids (1 = believed covered), centred on each position.
+
+    The whole harbour at a coarse scale (Theile, Bayerlein et al.'s global map for coverage
+    planning): block (i, j) spans `global_block_cells` cells each way, block (G//2, G//2) holds
+    the vessel's own cell; channel 0 is the share of the block's cells that lie in the harbour and
+    are believed uncovered (the work left there), channel 1 the share that lies in the harbour.
+    North-up, row i northward like the crop. A position that is not finite gives all zeros.
+    Exact block sums from one summed-area table per grid (corners clipped to the harbour)."""
+    g = np.asarray(grid_BHW, np.float32)
+    B, H, W = g.shape
+    k = global_block_cells(H, W, size)
+    sat_u = np.zeros((B, H + 1, W + 1), np.float64)
+    sat_u[:, 1:, 1:] = (1.0 - np.clip(g, 0.0, 1.0)).cumsum(1).cumsum(2)
+    xy = np.asarray(xy_B2, np.float64).reshape(B, 2)
+    ok = np.isfinite(xy).all(1)
+    xy = np.where(ok[:, None], xy, 0.0)
+    # block edges in cells: the own cell sits in the middle of the centre block
+    r0 = np.floor(xy[:, 1] / cell_m).astype(np.int64) - (size // 2) * k - k // 2
+    c0 = np.floor(xy[:, 0] / cell_m).astype(np.int64) - (size // 2) * k - k // 2
+    edges = np.arange(size + 1) * k
+    re = np.clip(r0[:, None] + edges[None], 0, H)  # (B, G+1)
+    ce = np.clip(c0[:, None] + edges[None], 0, W)
+    b = np.arange(B)[:, None, None]
+    corner = sat_u[b, re[:, :, None], ce[:, None, :]]  # (B, G+1, G+1)
+    unc = corner[:, 1:, 1:] - corner[:, :-1, 1:] - corner[:, 1:, :-1] + corner[:, :-1, :-1]
+    inside = (re[:, 1:] - re[:, :-1])[:, :, None] * (ce[:, 1:] - ce[:, :-1])[:, None, :]
+    out = np.stack([unc, inside], 1).astype(np.float32) / np.float32(k * k)
+    out[~ok] = 0.0
+    assert out.shape[1] == GLOBAL_CHANNELS
+    return out
 
 
 class CoverageBelief:
@@ -74,3 +125,7 @@ class CoverageBelief:
         if rr0 < rr1 and cc0 < cc1:
             out[rr0 - r0 : rr1 - r0, cc0 - c0 : cc1 - c0] = self.grid[rr0:rr1, cc0:cc1]
         return out
+
+    def global_at(self, x: float, y: float, size: int = GLOBAL_SIZE) -> np.ndarray:
+        """(2, G, G) egocentric global view of this belief (`global_views`)."""
+        return global_views(self.grid[None], np.array([[x, y]]), self.cell_m, size)[0]

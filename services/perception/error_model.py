@@ -41,6 +41,7 @@ import numpy as np
 
 from protocol.coverage import CoverageGrid
 from protocol.messages import ENTITY_RANGE_M, MAX_OBSTACLES, MAX_TEAMMATES, N_KIN, N_TOKENS, EntityFrame, TokenType
+from services.perception.entities import global_views
 
 KINDS: tuple[str, ...] = ("teammate", "surface", "submerged")
 """Kinds of true object the model reports, in table order."""
@@ -261,6 +262,12 @@ class BatchedCoverageBelief:
         out[far] = -1.0
         return out
 
+    def global_views(self, xy_BN2: np.ndarray) -> np.ndarray:
+        """(B, N, 2, G, G) egocentric global views (`entities.global_views`)."""
+        B, N = self.B, self.N
+        g = global_views(self.grid.reshape(B * N, self.rows, self.cols), np.asarray(xy_BN2).reshape(B * N, 2), self.cell_m)
+        return g.reshape(B, N, *g.shape[1:])
+
 
 class ErrorPerception:
     """Entity frames of all B worlds × N vessels of a `BatchedSim` from its truth, with calibrated errors."""
@@ -398,6 +405,7 @@ class ErrorPerception:
         marks = np.concatenate([own[:, :, None], rel_rep + own[:, :, None]], 2)
         self.belief.mark(marks, np.concatenate([np.ones((B, N, 1), bool), mate], 2))
         crop = self.belief.crops(own)
+        global_view = self.belief.global_views(own)
 
         flags = np.zeros((B, N), np.uint16)
         for bit, rate in enumerate(p.flag_rates):
@@ -407,7 +415,7 @@ class ErrorPerception:
         nav32 = nav.astype(np.float32)
         return {
             "features": self._features(nav32, flags), "kinematics": kin, "mask": mask, "types": types,
-            "nav": nav32, "crop": crop, "flags": flags,
+            "nav": nav32, "crop": crop, "flags": flags, "global": global_view,
         }
 
     def _entities(self, rel, relv, rad, typ, conf, on, own_v) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -468,6 +476,7 @@ class ErrorPerception:
                 usv=i, seq=self.seq - 1, stamp_s=float(stamp_s), feature_spec=self.feature_spec_id, flags=int(cols["flags"][b, i]),
                 features=cols["features"][b, i], kinematics=cols["kinematics"][b, i], mask=cols["mask"][b, i], types=cols["types"][b, i],
                 nav=cols["nav"][b, i], coverage_crop=cols["crop"][b, i], stream_stamps_s=np.full(4, float(stamp_s)),
+                coverage_global=cols["global"][b, i],
             )
             for i in range(self.N)
         ]

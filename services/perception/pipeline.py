@@ -44,6 +44,7 @@ class Prepared:
     nav: np.ndarray
     crop: np.ndarray
     stamps_s: np.ndarray
+    global_view: np.ndarray
 
 
 def teammate_flags(size_M: np.ndarray, cfg: PerceptionConfig) -> np.ndarray:
@@ -206,6 +207,8 @@ class PerceptionPipeline:
             mates = rel[types == int(TokenType.TEAMMATE)] + own_xy
             self.coverage.mark(np.vstack([own_xy[None], mates]))
         crop = self.coverage.crop_at(float(own_xy[0]), float(own_xy[1])) if have_pose else np.full((s.crop_cells, s.crop_cells), -1.0, np.float32)
+        at = own_xy if have_pose else np.full(2, np.nan)
+        global_view = self.coverage.global_at(float(at[0]), float(at[1]))
 
         cloud = self.last_sonar.cloud_body_N3 if self.last_sonar is not None else np.zeros((s.sonar.n_points, 3), np.float32)
         self.seq = self.seq + 1 if seq is None else int(seq)
@@ -223,6 +226,7 @@ class PerceptionPipeline:
             nav=nav.astype(np.float32),
             crop=crop,
             stamps_s=np.asarray(sel.stamps_s, np.float64),
+            global_view=global_view,
         )
 
     def _with_hazards(self, xy, vel, size, types, confidence):
@@ -277,6 +281,7 @@ class PerceptionPipeline:
             nav=p.nav,
             coverage_crop=p.crop,
             stream_stamps_s=p.stamps_s,
+            coverage_global=p.global_view,
         )
 
     def step(self, t_s: float, messages: dict | None = None, seq: int | None = None) -> EntityFrame:

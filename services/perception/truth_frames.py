@@ -73,6 +73,7 @@ class TruthPerception:
                     nav=nav,
                     coverage_crop=self.beliefs[i].crop_at(float(own[0]), float(own[1])),
                     stream_stamps_s=np.full(4, float(truth.stamp_s)),
+                    coverage_global=self.beliefs[i].global_at(float(own[0]), float(own[1])),
                 )
             )
         self.seq += 1

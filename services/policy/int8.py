@@ -63,17 +63,21 @@ class Frames:
     mask_BT: np.ndarray
     crop_BCC: np.ndarray
     source: dict = field(default_factory=dict)
+    global_BKGG: np.ndarray | None = None
+    """The global views, for a network that reads them (`AgentConfig.use_global`); None: a graph without that input."""
 
     def __len__(self) -> int:
         return len(self.features_BF)
 
     def feed(self, sl: slice = slice(None)) -> dict[str, np.ndarray]:
         """ONNX Runtime inputs for frames `sl`."""
-        return {"features": self.features_BF[sl], "kinematics": self.kinematics_BTK[sl], "mask": self.mask_BT[sl], "crop": self.crop_BCC[sl]}
+        out = {"features": self.features_BF[sl], "kinematics": self.kinematics_BTK[sl], "mask": self.mask_BT[sl], "crop": self.crop_BCC[sl]}
+        return out if self.global_BKGG is None else {**out, "global": self.global_BKGG[sl]}
 
     def batch(self, sl: slice = slice(None)) -> dict[str, torch.Tensor]:
         """The agent's input dict for frames `sl`."""
-        return batch_from_arrays(self.features_BF[sl], self.kinematics_BTK[sl], self.mask_BT[sl], self.crop_BCC[sl])
+        glob = None if self.global_BKGG is None else self.global_BKGG[sl]
+        return batch_from_arrays(self.features_BF[sl], self.kinematics_BTK[sl], self.mask_BT[sl], self.crop_BCC[sl], glob)
 
     def chunks(self, size: int = 64) -> Iterator[dict[str, np.ndarray]]:
         for i in range(0, len(self), size):
@@ -100,8 +104,9 @@ def collect_frames(agent: nn.Module, source: FrameSource, encoders=None) -> Fram
         act = np.where(explore, rng.integers(0, 9, act.shape), act)
         sim.step(act.reshape(source.worlds, sim.n_usv))
         parts.append(batch)
-    cat = {k: torch.cat([p[k] for p in parts]).numpy() for k in ("features", "kinematics", "mask", "crop")}
-    return Frames(cat["features"], cat["kinematics"], cat["mask"], cat["crop"], source=asdict(source))
+    cat = {k: torch.cat([p[k] for p in parts]).numpy() for k in ("features", "kinematics", "mask", "crop", "global")}
+    glob = cat["global"] if getattr(agent.cfg, "use_global", False) else None
+    return Frames(cat["features"], cat["kinematics"], cat["mask"], cat["crop"], source=asdict(source), global_BKGG=glob)
 
 
 def _stack(frames) -> tuple[np.ndarray, ...]:
@@ -110,6 +115,7 @@ def _stack(frames) -> tuple[np.ndarray, ...]:
         np.stack([f.kinematics for f in frames]),
         np.stack([f.mask for f in frames]),
         np.stack([f.coverage_crop for f in frames]),
+        np.stack([f.coverage_global for f in frames]),
     )
 
 

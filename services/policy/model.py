@@ -21,7 +21,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from protocol.actions import N_ACTIONS
-from protocol.messages import ENTITY_RANGE_M, N_KIN, N_TOKENS, EntityFrame, TokenType
+from protocol.messages import ENTITY_RANGE_M, GLOBAL_CHANNELS, GLOBAL_SIZE, N_KIN, N_TOKENS, EntityFrame, TokenType
 from services.policy.onnx_runtime import batch_arrays, frames_to_arrays
 from services.policy.trg import COL, TRGConfig, attention_mask, build_trg, padding_adjacency
 
@@ -53,12 +53,19 @@ class AgentConfig:
     """Hidden width of the kinematics MLP embedding teammates and obstacles."""
     q_hidden: int = 128
     """Hidden width of the Q-head MLP."""
-    mlp_hidden: int = 530
-    """Hidden width of the two layers of the `mlp` (QMIX) agent: 0.60 M parameters at default widths (paper ≈0.6 M)."""
+    mlp_hidden: int = 290
+    """Hidden width of the two layers of the `mlp` (QMIX) agent: 0.59 M parameters at default widths with the global view
+    (paper ≈0.6 M; bundles from before the view were 530 wide and keep it in their saved config)."""
     crop_size: int = 16
     """Side of `EntityFrame.coverage_crop` in cells (docs/contracts.md)."""
     use_crop: bool = True
     """Add a projection of the coverage crop to the Self token (the map the coverage task needs)."""
+    use_global: bool = True
+    """Add an MLP embedding of the frame's global view (`EntityFrame.coverage_global`, v2) to the Self token;
+    a bundle saved before the field existed loads with False (it never read the view)."""
+    global_channels: int = GLOBAL_CHANNELS
+    global_size: int = GLOBAL_SIZE
+    """Shape of the global view the network reads (channels, side in blocks)."""
     pos_scale_m: float = ENTITY_RANGE_M
     """Relative positions are divided by this before embedding."""
     vel_scale_m_s: float = 3.0
@@ -88,6 +95,7 @@ class AgentConfig:
         trg = d.pop("trg", {}) or {}
         if set(trg) - trg_known:
             raise ValueError(f"TRG config has unknown fields {sorted(set(trg) - trg_known)}")
+        d.setdefault("use_global", False)  # saved before the global view: the network has no weights for it
         missing = [m for m in MODALITIES if m not in d.get("feature_dims", {m: 0 for m in MODALITIES})]
         if missing:
             raise ValueError(f"feature_dims lacks {missing}; need {list(MODALITIES)}")
@@ -102,9 +110,15 @@ def batch_from_arrays(
     kinematics_BTK: np.ndarray | torch.Tensor,
     mask_BT: np.ndarray | torch.Tensor,
     crop_BCC: np.ndarray | torch.Tensor | None = None,
+    global_BKGG: np.ndarray | torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """The agent's input dict as tensors (e.g. from a `TransitionRecord`'s `obs_*`; B may be B·N): `onnx_runtime.batch_arrays`."""
-    return _tensors(batch_arrays(_array(features_BF), _array(kinematics_BTK), _array(mask_BT), None if crop_BCC is None else _array(crop_BCC)))
+    return _tensors(
+        batch_arrays(
+            _array(features_BF), _array(kinematics_BTK), _array(mask_BT),
+            None if crop_BCC is None else _array(crop_BCC), None if global_BKGG is None else _array(global_BKGG),
+        )
+    )
 
 
 def _array(x: np.ndarray | torch.Tensor) -> np.ndarray:
@@ -160,6 +174,7 @@ class TokenEmbedding(nn.Module):
         self.register_buffer("keep_idx", torch.tensor(keep, dtype=torch.long), persistent=False)
         self.self_proj = nn.Sequential(nn.Linear(len(keep), cfg.d_model), nn.ReLU())
         self.crop_proj = nn.Linear(cfg.crop_size * cfg.crop_size, cfg.d_model) if cfg.use_crop else None
+        self.global_mlp = global_embedding(cfg, cfg.d_model) if cfg.use_global else None
         self.kin_mlp = nn.Sequential(nn.Linear(N_KIN, cfg.kin_hidden), nn.ReLU(), nn.Linear(cfg.kin_hidden, cfg.d_model))
         self.type_emb = nn.Embedding(N_TYPES, cfg.d_model)
 
@@ -176,6 +191,8 @@ class TokenEmbedding(nn.Module):
             if crop.shape[-2:] != (cfg.crop_size, cfg.crop_size):
                 raise ValueError(f"coverage crop is {tuple(crop.shape[-2:])}, this agent needs {cfg.crop_size}×{cfg.crop_size}")
             self_tok = self_tok + self.crop_proj(crop.flatten(-2))
+        if self.global_mlp is not None:
+            self_tok = self_tok + self.global_mlp(global_input(batch, cfg).flatten(1))
         pos = kin[..., 0:2]
         # the type column goes through the type embedding; its slot carries the range instead
         scaled = torch.cat(
@@ -191,6 +208,22 @@ class TokenEmbedding(nn.Module):
         tokens = self.kin_mlp(scaled)
         tokens = torch.cat([self_tok.unsqueeze(1), tokens[:, 1:]], dim=1)
         return tokens + self.type_emb(token_types(batch)) + relative_position_encoding(pos, cfg.d_model, cfg.pos_scale_m)
+
+
+def global_embedding(cfg: AgentConfig, d_out: int) -> nn.Module:
+    """Two layers over the flattened global view: where the work left lies, relative to the vessel."""
+    return nn.Sequential(nn.Linear(cfg.global_channels * cfg.global_size**2, cfg.kin_hidden * 2), nn.ReLU(), nn.Linear(cfg.kin_hidden * 2, d_out))
+
+
+def global_input(batch: dict[str, torch.Tensor], cfg: AgentConfig) -> torch.Tensor:
+    """(B, K, G, G) the batch's global view, zeros (no view) when it has none; refuses another shape."""
+    g = batch.get("global")
+    shape = (cfg.global_channels, cfg.global_size, cfg.global_size)
+    if g is None:
+        return torch.zeros((batch["features"].shape[0], *shape))
+    if tuple(g.shape[1:]) != shape:
+        raise ValueError(f"global view is {tuple(g.shape[1:])}, this agent needs {shape}")
+    return g
 
 
 def token_types(batch: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -269,6 +302,7 @@ class MLPAgent(nn.Module):
         super().__init__()
         self.cfg = cfg
         d_in = cfg.feature_width + N_TOKENS * N_KIN + cfg.crop_size * cfg.crop_size
+        d_in += cfg.global_channels * cfg.global_size**2 if cfg.use_global else 0
         h = cfg.mlp_hidden
         self.net = nn.Sequential(nn.Linear(d_in, h), nn.ReLU(), nn.Linear(h, h), nn.ReLU(), nn.Linear(h, N_ACTIONS))
 
@@ -279,8 +313,10 @@ class MLPAgent(nn.Module):
         crop = batch.get("crop")
         if crop is None:
             crop = torch.full((kin.shape[0], cfg.crop_size, cfg.crop_size), -1.0)
-        x = torch.cat([batch["features"], (kin / scale).flatten(1), crop.flatten(1)], -1)
-        return self.net(x)
+        parts = [batch["features"], (kin / scale).flatten(1), crop.flatten(1)]
+        if cfg.use_global:
+            parts.append(global_input(batch, cfg).flatten(1))
+        return self.net(torch.cat(parts, -1))
 
 
 VARIANTS: tuple[str, ...] = ("ggt", "transformer", "mlp", "no_tf", "vision_only", "sonar_only", "state_only")

@@ -23,18 +23,20 @@ import numpy as np
 
 from protocol.messages import N_KIN, N_TOKENS, EntityFrame
 
-INPUTS: tuple[str, ...] = ("features", "kinematics", "mask", "crop")
+INPUTS: tuple[str, ...] = ("features", "kinematics", "mask", "crop", "global")
+"""The agent's named inputs; a graph exported before the global view (entity frame v2) has the first four."""
 _EXPORTING = threading.Lock()
 """torch.onnx.export keeps global state: two threads exporting at once fail."""
 
 
 def batch_arrays(
-    features_BF: np.ndarray, kinematics_BTK: np.ndarray, mask_BT: np.ndarray, crop_BCC: np.ndarray | None = None
+    features_BF: np.ndarray, kinematics_BTK: np.ndarray, mask_BT: np.ndarray, crop_BCC: np.ndarray | None = None,
+    global_BKGG: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """The agent's input dict from stacked arrays (B may be B·N); float32 / bool, padded tokens zeroed.
 
     Padded tokens are zeroed so nothing non-finite in them can leak through attention; NaN
-    in the crop reads as outside the harbour (-1).
+    in the crop reads as outside the harbour (-1), in the global view as nothing seen (0).
     """
     feats, kin, mask = np.asarray(features_BF, np.float32), np.asarray(kinematics_BTK, np.float32), np.asarray(mask_BT, bool)
     if kin.ndim != 3 or kin.shape[1:] != (N_TOKENS, N_KIN) or mask.shape != kin.shape[:2] or feats.shape[0] != kin.shape[0]:
@@ -43,16 +45,23 @@ def batch_arrays(
     out = {"features": np.nan_to_num(feats), "kinematics": kin, "mask": mask}
     if crop_BCC is not None:
         out["crop"] = np.nan_to_num(np.asarray(crop_BCC, np.float32), nan=-1.0)
+    if global_BKGG is not None:
+        out["global"] = np.nan_to_num(np.asarray(global_BKGG, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
     return out
 
 
 def frames_to_arrays(frames: Sequence[EntityFrame]) -> dict[str, np.ndarray]:
-    """Stack entity frames into the agent's input dict (leading dim B = len(frames)); no crop when any frame lacks one."""
+    """Stack entity frames into the agent's input dict (leading dim B = len(frames)); no crop (global view) when any frame lacks one."""
     if not frames:
         raise ValueError("frames_to_batch needs at least one entity frame")
-    crops = [f.coverage_crop for f in frames]
-    crop = np.stack(crops) if all(c.shape == crops[0].shape and c.size for c in crops) else None
-    return batch_arrays(np.stack([f.features for f in frames]), np.stack([f.kinematics for f in frames]), np.stack([f.mask for f in frames]), crop)
+
+    def stacked(arrays: list[np.ndarray]) -> np.ndarray | None:
+        return np.stack(arrays) if all(a.shape == arrays[0].shape and a.size for a in arrays) else None
+
+    return batch_arrays(
+        np.stack([f.features for f in frames]), np.stack([f.kinematics for f in frames]), np.stack([f.mask for f in frames]),
+        stacked([f.coverage_crop for f in frames]), stacked([f.coverage_global for f in frames]),
+    )
 
 
 def export_onnx(agent, opset: int = 17) -> bytes:
@@ -65,8 +74,9 @@ def export_onnx(agent, opset: int = 17) -> bytes:
             super().__init__()
             self.agent = agent
 
-        def forward(self, features, kinematics, mask, crop):
-            return self.agent({"features": features, "kinematics": kinematics, "mask": mask, "crop": crop})
+        def forward(self, features, kinematics, mask, crop, *glob):
+            batch = {"features": features, "kinematics": kinematics, "mask": mask, "crop": crop}
+            return self.agent({**batch, "global": glob[0]} if glob else batch)
 
     cfg = agent.cfg
     example = (
@@ -75,6 +85,9 @@ def export_onnx(agent, opset: int = 17) -> bytes:
         torch.ones(2, N_TOKENS, dtype=torch.bool),
         torch.zeros(2, cfg.crop_size, cfg.crop_size),
     )
+    if getattr(cfg, "use_global", False):  # a graph only takes the inputs its network reads
+        example = (*example, torch.zeros(2, cfg.global_channels, cfg.global_size, cfg.global_size))
+    names = list(INPUTS[: len(example)])
     buf = io.BytesIO()
     with _EXPORTING, warnings.catch_warnings():
         warnings.simplefilter("ignore")  # tracer warnings about shape checks that are constant per config
@@ -83,9 +96,9 @@ def export_onnx(agent, opset: int = 17) -> bytes:
             example,
             buf,
             dynamo=False,
-            input_names=list(INPUTS),
+            input_names=names,
             output_names=["q"],
-            dynamic_axes={name: {0: "B"} for name in (*INPUTS, "q")},
+            dynamic_axes={name: {0: "B"} for name in (*names, "q")},
             opset_version=opset,
         )
     return buf.getvalue()
@@ -141,10 +154,14 @@ def feature_width(sess) -> int:
 
 def run(sess, batch: dict) -> np.ndarray:
     """Q (B, 9) for a batch dict from `frames_to_arrays` (or `frames_to_batch`'s tensors)."""
-    feed = {name: np.asarray(batch[name]) for name in INPUTS if name in batch}
+    wanted = {i.name: i for i in sess.get_inputs()}
+    feed = {name: np.asarray(batch[name]) for name in INPUTS if name in batch and name in wanted}
+    n = len(feed["features"])
     if "crop" not in feed:
-        side = sess.get_inputs()[INPUTS.index("crop")].shape[-1]
-        feed["crop"] = np.full((len(feed["features"]), side, side), -1.0, np.float32)
+        side = wanted["crop"].shape[-1]
+        feed["crop"] = np.full((n, side, side), -1.0, np.float32)
+    if "global" in wanted and "global" not in feed:
+        feed["global"] = np.zeros((n, *wanted["global"].shape[1:]), np.float32)
     return sess.run(["q"], feed)[0]
 
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from protocol.beacon import Mode
-from protocol.messages import N_KIN, N_TOKENS, Clock, EntityFrame
+from protocol.messages import GLOBAL_CHANNELS, GLOBAL_SIZE, N_KIN, N_TOKENS, Clock, EntityFrame
 from services.policy.onboard import OnboardReporter
 from services.shore_station.link import LinkParams
 from services.shore_station.station import Station, StationConfig
@@ -21,7 +21,7 @@ def entity_frame(usv: int, t: float, x: float, y: float, vx: float = 2.0, vy: fl
         usv=usv, seq=int(t // 2), stamp_s=t, feature_spec="fake", flags=flags, features=np.zeros(4, np.float32),
         kinematics=np.zeros((N_TOKENS, N_KIN), np.float32), mask=np.zeros(N_TOKENS, bool),
         types=np.zeros(N_TOKENS, np.uint8), nav=nav, coverage_crop=np.zeros((16, 16), np.float32),
-        stream_stamps_s=np.full(4, t),
+        stream_stamps_s=np.full(4, t), coverage_global=np.zeros((GLOBAL_CHANNELS, GLOBAL_SIZE, GLOBAL_SIZE), np.float32),
     )  # fmt: skip
 
 
