@@ -48,3 +48,28 @@ def test_seed_ranges_parse():
     assert parse_seeds("1,5, 7") == [1, 5, 7]
     with pytest.raises(ValueError):
         parse_seeds("9-3")
+
+
+@pytest.mark.parametrize("perception", ["truth", "error"])
+def test_eval_through_ground_truth_or_the_fast_lanes_error_model(setup, perception, capsys):
+    """The same policy and seeds through other entity frames: the bound, and the training lane's gap."""
+    tmp_path, enc, _ = setup
+    out = tmp_path / "eval" / perception
+    rc = main(["eval", "--bundle", "baseline:frontier", "--deployed", "--scenario", "complex", "--set", "episode_steps=6", "--episodes", "2",
+               "--seeds", "1000-1001", "--encoders", str(enc), "--perception", perception, "--anatomy", "--out", str(out)])  # fmt: skip
+    assert rc == 0
+    report = json.loads(out.with_suffix(".json").read_text())
+    assert report["perception"] == perception and len(report["episodes"]) == 2
+    assert ("error-model" in report["mode"]) == (perception == "error") and "anatomy" in report
+    again = tmp_path / "eval" / f"{perception}-again"
+    main(["eval", "--bundle", "baseline:frontier", "--deployed", "--scenario", "complex", "--set", "episode_steps=6", "--episodes", "2",
+          "--seeds", "1000-1001", "--encoders", str(enc), "--perception", perception, "--out", str(again)])  # fmt: skip
+    assert json.loads(again.with_suffix(".json").read_text())["episodes"] == report["episodes"]  # seeded per episode: reproducible
+
+
+def test_unknown_perception_is_refused():
+    from services.mixer_trainer.evaluation import run_episodes
+    from services.sim.config import make_config
+
+    with pytest.raises(ValueError, match="perception must be one of"):
+        run_episodes(lambda frames: [0] * len(frames), make_config("simple"), [1], None, perception="dreams")

@@ -28,8 +28,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--registry", default="models", help="policy registry folder")
     p.add_argument("--encoders", default=None, help="encoder bundle file (default: the shipped one)")
     p.add_argument("--deployed", action="store_true", help="act through services.policy.decide.Decider (failsafe + safety shield)")
-    p.add_argument("--perception", default="sensors", choices=("sensors", "truth"),
-                   help="entity frames from the real pipeline (sim sensors -> perception), or from ground truth in the same layout (the bound perfect perception gives)")  # fmt: skip
+    p.add_argument("--perception", default="sensors", choices=("sensors", "truth", "error"),
+                   help="entity frames from the real pipeline (sim sensors -> perception), from ground truth in the same layout (the bound perfect perception gives), or from the training fast lane's calibrated error model (its gap to the real pipeline)")  # fmt: skip
     p.add_argument("--anatomy", action="store_true", help="classify every collision event (services/mixer_trainer/anatomy.py): a table in the Markdown and JSON")
     p.add_argument("--out", default=None, help="write <out>.json and <out>.md")
 
@@ -99,6 +99,8 @@ def run(args: argparse.Namespace) -> int:
     mode = "deployed (Decider: failsafe + shield)" if args.deployed else "greedy, no shield"
     if args.perception == "truth":
         mode += ", ground-truth entity frames"
+    elif args.perception == "error":
+        mode += ", fast-lane error-model entity frames"
     report = {"policy": name, "mode": mode, "perception": args.perception, "scenario": args.scenario, "overrides": args.overrides, "seeds": seeds, "summary": summary, "episodes": rows, "wall_s": round(time.perf_counter() - t0, 1)}
     md = markdown_table(f"{name} on {args.scenario}, {mode}", summary, len(rows))
     if observer is not None:

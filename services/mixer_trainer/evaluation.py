@@ -61,6 +61,27 @@ def deployed_actions(policy, scenario_cfg, **shield_changes) -> tuple[ActFn, Cal
     return act, reset
 
 
+PERCEPTIONS: tuple[str, ...] = ("sensors", "truth", "error")
+"""Where an evaluation's entity frames come from (`run_episodes`)."""
+
+
+class ErrorFrames:
+    """The fast lane's frames for one world (`error_model.ErrorPerception`), behind `TruthPerception`'s seam."""
+
+    def __init__(self, scenario_cfg, encoders) -> None:
+        from services.perception.error_model import ErrorPerception, load_error_model
+
+        name = getattr(scenario_cfg, "name", "complex")
+        self.model = ErrorPerception(scenario_cfg, 1, load_error_model(name), encoders=encoders, seed=0)
+
+    def reset(self, seed: int) -> None:
+        self.model.reset(seed)
+
+    def step_truth(self, sim, b: int = 0) -> list:
+        cols = self.model.step(sim)
+        return self.model.frames(cols, b, float(sim.time_s))
+
+
 def run_episodes(
     act: ActFn,
     scenario_cfg,
@@ -76,31 +97,40 @@ def run_episodes(
 
     `perception="sensors"` is the real pipeline (sim sensors → perception); `"truth"` builds the
     same entity frames from ground truth (`services.perception.truth_frames`), the bound that
-    perfect perception would give. `observer` (e.g. `anatomy.CollisionAnatomy`) sees every step.
+    perfect perception would give; `"error"` builds them as the training fast lane does
+    (`services.perception.error_model`, the scenario's calibrated model, seeded per episode; the
+    Self feature's vision and sonar slices are zeros there), so a policy's score there beside its
+    score through the real pipeline measures the lane's gap. `observer` (e.g.
+    `anatomy.CollisionAnatomy`) sees every step.
     """
     from services.perception.pipeline import BatchedPerception
     from services.perception.truth_frames import TruthPerception
     from services.sim.core import BatchedSim
 
-    if perception not in ("sensors", "truth"):
-        raise ValueError(f"perception must be 'sensors' or 'truth', got {perception!r}")
+    if perception not in PERCEPTIONS:
+        raise ValueError(f"perception must be one of {PERCEPTIONS}, got {perception!r}")
     truth = perception == "truth"
-    sim = BatchedSim(scenario_cfg, batch=1, seed=int(seeds[0]) if len(seeds) else 0, sensors=not truth)
+    sim = BatchedSim(scenario_cfg, batch=1, seed=int(seeds[0]) if len(seeds) else 0, sensors=perception == "sensors")
     if truth:
         frames_of = TruthPerception(scenario_cfg, feature_width=encoders.spec.total if encoders is not None else 0)
+    elif perception == "error":
+        frames_of = ErrorFrames(scenario_cfg, encoders)
     else:
         frames_of = BatchedPerception(sim.n_usv, 1, scenario_cfg, encoders, perception_settings)
     rows = []
     for seed in seeds:
         sim.reset(seed=int(seed))
-        frames_of.reset()
+        frames_of.reset(int(seed)) if perception == "error" else frames_of.reset()
         if reset_hook is not None:
             reset_hook()
         if observer is not None:
             observer.episode_start(int(seed), sim)
         ret = 0.0
         while True:
-            frames = frames_of.step_truth(sim, 0) if truth else frames_of.step(float(sim.time_s), sim.sensor_messages_batch(0))
+            if perception == "sensors":
+                frames = frames_of.step(float(sim.time_s), sim.sensor_messages_batch(0))
+            else:
+                frames = frames_of.step_truth(sim, 0)
             actions = np.asarray(act(frames), dtype=np.int64).reshape(1, sim.n_usv)
             if observer is not None:
                 observer.before_step(sim, frames)
