@@ -92,8 +92,11 @@ def _check_faulted_run(fleet: FleetRun, topics: dict, run: str, n_usv: int, step
     assert started == {("link_cut", 1, None), ("sensor_drop", 1, None), ("kill", None, "policy-0"), ("vessel_cut", 0, None)}
 
     # --- and in the shore picture: usv 1 went stale/lost during its link cut and came back
+    # (from the shore's outage record: a lockstep run crosses the 30 s cut in about a second of wall time, too
+    # briefly for a poller to be sure to catch the stale state in passing)
+    outages1 = [o for o in fleet.samples[-1]["outages"] if o["usv"] == 1]
+    assert any(o["from_s"] <= 38 and o["to_s"] >= 9 and o["worst"] in ("stale", "lost") for o in outages1), outages1
     seen1 = [(s["t_s"], s["vessels"][1]["state"]) for s in fleet.samples]
-    assert any(st in ("stale", "lost") for t, st in seen1 if 9 <= t <= 38), seen1
     assert any(st == "live" for t, st in seen1 if 40 <= t <= CUT_S[0]), "usv 1 is live again once its link is back"
     restarts = max((s["vessels"][0]["processes"].get("policy", {}).get("restarts", 0) for s in fleet.samples), default=0)
     assert restarts >= 1, "the policy restart is visible to the shore station"

@@ -95,6 +95,10 @@ def test_link_cut_for_30_s_turns_a_vessel_stale_then_lost_then_live_again():
     assert states[72.0] == ("live", "live")  # first beacon after the restore is back
     v = picture.vessel(1, 100.0)
     assert v.counters.lost == 30  # exactly the 30 beacons of the outage, counted from sequence gaps
+    # the outage is on record once it ended, whoever looked at the picture meanwhile: from turning stale to the first beacon back
+    (out,) = picture.outages
+    assert out["usv"] == 1 and out["worst"] == "lost" and out["missed"] >= 30
+    assert 42.0 <= out["from_s"] <= 44.0 and 70.0 <= out["to_s"] <= 72.0
     assert v.counters.corrupt == 0
     assert picture.vessel(0, 100.0).counters.lost == 0
 

@@ -112,8 +112,9 @@ def get_fleet(station: StationDep, wall: WallDep) -> FleetOut:
         views = [_with_processes(VesselOut.of(v), station) for v in station.picture.vessels(t)]
         cov = CoverageOut.of(station.picture.coverage())
         events = list(station.fault_events)
+        outages = list(station.picture.outages)
     counts = {s: sum(v.state == s for v in views) for s in ("unknown", "live", "stale", "lost")}
-    return FleetOut(t_s=t, n_usv=station.n_usv, counts=counts, coverage=cov, vessels=views, fault_events=events)
+    return FleetOut(t_s=t, n_usv=station.n_usv, counts=counts, coverage=cov, vessels=views, fault_events=events, outages=outages)
 
 
 def _with_processes(out: VesselOut, station) -> VesselOut:

@@ -150,6 +150,9 @@ class FleetPicture:
         self.covered_at_s = np.full((self.rows, self.cols), np.inf)
         """(rows, cols) sim time each cell was first swept by a beacon that had arrived (inf: not yet); `coverage_at`."""
         self.tracks: dict[int, _Track] = {}
+        self.outages: deque[dict] = deque(maxlen=200)
+        """Every silence long enough to make a vessel stale, once its next beacon ended it (newest last):
+        usv, from_s (the sim time it turned stale), to_s (the beacon that ended it), worst state, beacons missed."""
         self.truth: Truth | None = None
         self.last_error: str | None = None
         for i in range(n_usv):
@@ -200,6 +203,7 @@ class FleetPicture:
         elif t_fix > tr.fix_s:
             gap = int(round((t_fix - tr.fix_s) / BEACON_PERIOD_S)) - 1
             tr.counters.lost += max(0, gap)
+            self._note_outage(tr, t_rx)
             joined = t_fix - tr.fix_s <= self.config.trail_gap_s
             self._sweep((tr.fix.x, tr.fix.y) if joined else None, (b.x, b.y), t_rx)
         else:
@@ -210,6 +214,16 @@ class FleetPicture:
             return
         tr.fix, tr.fix_s, tr.rx_s = b, t_fix, t_rx
         tr.trail.append((t_fix, b.x, b.y))
+
+    def _note_outage(self, tr: _Track, t_rx: float) -> None:
+        """The silence a beacon arriving at `t_rx` ends, when it was long enough to make the vessel stale (as `vessel` judges)."""
+        c = self.config
+        missed = max(0, int(math.floor((t_rx - tr.fix_s - c.grace_s) / BEACON_PERIOD_S)))
+        if missed < c.stale_after_missed:
+            return
+        worst = "lost" if missed >= c.lost_after_missed else "stale"
+        start = tr.fix_s + c.grace_s + c.stale_after_missed * BEACON_PERIOD_S
+        self.outages.append({"usv": tr.usv, "from_s": round(start, 3), "to_s": round(t_rx, 3), "worst": worst, "missed": missed})
 
     def on_truth(self, truth: Truth) -> None:
         self.truth = truth

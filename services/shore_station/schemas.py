@@ -129,6 +129,10 @@ class FleetOut(BaseModel):
     coverage: CoverageOut
     vessels: list[VesselOut]
     fault_events: list[dict] = Field(default_factory=list, description="faults the injector fired or cleared, newest last")
+    outages: list[dict] = Field(
+        default_factory=list,
+        description="silences that made a vessel stale, each once its next beacon ended it (usv, from_s, to_s, worst, missed), newest last",
+    )
 
 
 class LinkParamsOut(BaseModel):
