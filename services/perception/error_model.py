@@ -53,6 +53,18 @@ ZERO_FEATURE_SPEC = "truth"
 """Feature-spec id of frames built without an encoder bundle (as `truth_frames`): a learned policy refuses them."""
 
 
+CONDITIONS: tuple[str, ...] = ("plain", "closing", "crowded", "crowded_closing")
+"""Report-rate conditions of an object (index closing + 2 · crowded): `ErrorModelConfig.p_report_when`."""
+
+
+def crowded_obstacles(pos_BM2: np.ndarray, r_BM: np.ndarray, gap_m: float) -> np.ndarray:
+    """(B, M) an obstacle's surface lies within `gap_m` of another obstacle's surface."""
+    gap = np.linalg.norm(pos_BM2[:, :, None] - pos_BM2[:, None], axis=-1) - r_BM[:, :, None] - r_BM[:, None]
+    M = pos_BM2.shape[1]
+    gap[:, np.arange(M), np.arange(M)] = np.inf
+    return (gap < gap_m).any(-1) if M else np.zeros(r_BM.shape, bool)
+
+
 def _per_kind(value: float) -> dict[str, float]:
     return {k: float(value) for k in KINDS}
 
@@ -72,12 +84,34 @@ class ErrorModelConfig:
             "submerged": [[0.7, 0.6, 0.4, 0.4], [0.7, 0.6, 0.4, 0.4], [0.6, 0.5, 0.3, 0.3]],
         }
     )
-    """Per kind, [range bin][bearing bin]: probability a true object there is reported (stationary rate)."""
+    """Per kind, [range bin][bearing bin]: probability a true object there is reported (stationary rate), for an object
+    neither closing nor crowded (`CONDITIONS`); the others have their own tables in `p_report_when`."""
+    p_report_when: dict[str, dict[str, list[list[float]]]] = field(default_factory=dict)
+    """Per condition (`closing`, `crowded`, `crowded_closing`), per kind, the same table. Where the real pipeline misses
+    an object is not random: it sees what a vessel heads for far better, and it loses objects that crowd each other (their
+    sonar clusters and radar returns merge), not isolated ones (measured, complex, within 15 m surface distance: submerged
+    reported 0.87 isolated vs 0.52 crowded, surface 0.98 vs 0.90; ahead in the fan, submerged 0.81 closing vs 0.26 not). One
+    rate per bin for all spreads the misses onto the isolated hazard a vessel steers for: frontier deployed then collides
+    3.8-6.4 times per episode in the lane (0.7 through the real pipeline), three quarters of it on objects the frame did not
+    show. A condition left out uses `p_report`."""
+    closing_m_s: float = 1.0
+    """Closing speed (m/s, from the true distance one decision step apart) above which an object counts as closing."""
+    crowd_gap_m: float = 6.0
+    """An obstacle whose surface lies within this of another obstacle's is crowded (teammates never are)."""
     report_corr: dict[str, float] = field(default_factory=lambda: {"teammate": 0.9, "surface": 0.9, "submerged": 0.85})
-    """Lag-one correlation of the latent report variable: trackers coast through misses, so reports come in runs
-    (calibrated so that P(reported next step | reported now) is the real pipeline's, `stay_reported`)."""
+    """`report_process="latent"` only: lag-one correlation of the latent report variable, fitted so that P(reported next
+    step | reported now) is the real pipeline's (`stay_reported`)."""
     stay_reported: dict[str, float] = field(default_factory=lambda: _per_kind(float("nan")))
-    """The measured P(reported next step | reported now) the correlation was fitted to (a record; the model reads report_corr)."""
+    """The measured P(reported next step | reported now) per kind, all conditions together."""
+    stay_when: dict[str, dict[str, float]] = field(default_factory=dict)
+    """Per condition (`CONDITIONS`, all four), per kind: P(reported next step | reported now), measured; missing: `stay_reported`."""
+    report_process: str = "markov"
+    """How reports of one object follow each other. `markov`: a two-state chain per (vessel, object), reported again with
+    P = the condition's `stay_when`, recovering from a miss with the P that keeps its marginal the bin's rate at every step
+    (`ErrorPerception._markov`), so misses are short where the real pipeline's are (an isolated hazard ahead) and long
+    where they are (a crowded one). `latent`: a
+    wandering N(0, 1) under the bin's threshold (`report_corr`), the earlier model: a deep draw hides an object for many
+    steps wherever it is, and the frontier planner then collided 4.3 times per episode in the lane (0.7 really)."""
     submerged_needs_sighting: bool = True
     """A submerged obstacle is only ever reported after the forward sonar fan has held it (radar and camera miss it)."""
     remember_hazards: bool = True
@@ -147,11 +181,20 @@ class ErrorModelConfig:
                 problems.append(f"p_report[{k!r}] has shape {t.shape}, need (range bins {nr}, bearing bins {nb})")
             elif ((t < 0) | (t > 1)).any():
                 problems.append(f"p_report[{k!r}] must lie in [0, 1]")
+            for cond, tables in self.p_report_when.items():
+                tc = np.asarray(tables.get(k, []), float)
+                if cond not in CONDITIONS[1:] or tc.shape != (nr, nb) or ((tc < 0) | (tc > 1)).any():
+                    problems.append(f"p_report_when[{cond!r}][{k!r}]: conditions are {list(CONDITIONS[1:])}, tables ({nr}, {nb}) in [0, 1]; got shape {tc.shape}")
             for name in ("report_corr", "p_confused", "range_bias_m", "pos_std_m", "vel_std_ms", "radius_bias_m", "radius_std_m", "confidence"):
                 if k not in getattr(self, name):
                     problems.append(f"{name} lacks kind {k!r}")
         if any(not 0 <= v < 1 for v in self.report_corr.values()) or any(not 0 <= v <= 1 for v in self.p_confused.values()):
             problems.append("report_corr must lie in [0, 1) and p_confused in [0, 1]")
+        if self.report_process not in ("markov", "latent"):
+            problems.append(f"report_process must be 'markov' or 'latent', got {self.report_process!r}")
+        for cond, stays in self.stay_when.items():
+            if cond not in CONDITIONS or any(not 0 <= float(stays.get(k, 0.5)) <= 1 for k in KINDS):
+                problems.append(f"stay_when[{cond!r}]: conditions are {list(CONDITIONS)}, values in [0, 1]")
         if min([*self.pos_std_m.values(), *self.vel_std_ms.values(), *self.radius_std_m.values(), self.nav_pos_std_m, self.nav_vel_std_ms, self.nav_heading_std_rad]) < 0:
             problems.append("standard deviations must be >= 0")
         if not 0 <= self.nav_pos_corr < 1 or self.fp_per_frame < 0 or len(self.flag_rates) != N_FLAG_BITS:
@@ -284,12 +327,15 @@ class ErrorPerception:
         self.belief = BatchedCoverageBelief(self.B, self.N, c.map_w, c.map_h, c.cell_m, c.swath_radius, crop_cells)
         p = self.params
         self._rb, self._bb = np.asarray(p.range_bins_m, float), np.radians(np.asarray(p.bearing_bins_deg, float))
-        self._table = np.stack([np.asarray(p.p_report[k], float) for k in KINDS])  # (3, R, Bb)
+        tables = [p.p_report] + [p.p_report_when.get(cond, p.p_report) for cond in CONDITIONS[1:]]
+        self._table = np.stack([np.stack([np.asarray(t[k], float) for k in KINDS]) for t in tables])  # (4, 3, R, Bb): CONDITIONS
         from scipy.special import ndtri
 
         self._threshold = ndtri(self._table)  # reported when the latent N(0, 1) lies below: -inf at 0, +inf at 1
         self._per_kind = {name: np.array([getattr(p, name)[k] for k in KINDS], float) for name in
                           ("report_corr", "p_confused", "range_bias_m", "pos_std_m", "vel_std_ms", "radius_bias_m", "radius_std_m", "confidence")}
+        fallback = {k: p.stay_reported[k] if np.isfinite(p.stay_reported[k]) else 0.9 for k in KINDS}
+        self._stay = np.array([[float(p.stay_when.get(cond, {}).get(k, fallback[k])) for k in KINDS] for cond in CONDITIONS])  # (4, 3)
         self._confused = np.array([CONFUSED_AS[k] for k in KINDS], np.uint8)
         self._kind_type = np.array([KIND_TYPE[k] for k in KINDS], np.uint8)
         self.reset(seed)
@@ -300,7 +346,11 @@ class ErrorPerception:
             self.rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x9E3779B9]))
         K = self.N + self.cfg.n_obstacles
         self.latent_BNK = self.rng.standard_normal((self.B, self.N, K))
+        self.on_BNK = np.zeros((self.B, self.N, K), bool)  # `markov`: reported last step
+        self.p_BNK = np.zeros((self.B, self.N, K))  # `markov`: last step's rate (the chain's marginal then)
+        self.fresh = True  # `markov`: the first step draws every object from its bin's rate
         self.seen_BNK = np.zeros((self.B, self.N, K), bool)
+        self.dist_BNK = np.full((self.B, self.N, K), np.nan)  # last step's true distances: nothing closes on the first
         self.nav_err_BN2 = self.rng.normal(0.0, self.params.nav_pos_std_m, (self.B, self.N, 2))
         self.belief.reset()
         self.seq = 0
@@ -340,20 +390,27 @@ class ErrorPerception:
         rbin = np.clip(np.searchsorted(self._rb, dist, side="right") - 1, 0, len(self._rb) - 2)
         bbin = np.clip(np.searchsorted(self._bb, bearing, side="right") - 1, 0, len(self._bb) - 2)
         kb = np.broadcast_to(kind[:, None], dist.shape)
-        pi = self._table[kb, rbin, bbin]
+        closing = ((self.dist_BNK - dist) > p.closing_m_s * c.dt).astype(np.int64)  # NaN (first step) compares False
+        self.dist_BNK = dist
+        crowded = np.concatenate([np.zeros((B, N), bool), crowded_obstacles(opos, orad, p.crowd_gap_m)], 1)  # (B, K)
+        cond = closing + 2 * crowded[:, None, :].astype(np.int64)  # index into CONDITIONS
+        pi = self._table[cond, kb, rbin, bbin]
         sub = kb == 2
         if p.submerged_needs_sighting:
             in_fan = (bearing < np.radians(p.sonar_fov_deg) / 2) & (dist <= p.sonar_range_m)
             out = sub & ~in_fan
             pi = np.where(out & ~(self.seen_BNK & p.remember_hazards), 0.0, pi)
-        # Reported while a slowly wandering N(0, 1) lies under the bin's threshold: P(reported) is the bin's rate at every
-        # step (so the lane keeps the real per-bin rates whatever path an object takes) and reports come in runs.
-        rho = self._per_kind["report_corr"][kind][:, None]  # (B, 1, K)
-        self.latent_BNK = rho * self.latent_BNK + np.sqrt(1 - rho**2) * rng.standard_normal(dist.shape)
-        thr = self._threshold[kb, rbin, bbin]
-        if p.submerged_needs_sighting:
-            thr = np.where(pi == 0.0, -np.inf, thr)
-        on = (self.latent_BNK < thr) & ~is_self
+        if p.report_process == "markov":
+            on = self._markov(pi, self._stay[cond, kb]) & ~is_self
+        else:
+            # Reported while a slowly wandering N(0, 1) lies under the bin's threshold: P(reported) is the bin's rate at
+            # every step and reports come in runs.
+            rho = self._per_kind["report_corr"][kind][:, None]  # (B, 1, K)
+            self.latent_BNK = rho * self.latent_BNK + np.sqrt(1 - rho**2) * rng.standard_normal(dist.shape)
+            thr = self._threshold[cond, kb, rbin, bbin]
+            if p.submerged_needs_sighting:
+                thr = np.where(pi == 0.0, -np.inf, thr)
+            on = (self.latent_BNK < thr) & ~is_self
         if p.submerged_needs_sighting:
             self.seen_BNK |= sub & in_fan  # the fan has held it: from now on the hazard map may know it
 
@@ -417,6 +474,24 @@ class ErrorPerception:
             "features": self._features(nav32, flags), "kinematics": kin, "mask": mask, "types": types,
             "nav": nav32, "crop": crop, "flags": flags, "global": global_view,
         }
+
+    def _markov(self, p_BNK: np.ndarray, stay_BNK: np.ndarray) -> np.ndarray:
+        """This step's reports, a two-state chain whose marginal is the bin's rate p at every step, however p changes.
+
+        Reported again with P(s'), recovered from a miss with P(q') = (p − p_prev·s')/(1 − p_prev): s' is the condition's
+        measured stay, moved into [(p − 1 + p_prev)/p_prev, p/p_prev] where q' would leave [0, 1]; the first step draws p."""
+        p = np.clip(p_BNK, 0.0, 1.0)
+        u = self.rng.random(p.shape)
+        if self.fresh:
+            on = u < p
+        else:
+            pp = self.p_BNK
+            safe = np.maximum(pp, 1e-12)
+            stay = np.clip(stay_BNK, np.clip((p - 1.0 + pp) / safe, 0.0, 1.0), np.clip(p / safe, 0.0, 1.0))
+            q = np.where(pp < 1.0, (p - pp * stay) / np.maximum(1.0 - pp, 1e-12), p)
+            on = np.where(self.on_BNK, u < stay, u < np.clip(q, 0.0, 1.0))
+        self.on_BNK, self.p_BNK, self.fresh = on, p, False
+        return on
 
     def _entities(self, rel, relv, rad, typ, conf, on, own_v) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """`build_entities` for every vessel at once: teammates by (reported) distance (≤ 5), then obstacles (≤ 10); `on` already in range."""
@@ -491,6 +566,12 @@ class CalibrationSettings:
     """Episodes (one world each, seeds `seed0`, `seed0 + 1`, ...)."""
     steps: int = 120
     """Decision steps per episode: long enough for the fleet to spread out and meet obstacles."""
+    policy: str = "mixed"
+    """Who steers the recorded episodes: `wander` (random legs), `frontier` (the deployed frontier planner, the fast
+    lane's demonstrator) or `mixed` (even worlds frontier, odd ones wander). What perception reports depends on how the
+    vessel drives: within 15 m, the real pipeline under the frontier reported isolated submerged hazards in 99.6 % of
+    frames and crowded ones in 95.9 %, under wander 87 % and 52 % (seeds 1000-1003 / 5000-5005); a lane calibrated on
+    wander alone was blind where the planner drives."""
     seed0: int = 5_000
     """First sim seed: away from training round seeds (>= 2**20) and held-out evaluation seeds (1000...)."""
     keep_action_p: float = 0.9
@@ -551,6 +632,8 @@ class Recording:
     frames: list[list[list[EntityFrame]]] = field(default_factory=list)
     """frames[t][b][i]: vessel i of world b at step t, as the real pipeline built it (everything but the encoders)."""
     wall_s: float = 0.0
+    dt: float = 2.0
+    """Sim seconds between recorded steps (the scenario's decision step)."""
 
 
 WORLD_FIELDS = ("pos_BN2", "vel_BN2", "heading_BN", "obs_pos_BM2", "obs_vel_BM2", "obs_r_BM", "obs_sub_BM", "energy_used_BN")
@@ -571,9 +654,15 @@ def record_real(scenario_cfg, settings: CalibrationSettings | None = None, perce
     seeds = [settings.seed0 + k for k in range(B)]
     sims = [BatchedSim(scenario_cfg, batch=1, seed=s, sensors=True) for s in seeds]  # one seed per episode, as `./fleet eval` runs
     perception = BatchedPerception(N, B, scenario_cfg, random_bundle(0), perception_settings)
-    rec = Recording(scenario_cfg.name, seeds)
+    rec = Recording(scenario_cfg.name, seeds, dt=float(scenario_cfg.dt))
     rng = np.random.default_rng(settings.seed0)
     actions = None
+    if settings.policy not in ("wander", "frontier", "mixed"):
+        raise ValueError(f"calibration policy must be wander, frontier or mixed, got {settings.policy!r}")
+    steer = [settings.policy == "frontier" or (settings.policy == "mixed" and b % 2 == 0) for b in range(B)]
+    planners = {b: _deployed_frontier(scenario_cfg) for b in range(B) if steer[b]}
+    for sim, s in zip(sims, seeds):
+        sim.reset(seed=s)
     t0 = time.perf_counter()
     for _ in range(settings.steps):
         msgs = [m for sim in sims for m in sim.sensor_messages_batch(0)]
@@ -583,10 +672,25 @@ def record_real(scenario_cfg, settings: CalibrationSettings | None = None, perce
         rec.truths.append([sim.truth(0) for sim in sims])
         rec.worlds.append({k: np.concatenate([getattr(sim.w, k) for sim in sims]).copy() for k in WORLD_FIELDS})
         actions = wander_actions(rng, actions, (B, N), settings.keep_action_p)
+        for b, act in planners.items():
+            actions[b] = np.asarray(act(rec.frames[-1][b]), np.int64).reshape(N)
         for b, sim in enumerate(sims):
             sim.step(actions[b : b + 1].astype(np.int64))
     rec.wall_s = time.perf_counter() - t0
     return rec
+
+
+def _deployed_frontier(scenario_cfg):
+    """The frontier planner as a vessel deploys it (Decider: failsafe + shield), acting on one world's frames."""
+    from services.mixer_trainer.evaluation import deployed_actions
+    from services.policy.baselines import make_policy
+    from services.policy.decide import BaselinePolicy
+
+    planner = make_policy("frontier", scenario_cfg)
+    act, reset = deployed_actions(BaselinePolicy("frontier", planner), scenario_cfg)
+    planner.reset()
+    reset()
+    return act
 
 
 class _Replayed:
@@ -645,9 +749,12 @@ def fit(rec: Recording, settings: CalibrationSettings | None = None, base: Error
     p = copy.deepcopy(base or ErrorModelConfig())
     rb, bb = np.asarray(p.range_bins_m), np.radians(np.asarray(p.bearing_bins_deg))
     nr, nbb = len(rb) - 1, len(bb) - 1
-    hits = np.zeros((3, nr, nbb))
-    tot = np.zeros((3, nr, nbb))
+    hits = np.zeros((len(CONDITIONS), 3, nr, nbb))  # [condition][kind][range bin][bearing bin]
+    tot = np.zeros((len(CONDITIONS), 3, nr, nbb))
+    step_s = float(rec.dt)
+    prev_d: dict[tuple, float] = {}
     stay, stay_n = np.zeros(3), np.zeros(3)
+    stay_c, stay_cn = np.zeros((len(CONDITIONS), 3)), np.zeros((len(CONDITIONS), 3))
     radial, resid, vel_e, rad_e, confused, conf = ([[] for _ in KINDS] for _ in range(6))
     fp, fp_sub, fp_rad, n_frames = 0, 0, [], 0
     nav_e, hd_e, navv_e, flags = [], [], [], []
@@ -659,6 +766,7 @@ def fit(rec: Recording, settings: CalibrationSettings | None = None, base: Error
     obstacle_types = (int(TokenType.OBSTACLE_SURFACE), int(TokenType.OBSTACLE_SUBMERGED))
     for ft, tt in zip(rec.frames, rec.truths):
         cur: dict[tuple, bool] = {}
+        cur_d: dict[tuple, float] = {}
         for b, (fb, truth) in enumerate(zip(ft, tt)):
             usv, obs = truth.usv.astype(float), truth.obstacles.astype(float)
             for i, f in enumerate(fb):
@@ -679,8 +787,13 @@ def fit(rec: Recording, settings: CalibrationSettings | None = None, base: Error
                 near_m = near_m[np.argsort(dm[near_m], kind="stable")][:MAX_TEAMMATES]
                 tok_m = np.flatnonzero(m & (f.types == int(TokenType.TEAMMATE)))
                 groups.append((np.zeros(len(near_m), int), rel_m[near_m], usv[mates[near_m]][:, 4:6], np.full(len(near_m), 2.0), mates[near_m], tok_m))
+                crowd_of = {int(m_): False for m_ in mates}
                 rel_o = obs[:, :2] - own
                 do = np.linalg.norm(rel_o, axis=1)
+                crowd = np.concatenate([np.zeros(len(usv), bool), crowded_obstacles(obs[None, :, :2], obs[None, :, 2], p.crowd_gap_m)[0]])
+                # every object's distance, in range or not: one entering the range is closing, as the lane sees it
+                cur_d.update({(b, i, int(j)): float(dj) for j, dj in zip(mates, dm)})
+                cur_d.update({(b, i, 1000 + j): float(dj) for j, dj in enumerate(do)})
                 held = (obs[:, 5] > 0.5) & (_bearing(rel_o, hd) < half_fan) & (do <= p.sonar_range_m)
                 sighted.update((b, i, 1000 + int(j)) for j in np.flatnonzero(held))
                 near_o = np.flatnonzero(do <= ENTITY_RANGE_M)
@@ -697,15 +810,19 @@ def fit(rec: Recording, settings: CalibrationSettings | None = None, base: Error
                         kd, got = int(kinds[k]), k in match
                         key = (b, i, int(ids[k]))
                         cur[key] = got
+                        cl = int(prev_d.get(key, np.inf) - d[k] > p.closing_m_s * step_s)
+                        cl += 2 * int(crowd_of.get(int(ids[k]), False) if ids[k] < 1000 else crowd[len(usv) + int(ids[k]) - 1000])
                         in_fan = brg[k] < half_fan and d[k] <= p.sonar_range_m
                         if kd == 2 and p.submerged_needs_sighting and not in_fan and key not in sighted:
                             unsighted_out += (got, 1)
                         else:
-                            tot[kd, ri[k], bi[k]] += 1
-                            hits[kd, ri[k], bi[k]] += got
+                            tot[cl, kd, ri[k], bi[k]] += 1
+                            hits[cl, kd, ri[k], bi[k]] += got
                         if prev.get(key):
                             stay[kd] += got
                             stay_n[kd] += 1
+                            stay_c[cl, kd] += got
+                            stay_cn[cl, kd] += 1
                         if got:
                             row = kin[toks[match[k]]]
                             e = row[:2] - rel[k]
@@ -726,25 +843,44 @@ def fit(rec: Recording, settings: CalibrationSettings | None = None, base: Error
                         for q in real_fp:
                             fp_sub += int(round(kin[rest[q], 5])) == int(TokenType.OBSTACLE_SUBMERGED)
                             fp_rad.append(float(kin[rest[q], 4]))
-        prev = cur
+        prev, prev_d = cur, cur_d
 
     # Report-rate table, with thin bins falling back to their range bin's rate over all bearings, then to the kind's.
-    table = {}
-    for kd, k in enumerate(KINDS):
-        if tot[kd].sum() < settings.min_bin_count:  # too few of this kind seen: keep the prior table
-            table[k] = p.p_report[k]
-            continue
-        overall = hits[kd].sum() / tot[kd].sum()
+    # Closing objects' bins fall back to the same bin of the rest when thin (then to the range bin of their own).
+    def rate_table(h: np.ndarray, t: np.ndarray, prior: list[list[float]], fallback: np.ndarray | None) -> list[list[float]]:
+        if t.sum() < settings.min_bin_count:  # too few of this kind seen: keep the prior table
+            return prior
+        overall = h.sum() / t.sum()
+        if fallback is not None:  # the parent's bins, scaled to this condition's own level on its own samples
+            expected = float((t * fallback).sum() / t.sum())
+            fallback = np.clip(fallback * (overall / expected if expected > 0 else 1.0), 0.0, 1.0)
         rows = []
         for r in range(nr):
-            row_rate = hits[kd, r].sum() / tot[kd, r].sum() if tot[kd, r].sum() >= settings.min_bin_count else overall
-            rows.append([float(hits[kd, r, j] / tot[kd, r, j]) if tot[kd, r, j] >= settings.min_bin_count else float(row_rate) for j in range(nbb)])
-        table[k] = rows
-    p.p_report = table
+            row_rate = h[r].sum() / t[r].sum() if t[r].sum() >= settings.min_bin_count else overall
+            rows.append([
+                float(h[r, j] / t[r, j]) if t[r, j] >= settings.min_bin_count else float(fallback[r, j] if fallback is not None else row_rate)
+                for j in range(nbb)
+            ])
+        return rows
+
+    both_h, both_t = hits.sum(0), tot.sum(0)
+    p.p_report = {k: rate_table(hits[0, kd], tot[0, kd], p.p_report[k], None) for kd, k in enumerate(KINDS)}
+    # thin bins of a condition fall back to the same bin of its parent: crowded_closing -> crowded -> plain, closing -> plain
+    parent = {"closing": None, "crowded": None, "crowded_closing": "crowded"}
+    p.p_report_when = {}
+    for c, cond in enumerate(CONDITIONS):
+        if c == 0:
+            continue
+        up = p.p_report_when[parent[cond]] if parent[cond] else p.p_report
+        p.p_report_when[cond] = {k: rate_table(hits[c, kd], tot[c, kd], up[k], np.asarray(up[k], float)) for kd, k in enumerate(KINDS)}
     for kd, k in enumerate(KINDS):
-        if stay_n[kd] >= settings.min_bin_count and tot[kd].sum() >= settings.min_bin_count:
+        if stay_n[kd] >= settings.min_bin_count and both_t[kd].sum() >= settings.min_bin_count:
             p.stay_reported[k] = float(stay[kd] / stay_n[kd])
-            p.report_corr[k] = fit_report_corr(hits[kd].sum() / tot[kd].sum(), p.stay_reported[k])
+            p.stay_when = {
+                cond: {k2: float(stay_c[c, kd2] / stay_cn[c, kd2]) for kd2, k2 in enumerate(KINDS) if stay_cn[c, kd2] >= settings.min_bin_count}
+                for c, cond in enumerate(CONDITIONS)
+            }
+            p.report_corr[k] = fit_report_corr(both_h[kd].sum() / both_t[kd].sum(), p.stay_reported[k])
     for kd, k in enumerate(KINDS):
         if not radial[kd]:
             continue
@@ -793,7 +929,7 @@ def calibrate(scenario: str, settings: CalibrationSettings, perception_settings=
         "scenario": scenario, "seeds": rec.seeds, "steps": settings.steps, "frames": real["frames"],
         "calibrated_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "real_pipeline_wall_s": round(rec.wall_s, 1),
         "perception_settings": dataclasses.asdict(perception_settings) if perception_settings is not None else "PerceptionConfig defaults",
-        "policy": f"wander (keep heading p={settings.keep_action_p})",
+        "policy": f"{settings.policy} (wander: keep heading p={settings.keep_action_p}; frontier: deployed)",
     }
     return model, {"real": real, "lane": lane}
 
@@ -821,11 +957,12 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--episodes", type=int, default=CalibrationSettings.episodes)
     c.add_argument("--steps", type=int, default=CalibrationSettings.steps)
     c.add_argument("--seed", type=int, default=CalibrationSettings.seed0, help="first sim seed")
+    c.add_argument("--policy", default=CalibrationSettings.policy, choices=("wander", "frontier", "mixed"), help="who steers the recorded episodes")
     c.add_argument("--out", default=None, help="default: models/perception_error/<scenario>.json")
     args = ap.parse_args(argv)
     if args.episodes < 1 or args.steps < 2:
         ap.error("need --episodes >= 1 and --steps >= 2")
-    settings = CalibrationSettings(episodes=args.episodes, steps=args.steps, seed0=args.seed)
+    settings = CalibrationSettings(episodes=args.episodes, steps=args.steps, seed0=args.seed, policy=args.policy)
     t0 = time.process_time()
     model, report = calibrate(args.scenario, settings)
     out = Path(args.out) if args.out else DEFAULT_MODEL_DIR / f"{args.scenario}.json"
