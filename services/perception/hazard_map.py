@@ -13,9 +13,9 @@ Non-finite inputs are ignored and counted (`rejected_nonfinite`); they never rea
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from services.perception.config import HazardMapConfig
+from services.perception.neighbours import linear_sum_assignment
 
 FIELDS = ("xy_E2", "var_E", "radius_E", "hits_E", "misses_E", "first_t_E", "last_t_E", "sums_E7")
 

@@ -2,9 +2,9 @@
 
 Pure logic. Each kept cluster becomes a contact by a geometric circle fit to its visible
 arc (`fit_arc`). Two interchangeable backends with the same definitions: `open3d` (Open3D's
-`remove_statistical_outlier`, `cluster_dbscan`, `voxel_down_sample`) and `numpy` (SciPy
-cKDTree), which follows Open3D's definitions to the order of its sums, so both give the same
-clouds (`tests/test_lean_processes.py` holds them to it on real sweeps) and a vessel need not
+`remove_statistical_outlier`, `cluster_dbscan`, `voxel_down_sample`) and `numpy` (grid-hashed
+neighbour search, `services.perception.neighbours`: no SciPy in the vessel's process), which follows
+Open3D's definitions to the order of its sums, so both give the same clouds (`tests/test_lean_processes.py` holds them to it on real sweeps) and a vessel need not
 load Open3D (~190 MB). `benchmarks/perception.py` measures both.
 """
 
@@ -13,11 +13,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
 
 from services.perception.config import SonarConfig
+from services.perception.neighbours import connected_components, knn_distances, pairs_within
 
 
 @dataclass
@@ -70,7 +68,7 @@ def sor_numpy(points_N3: np.ndarray, k: int, std_ratio: float) -> np.ndarray:
     n = len(points_N3)
     if n <= k:
         return np.ones(n, bool)
-    d, _ = cKDTree(points_N3).query(points_N3, k=k)
+    d = knn_distances(points_N3, k)
     total = d[:, 0].copy()
     for j in range(1, k):  # left to right, as std::accumulate does
         total += d[:, j]
@@ -91,7 +89,7 @@ def dbscan_numpy(points_N3: np.ndarray, eps: float, min_points: int) -> np.ndarr
     n = len(points_N3)
     if n == 0:
         return np.zeros(0, np.int64)
-    pairs = cKDTree(points_N3).query_pairs(eps, output_type="ndarray")
+    pairs = pairs_within(points_N3, eps)
     counts = np.ones(n, np.int64)
     np.add.at(counts, pairs[:, 0], 1)
     np.add.at(counts, pairs[:, 1], 1)
@@ -100,8 +98,7 @@ def dbscan_numpy(points_N3: np.ndarray, eps: float, min_points: int) -> np.ndarr
     if not core.any():
         return labels
     cc = pairs[core[pairs[:, 0]] & core[pairs[:, 1]]]
-    graph = coo_matrix((np.ones(len(cc)), (cc[:, 0], cc[:, 1])), shape=(n, n))
-    _, comp = connected_components(graph, directed=False)
+    comp = connected_components(n, cc)
     core_idx = np.flatnonzero(core)
     _, dense = np.unique(comp[core_idx], return_inverse=True)
     labels[core_idx] = dense

@@ -3,7 +3,7 @@
 Pure logic, one tracker per vessel. Tracks live in the vessel's navigation frame (ENU, own
 position from the own-ship filter). Radar contacts and sonar clusters update tracks;
 camera detections only confirm them by bearing. Association is a gated
-`scipy.optimize.linear_sum_assignment` on Euclidean distance.
+minimum-cost assignment (`services.perception.neighbours.linear_sum_assignment`, SciPy's algorithm) on Euclidean distance.
 """
 
 from __future__ import annotations
@@ -11,10 +11,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from protocol.messages import TokenType
 from services.perception.config import TrackerConfig
+from services.perception.neighbours import linear_sum_assignment
 from services.perception.sonar import LAYER_DEEP, LAYER_SHALLOW, LAYER_UNKNOWN
 
 SOURCE_RADAR, SOURCE_SONAR = 0, 1
