@@ -106,6 +106,8 @@ def fleet_topology(opts: FleetOptions) -> list[ProcessSpec]:
     )
     if opts.mode == "lockstep":
         sim_args += ("--wait-for-lost",)  # a dead vessel process costs wall time, never sim time
+        if opts.shore:
+            sim_args += ("--wait-for-shore",)  # the shore sees the first tick, and faults played early reach its API
     if opts.record:
         sim_args += ("--record", opts.record) + (() if opts.record_images else ("--record-no-images",))
     procs = [host_router_spec(opts)] if opts.host else []

@@ -78,7 +78,6 @@ class ShoreService:
             self._status = s.declare_subscriber(k.all_status(), zenoh.handlers.FifoChannel(1024))
             self._clock = s.declare_subscriber(k.sim_clock(), zenoh.handlers.RingChannel(64))
             self._truth = s.declare_subscriber(k.truth(), zenoh.handlers.RingChannel(2))
-            self._token = s.liveliness().declare_token(k.alive("shore"))
             self._alive = s.liveliness().declare_subscriber(k.alive_all(), zenoh.handlers.FifoChannel(1024), history=True)
             self._faults = s.declare_subscriber(k.fault_events(), zenoh.handlers.FifoChannel(256))
             self._pubs = {i: s.declare_publisher(k.shore_command(i), **DECISION_QOS) for i in range(self.station.n_usv)}
@@ -89,6 +88,10 @@ class ShoreService:
                                     allow_hosts=self.opts.allow_hosts)  # fmt: skip
             if self.opts.api_port is not None:
                 self._start_api()
+            # Alive only once the API listens: a lockstep sim told to wait for the shore (`--wait-for-shore`) starts
+            # then, so a link fault played at t = 6 s finds an API to take it (in a fast lockstep run it was refused
+            # and lost: the shore was still starting).
+            self._token = s.liveliness().declare_token(k.alive("shore"))
         except BaseException:
             self.__exit__(None, None, None)
             raise

@@ -26,6 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fleet-wait-s", type=float, default=120.0, help="wait this long for every vessel's processes before the first tick (0 = start at once)")
     p.add_argument("--wait-for-lost", action="store_true",
                    help="lockstep: wait the deadline for a vessel whose policy is down too (faults play out in sim time)")
+    p.add_argument("--wait-for-shore", action="store_true", help="the first tick also waits for the shore station (alive once its API listens)")
     p.add_argument("--episodes", type=int, default=1, help="episodes to run (0 = until stopped)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--record", default=None, metavar="FILE.mcap", help="record every channel to MCAP")
@@ -48,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = SimServiceConfig(
         run=args.run, mode=args.mode, rate=args.rate, deadline_s=args.deadline_s,
         episodes=args.episodes, seed=args.seed, record=args.record, record_images=not args.record_no_images,
-        fleet_wait_s=args.fleet_wait_s, wait_for_lost=args.wait_for_lost,
+        fleet_wait_s=args.fleet_wait_s, wait_for_lost=args.wait_for_lost, wait_for_shore=args.wait_for_shore,
     )
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

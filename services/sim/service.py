@@ -67,6 +67,8 @@ class SimServiceConfig:
     """Realtime decision steps per wall second (docs/architecture.md §2: 5, i.e. 10x real time at 2 s steps)."""
     fleet_wait_s: float = 0.0
     """Wall seconds to wait for every vessel's perception and policy before the first tick (0 = start at once)."""
+    wait_for_shore: bool = False
+    """The first tick also waits (within `fleet_wait_s`) for the shore station, alive once its API listens."""
     wait_for_lost: bool = False
     """Lockstep: also wait `deadline_s` for vessels whose policy is down (the rule of docs/architecture.md §2 as written:
     a dead process costs wall time, not sim time, so a fault scenario plays out the same way)."""
@@ -106,6 +108,7 @@ class SimService:
         self._entities: list = []
         self._policies_alive: set[int] = set()
         self._perception_alive: set[int] = set()
+        self._shore_alive = False
         self._policy_seen = False  # once any policy announced itself, lockstep waits only for live ones
         self._sn = 0  # source sequence number of what the sim publishes
         self._zid = ""  # this session's Zenoh id: the recorder names its own samples "sim"
@@ -172,8 +175,8 @@ class SimService:
         n = self.scenario.n_usv
         deadline = time.monotonic() + self.cfg.fleet_wait_s
         while not stop.is_set() and time.monotonic() < deadline:
-            if len(self._policies_alive) >= n and len(self._perception_alive) >= n:
-                log.info("sim: all %d vessels up; starting", n)
+            if len(self._policies_alive) >= n and len(self._perception_alive) >= n and (self._shore_alive or not self.cfg.wait_for_shore):
+                log.info("sim: all %d vessels up%s; starting", n, " and the shore" if self.cfg.wait_for_shore else "")
                 return
             self._handle_inbox(self.sim.step_index)
         if not stop.is_set() and self.cfg.fleet_wait_s > 0:
@@ -246,6 +249,8 @@ class SimService:
                 (self._policies_alive.add if up else self._policies_alive.discard)(int(index))
             if service == "perception" and index.isdigit():
                 (self._perception_alive.add if up else self._perception_alive.discard)(int(index))
+            if service == "shore":
+                self._shore_alive = up
             if service != "sim":
                 log.info("sim: %s %s %s", service, index, "up" if up else "lost")
                 if self._rec is not None:
