@@ -20,7 +20,8 @@ README = ROOT / "README.md"
 BEGIN, END = "<!-- headline:begin -->", "<!-- headline:end -->"
 EVAL_ORDER = (
     "ggt-qmix-complex", "ggt-qmix-complex-deployed", "transformer-qmix-complex", "mlp-qmix-complex",
-    "baseline-frontier", "baseline-frontier-deployed", "baseline-frontier-deployed-truth", "baseline-boustrophedon",
+    "baseline-frontier", "baseline-frontier-deployed", "baseline-frontier-deployed-truth", "baseline-frontier-deployed-error",
+    "baseline-boustrophedon",
 )
 
 
@@ -115,6 +116,8 @@ def rows() -> list[tuple[str, str, str, str, str]]:
         mode = " (deployed: shield + failsafe)" if ev.get("mode", "").startswith("deployed") else ""
         if ev.get("perception") == "truth":
             mode += ", ground-truth entity frames"
+        if ev.get("perception") == "error":
+            mode += ", the training fast lane's error-model frames"
         if "perception" not in ev:  # written before `./fleet eval` recorded its perception: the world before #12
             mode += ", measured in the world before the #12 change (debris riding the current, moored hazards, quay-aware shield)"
         target, verdict = "", ""
@@ -127,6 +130,8 @@ def rows() -> list[tuple[str, str, str, str, str]]:
             target, verdict = "coverage ≥ 93 %, ≤ 1.5 collisions", _met(cov["mean"] >= 0.93 and col["mean"] <= 1.5)
         elif name == "baseline-frontier-deployed-truth":
             target = "the bound perfect perception gives (same seeds)"
+        elif name == "baseline-frontier-deployed-error":
+            target = "the fast lane's gap to the real pipeline (same seeds; the lane is harsher where it counts, docs/training.md)"
         measured = f"coverage {cov['mean']:.1%} ± {cov['std']:.1%}, collisions {col['mean']:.2f} ± {col['std']:.2f}"
         if "reached_90" in s:  # milestone metrics (docs/metrics.md): over the episodes that reached 90 % coverage
             n90, n = round(s["reached_90"]["mean"] * len(ev["episodes"])), len(ev["episodes"])
