@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from protocol.messages import TokenType
+from services.mixer_trainer.calibrate_lane import frontier_steer
 from services.perception.encoders import state_vector
 from services.perception.error_model import (
     DEFAULT_MODEL_DIR,
@@ -156,7 +157,7 @@ def test_the_shipped_complex_model_loads_and_records_its_calibration():
 
 def _calibrated_vs_real(settings: CalibrationSettings, repeats: int) -> tuple[dict, dict]:
     cfg = make_config("complex")
-    rec = record_real(cfg, settings)
+    rec = record_real(cfg, settings, steer=frontier_steer)
     model = fit(rec, settings, ErrorModelConfig().for_scenario(cfg))
     real = score([rec.frames], rec.truths)
     lane = score([lane_frames(rec, cfg, model, noise_seed=k) for k in range(repeats)], rec.truths)

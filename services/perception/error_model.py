@@ -22,7 +22,7 @@ them all off, and then the frames equal `truth_frames.TruthPerception`'s, tested
 - nav: AR(1) position error (the own-ship filter's error wanders), heading and velocity noise;
   stream flags drawn at their calibrated rates.
 
-`python -m services.perception.error_model calibrate ...` measures all of them on the real
+`python -m services.mixer_trainer.calibrate_lane calibrate ...` (planners steering; `python -m services.perception.error_model calibrate --policy wander` without them) measures all of them on the real
 pipeline (`BatchedSim(sensors=True)` + `BatchedPerception`) and writes the JSON this module loads.
 """
 
@@ -34,8 +34,10 @@ import dataclasses
 import json
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -223,7 +225,7 @@ class ErrorModelConfig:
     def load(cls, path: str | Path) -> ErrorModelConfig:
         p = Path(path)
         if not p.exists():
-            raise FileNotFoundError(f"no perception error model at {p}; make one with `python -m services.perception.error_model calibrate --out {p}`")
+            raise FileNotFoundError(f"no perception error model at {p}; make one with `python -m services.mixer_trainer.calibrate_lane calibrate --out {p}`")
         return cls.from_dict(json.loads(p.read_text()))
 
 
@@ -640,7 +642,12 @@ WORLD_FIELDS = ("pos_BN2", "vel_BN2", "heading_BN", "obs_pos_BM2", "obs_vel_BM2"
 """What `ErrorPerception.step` reads of `sim.w`."""
 
 
-def record_real(scenario_cfg, settings: CalibrationSettings | None = None, perception_settings=None) -> Recording:
+Steer = Callable[[Any], Callable[[list[EntityFrame]], np.ndarray]]
+"""A factory: scenario config -> an actor (one world's N entity frames -> N actions), e.g. the deployed frontier planner
+(`services.mixer_trainer.calibrate_lane.frontier_steer`: planners live on a floor above perception)."""
+
+
+def record_real(scenario_cfg, settings: CalibrationSettings | None = None, perception_settings=None, steer: Steer | None = None) -> Recording:
     """Run the real pipeline (`BatchedSim(sensors=True)` + `BatchedPerception`, all episodes as one batch) under the wander policy.
 
     Detection statistics do not depend on the encoders: each vessel's `prepare` (sync, filters, sonar chain,
@@ -659,8 +666,13 @@ def record_real(scenario_cfg, settings: CalibrationSettings | None = None, perce
     actions = None
     if settings.policy not in ("wander", "frontier", "mixed"):
         raise ValueError(f"calibration policy must be wander, frontier or mixed, got {settings.policy!r}")
-    steer = [settings.policy == "frontier" or (settings.policy == "mixed" and b % 2 == 0) for b in range(B)]
-    planners = {b: _deployed_frontier(scenario_cfg) for b in range(B) if steer[b]}
+    steered = [settings.policy == "frontier" or (settings.policy == "mixed" and b % 2 == 0) for b in range(B)]
+    if any(steered) and steer is None:
+        raise ValueError(
+            f"calibration policy {settings.policy!r} needs a planner to steer with: run `python -m services.mixer_trainer.calibrate_lane`"
+            " (or --policy wander)"
+        )
+    planners = {b: steer(scenario_cfg) for b in range(B) if steered[b]}
     for sim, s in zip(sims, seeds):
         sim.reset(seed=s)
     t0 = time.perf_counter()
@@ -678,19 +690,6 @@ def record_real(scenario_cfg, settings: CalibrationSettings | None = None, perce
             sim.step(actions[b : b + 1].astype(np.int64))
     rec.wall_s = time.perf_counter() - t0
     return rec
-
-
-def _deployed_frontier(scenario_cfg):
-    """The frontier planner as a vessel deploys it (Decider: failsafe + shield), acting on one world's frames."""
-    from services.mixer_trainer.evaluation import deployed_actions
-    from services.policy.baselines import make_policy
-    from services.policy.decide import BaselinePolicy
-
-    planner = make_policy("frontier", scenario_cfg)
-    act, reset = deployed_actions(BaselinePolicy("frontier", planner), scenario_cfg)
-    planner.reset()
-    reset()
-    return act
 
 
 class _Replayed:
@@ -915,12 +914,12 @@ def fit(rec: Recording, settings: CalibrationSettings | None = None, base: Error
     return p
 
 
-def calibrate(scenario: str, settings: CalibrationSettings, perception_settings=None) -> tuple[ErrorModelConfig, dict]:
+def calibrate(scenario: str, settings: CalibrationSettings, perception_settings=None, steer: Steer | None = None) -> tuple[ErrorModelConfig, dict]:
     """Record the real pipeline, fit the model, and score both on the same trajectory; (model, report)."""
     from services.sim.config import make_config
 
     cfg = make_config(scenario)
-    rec = record_real(cfg, settings, perception_settings)
+    rec = record_real(cfg, settings, perception_settings, steer)
     model = fit(rec, settings, ErrorModelConfig().for_scenario(cfg))
     real = score([rec.frames], rec.truths)
     lane = score([lane_frames(rec, cfg, model, noise_seed=k) for k in range(settings.lane_repeats)], rec.truths)
@@ -949,22 +948,27 @@ def comparison_table(report: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m services.perception.error_model", description="The fast lane's perception-error model (docs/training.md).")
+def main(argv: list[str] | None = None, steer: Steer | None = None, prog: str = "python -m services.perception.error_model") -> int:
+    """The calibration command; `steer` drives the frontier / mixed policies (`services.mixer_trainer.calibrate_lane`)."""
+    ap = argparse.ArgumentParser(prog=prog, description="The fast lane's perception-error model (docs/training.md).")
     sub = ap.add_subparsers(dest="command", required=True)
     c = sub.add_parser("calibrate", help="measure the model on the real pipeline and write its JSON")
     c.add_argument("--scenario", default="complex")
     c.add_argument("--episodes", type=int, default=CalibrationSettings.episodes)
     c.add_argument("--steps", type=int, default=CalibrationSettings.steps)
     c.add_argument("--seed", type=int, default=CalibrationSettings.seed0, help="first sim seed")
-    c.add_argument("--policy", default=CalibrationSettings.policy, choices=("wander", "frontier", "mixed"), help="who steers the recorded episodes")
+    c.add_argument("--policy", default=CalibrationSettings.policy if steer is not None else "wander", choices=("wander", "frontier", "mixed"),
+                   help="who steers the recorded episodes (frontier, mixed: through services.mixer_trainer.calibrate_lane)")  # fmt: skip
     c.add_argument("--out", default=None, help="default: models/perception_error/<scenario>.json")
     args = ap.parse_args(argv)
     if args.episodes < 1 or args.steps < 2:
         ap.error("need --episodes >= 1 and --steps >= 2")
     settings = CalibrationSettings(episodes=args.episodes, steps=args.steps, seed0=args.seed, policy=args.policy)
     t0 = time.process_time()
-    model, report = calibrate(args.scenario, settings)
+    try:
+        model, report = calibrate(args.scenario, settings, steer=steer)
+    except ValueError as exc:
+        ap.error(str(exc))
     out = Path(args.out) if args.out else DEFAULT_MODEL_DIR / f"{args.scenario}.json"
     model.source["comparison"] = {"real": {k: v for k, v in report["real"].items()}, "lane": {k: v for k, v in report["lane"].items()}}
     model.save(out)
