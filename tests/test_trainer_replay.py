@@ -140,3 +140,25 @@ def test_truncated_episode_bootstraps_from_its_last_frame():
     np.testing.assert_allclose(tr["discount"], [0.25, 0.5])
     assert tr["next_features"][:, 0, 0].tolist() == [2, 2]
     assert acc.pending == [[]]
+
+
+def test_kept_slots_are_never_overwritten_and_survive_a_checkpoint():
+    buf = ReplayBuffer(SHAPE, capacity=6)
+    step = {k: np.zeros((1, *s), dtype=d) for k, (s, d) in SHAPE.columns().items()}
+
+    def rows(first: int, m: int) -> dict:
+        out = {k: np.repeat(v, m, axis=0) for k, v in step.items()}
+        out["reward"] = np.arange(first, first + m, dtype=np.float32)
+        return out
+
+    buf.add(rows(0, 2))  # the demonstrations
+    assert buf.keep() == 2
+    for first in (10, 13, 16):  # 9 more through a 4-slot ring
+        buf.add(rows(first, 3))
+    assert sorted(buf.cols["reward"][:2].tolist()) == [0.0, 1.0]
+    assert sorted(buf.cols["reward"][2:].tolist()) == [15.0, 16.0, 17.0, 18.0]
+    again = ReplayBuffer(SHAPE, capacity=6)
+    again.load_state_dict(buf.state_dict())
+    assert again.kept == 2 and again.cursor == buf.cursor
+    with pytest.raises(ValueError, match="do not fit"):
+        buf.add(rows(0, 5))

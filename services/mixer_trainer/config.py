@@ -67,6 +67,10 @@ class AlgorithmConfig:
     """Temperature of the `ce` term: Q_i / T are the logits (T in Q units)."""
     pretrain_updates: int = 0
     """Updates on the demonstrations alone (TD + margin) after the demo phase, before ε-greedy collection."""
+    keep_demos: bool = True
+    """Demonstrations stay in the replay for good (DQfD, Hester et al. 2018): the ring overwrites only later
+    transitions. Without it a 50 000-slot replay had dropped the 25 600 demonstrations by 76 800 env steps, when the
+    run's greedy validation had fallen from 84.6 % to 38.3 % coverage (session 7, runs/s7-ggt-global)."""
     veto_weight: float = 1.0
     """With `task.shield`: λ of the veto term, mean over the agents whose chosen action the shield replaced of
     max(0, Q_i(o, a_chosen) − Q_i(o, a_taken) + veto_margin): the replay holds only actions the shield let

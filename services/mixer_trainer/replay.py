@@ -94,6 +94,8 @@ class ReplayBuffer:
         self.max_priority = 1.0
         self.cursor = 0
         self.count = 0
+        self.kept = 0
+        """Slots [0, kept) are never overwritten (`keep`): the ring runs over [kept, capacity)."""
 
     def __len__(self) -> int:
         return self.count
@@ -107,13 +109,28 @@ class ReplayBuffer:
         missing = set(self.cols) - set(batch)
         if missing:
             raise ValueError(f"replay batch lacks columns {sorted(missing)}")
-        idx = (self.cursor + np.arange(m)) % self.capacity
+        ring = self.capacity - self.kept
+        if m > ring:
+            raise ValueError(f"{m} transitions do not fit the {ring} slots after the {self.kept} kept ones")
+        idx = self.kept + (self.cursor - self.kept + np.arange(m)) % ring
         for name, col in self.cols.items():
             col[idx] = batch[name]
         self.tree.update(idx, np.full(m, self.max_priority**self.alpha))
-        self.cursor = int((self.cursor + m) % self.capacity)
+        self.cursor = int(self.kept + (self.cursor - self.kept + m) % ring)
         self.count = min(self.capacity, self.count + m)
         return idx
+
+    def keep(self) -> int:
+        """Never overwrite what the replay holds now (DQfD keeps its demonstrations for good); returns the kept slots.
+
+        Call it once the demonstrations are in and before the ring wraps; later transitions cycle over the rest."""
+        if self.count == self.capacity and self.cursor != 0:
+            raise ValueError("the replay has wrapped: what it holds is no longer the first transitions")
+        self.kept = self.count
+        if self.kept >= self.capacity:
+            raise ValueError(f"keeping all {self.capacity} slots leaves none for new transitions")
+        self.cursor = self.kept
+        return self.kept
 
     def sample(self, batch_size: int, beta: float, rng: np.random.Generator) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
         """(slots, columns, importance weights) of a stratified, priority-proportional sample."""
@@ -141,11 +158,13 @@ class ReplayBuffer:
             "max_priority": self.max_priority,
             "cursor": self.cursor,
             "count": self.count,
+            "kept": self.kept,
         }
 
     def load_state_dict(self, d: dict) -> None:
         self.tree.tree[:] = d["tree"]
         self.max_priority, self.cursor, self.count = float(d["max_priority"]), int(d["cursor"]), int(d["count"])
+        self.kept = int(d.get("kept", 0))
 
     def save_columns(self, path: str | Path) -> None:
         np.savez(path, **{k: np.asarray(v[: self.count]) for k, v in self.cols.items()})

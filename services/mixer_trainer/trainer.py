@@ -263,6 +263,8 @@ class Trainer:
         if self.remote is not None:
             self._drain(self.remote)  # collection goes on with the pretrained weights, not ones from mid-way
         self.pretrained = True
+        if self.cfg.algorithm.keep_demos and 0 < len(self.replay) < self.replay.capacity and not self.replay.kept:
+            self.replay.keep()  # the demonstrations collected so far (all the replay holds) stay for good
 
     def _update(self) -> None:
         alg = self.cfg.algorithm
