@@ -141,4 +141,6 @@ def evaluation_card(trainer) -> dict:
         "episodes": rows,
         "eval_wall_s": round(time.perf_counter() - t0, 1),
         "train_env_steps": trainer.env_steps,
+        # with `experiment.select_every` the published network is the best validation snapshot, not the last one
+        "snapshot": trainer.best_snapshot["row"] if trainer.best_snapshot is not None else None,
     }
