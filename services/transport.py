@@ -74,6 +74,10 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
     # 30 s stayed deaf up to 4 s (20 decision ticks) after it came back. Probing a loopback or LAN
     # router every 0.1-0.5 s costs nothing.
     conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
+    # No shared-memory transport: with it on (Zenoh's default) every process that publishes keeps a
+    # 16 MB pool and maps its publishers' pools, ~35 MB of each vessel process's RSS for samples of a few
+    # kB that cross loopback TCP as fast (benchmarks/fleet.py measures both).
+    conf.insert_json5("transport/shared_memory/enabled", "false")
     if settings.mode == "router":
         conf.insert_json5("adminspace", '{enabled: true, permissions: {read: true, write: false}}')
     process = os.environ.get(ENV_PROCESS)

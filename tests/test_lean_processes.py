@@ -222,3 +222,35 @@ def test_onnx_vision_matches_numpy_and_a_stale_export_falls_back(tmp_path):
     cut = enc.load_encoder_bundle(copy, runtime="onnx")
     cut.warm_up()
     assert cut.runtime.vision_session is None
+
+
+def test_vision_graph_is_optimised_once_per_machine_and_a_bad_cache_is_rebuilt(tmp_path, monkeypatch):
+    """The optimised vision graph is built by a child process into the cache, then loaded from it; features as
+    NumPy's. A cache file ONNX Runtime cannot load is removed and the graph optimised in process; an unwritable
+    cache folder does the same."""
+    from services.perception import vision_cache
+
+    monkeypatch.setenv(vision_cache.CACHE_ENV, str(tmp_path / "cache"))
+    rng = np.random.default_rng(2)
+    img = rng.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8)
+    pts = rng.normal(0, 20, (2, 1024, 3)).astype(np.float32)
+    state = rng.normal(0, 1, (2, enc.STATE_DIM)).astype(np.float32)
+    want = enc.load_encoder_bundle(runtime="numpy").encode(img, pts, state)
+
+    def onnx_bundle():
+        b = enc.load_encoder_bundle(runtime="onnx")
+        b.warm_up()
+        assert b.runtime.vision_session is not None, b.runtime_note
+        np.testing.assert_allclose(b.encode(img, pts, state), want, rtol=1e-4, atol=1e-4)
+        return b.runtime_note
+
+    assert "built and cached" in onnx_bundle()
+    cached = list((tmp_path / "cache" / "vision").glob("vision-*.onnx"))
+    assert len(cached) == 1 and cached[0].stat().st_size > 1_000_000
+    assert "optimised graph cached at" in onnx_bundle()
+    cached[0].write_bytes(b"not an onnx graph")
+    assert "unusable" in onnx_bundle() and not cached[0].exists()
+    (tmp_path / "cache").rename(tmp_path / "moved")
+    (tmp_path / "cache").write_text("a file where the cache folder should be")
+    note = onnx_bundle()
+    assert "no optimised-graph cache" in note and "optimised in process" in note

@@ -45,6 +45,8 @@ _SUBJECT = re.compile(r"(?P<zid>[0-9a-f]{6,32}) on \S*?Username\((?P<user>[^)]*)
 _DENIED = re.compile(r"(?P<zid>[0-9a-f]{6,32}) (?:on \S+ )?is unauthorized to (?P<what>.+?) \((?P<flow>ingress|egress)\) on (?P<key>\S+)")
 _AUTH = re.compile(r"UsrPwd extension - (?P<why>.+?)\. at ")
 _ALLOWED = re.compile(r"(?P<zid>[0-9a-f]{6,32}) (?:on \S+ )?is authorized to (?P<what>.+?) \((?P<flow>ingress|egress)\) on (?P<key>\S+)")
+_ALLOWED_MARK = " is authorized to "
+"""In every line of a message the ACL passed, never in a refusal's (" is unauthorized to ")."""
 _THREAD = re.compile(r"ThreadId\((?P<t>\d+)\)")
 _CACHING = re.compile(r"ACL \((?P<flow>ingress|egress)\): caching permissions for `(?P<key>[^`]*)`")
 
@@ -62,6 +64,8 @@ class AclLog:
         self.filtered: Counter[str] = Counter()
         self.logins: Counter[str] = Counter()
         self._users: dict[str, str] = {}
+        self._subjects: set[str] = set()
+        """Subject prefixes of allowed-message lines already read for who is who (the same few repeat per message)."""
         self._logged: set[tuple[str, str]] = set()
         self._caching: dict[str, tuple[str, str]] = {}
         """thread -> (flow, key) while Zenoh precomputes every message type's answer for a new key (not a refusal)."""
@@ -71,6 +75,16 @@ class AclLog:
 
     def feed(self, line: str) -> bool:
         """True if the line was one of the ACL's or the login handshake's (consumed)."""
+        if not self._caching and _ALLOWED_MARK in line and ACL_TARGET in line:
+            # The bulk: one line per message the ACL let through (~90 per step for 4 vessels); only who is who matters.
+            subject = line[line.find(ACL_TARGET) + len(ACL_TARGET) : line.find(_ALLOWED_MARK)]
+            if "Username(" in subject and subject not in self._subjects:
+                if len(self._subjects) >= MAX_KINDS:  # sessions come and go: forget the old ones, relearn the rest
+                    self._subjects.clear()
+                self._subjects.add(subject)
+                for m in _SUBJECT.finditer(subject):
+                    self._users[m["zid"]] = m["user"] or "(none)"
+            return True
         line = _ANSI.sub("", line)
         if ACL_TARGET in line:
             for m in _SUBJECT.finditer(line):

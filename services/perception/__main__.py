@@ -19,8 +19,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--usv", type=int, required=True, help="vessel index")
     add_scenario_arguments(p, "scenario: map size and sensor specification")
     p.add_argument("--encoders", type=Path, default=None, help="encoder bundle (default: the shipped models/encoders/encoders.safetensors)")
-    p.add_argument("--encoder-runtime", choices=("numpy", "onnx"), default="numpy",
-                   help="numpy: lean (~190 MB); onnx: the vision net on ONNX Runtime, 2.7x less vision CPU for ~60 MB more RSS")  # fmt: skip
+    p.add_argument("--encoder-runtime", choices=("numpy", "onnx"), default="onnx",
+                   help="onnx: the vision net on ONNX Runtime, its graph optimised for this CPU once (services/perception/vision_cache.py): "
+                        "4x less vision CPU than numpy for ~20 MB more RSS; numpy: no ONNX Runtime in the process")  # fmt: skip
     p.add_argument("--grace-ms", type=float, default=50.0, help="wait for a step's remaining samples after its first one")
     add_zenoh_arguments(p)
     return p

@@ -379,21 +379,52 @@ def export_vision_onnx(bundle: EncoderBundle) -> bytes:
     return buf.getvalue()
 
 
+def vision_session(export: Path, export_sha256: str):
+    """(an ONNX Runtime session of the vision export at `export` on one thread, how its graph was optimised).
+
+    The graph optimised for this CPU comes from `vision_cache` (made once, loaded with optimisation off:
+    no optimiser in the vessel's process); where there is no cache, ONNX Runtime optimises it here."""
+    import onnxruntime as ort
+
+    from services.perception import vision_cache
+
+    def session(graph: Path, level):
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads, opts.inter_op_num_threads = 1, 1  # one core per vessel process
+        opts.enable_cpu_mem_arena = opts.enable_mem_pattern = False  # a few small tensors: no arena to keep
+        opts.graph_optimization_level = level
+        return ort.InferenceSession(str(graph), opts, providers=["CPUExecutionProvider"])  # from the file: no copy in Python
+
+    graph, how = vision_cache.optimised(export, export_sha256)
+    if graph is not None:
+        try:
+            return session(graph, ort.GraphOptimizationLevel.ORT_DISABLE_ALL), how
+        except Exception as exc:  # noqa: BLE001 - a cache ONNX Runtime cannot load is rebuilt next time
+            graph.unlink(missing_ok=True)
+            how = f"cached graph unusable ({type(exc).__name__}), removed"
+    return session(export, ort.GraphOptimizationLevel.ORT_ENABLE_ALL), f"{how}; optimised in process"
+
+
 def _vision_paths(path: Path) -> tuple[Path, Path]:
     cache = path.with_name(path.stem + VISION_SUFFIX)
     return cache, cache.with_name(cache.name + ".json")
 
 
-def read_vision_export(path: Path, spec: str) -> bytes | None:
-    """The vision export cached beside bundle file `path`, or None unless its record names this feature spec and its own bytes."""
+def current_vision_export(path: Path, spec: str) -> tuple[Path, str] | None:
+    """(the vision export cached beside bundle file `path`, its SHA-256), or None unless its record names
+    this feature spec and its own bytes (hashed in chunks: the 11 MB graph never sits in memory)."""
     cache, record = _vision_paths(Path(path))
     try:
         rec = json.loads(record.read_text())
-        model = cache.read_bytes()
+        digest = hashlib.sha256()
+        with open(cache, "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                digest.update(chunk)
     except (OSError, ValueError):
         return None
+    sha = digest.hexdigest()
     ok = isinstance(rec, dict) and rec.get("format") == VISION_FORMAT and rec.get("feature_spec") == spec
-    return model if ok and rec.get("onnx_sha256") == hashlib.sha256(model).hexdigest() else None
+    return (cache, sha) if ok and rec.get("onnx_sha256") == sha else None
 
 
 def write_vision_export(bundle: EncoderBundle, path: Path | None = None) -> Path:
@@ -444,17 +475,13 @@ class EncoderBundle:
     def warm_up(self) -> None:
         """Build the inference network and run it once, so the first real decision is not the slow one."""
         if self.runtime_name == "onnx":
-            model = read_vision_export(self.path, self.spec.id) if self.path is not None else None
-            if model is None:
+            export = current_vision_export(self.path, self.spec.id) if self.path is not None else None
+            if export is None:
                 self.runtime_note = f"no current vision export beside {self.path}: NumPy convolutions (`./fleet perception export-onnx` makes it)"
                 self.runtime = NumpyEncoders(self.cfg, self.weights)
             else:
-                import onnxruntime as ort
-
-                opts = ort.SessionOptions()
-                opts.intra_op_num_threads, opts.inter_op_num_threads = 1, 1  # one core per vessel process
-                sess = ort.InferenceSession(model, opts, providers=["CPUExecutionProvider"])
-                self.runtime_note = "vision on ONNX Runtime"
+                sess, how = vision_session(*export)
+                self.runtime_note = f"vision on ONNX Runtime ({how})"
                 self.runtime = NumpyEncoders(self.cfg, self.weights, vision_session=sess)
         elif self.runtime_name == "numpy":
             self.runtime = NumpyEncoders(self.cfg, self.weights)
