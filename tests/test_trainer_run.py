@@ -220,3 +220,27 @@ def test_the_published_network_is_the_best_validation_snapshot(tmp_path, encoder
     t.save_checkpoint()
     again = Trainer(tiny_config("experiment.select_every=12", "experiment.select_episodes=2"), tmp_path / "run", encoders=encoders)
     assert again.resume() and again.selections == rows and again.best_snapshot["row"] == best
+
+
+def test_a_runs_final_network_and_pretraining_alone_publish_as_bundles(tmp_path, encoders):
+    """`snapshots final` publishes exactly the checkpoint's online agent; `snapshots pretrain` makes only
+    pretraining updates on a run's demonstration shards and publishes a bundle at each count."""
+    from services.mixer_trainer.snapshots import pretrain_scale, publish_final
+    from services.policy.bundle import Registry
+
+    ref = Trainer(tiny_config(*DEMO), tmp_path / "ref", encoders=encoders)
+    ref.train()
+    ref.save_checkpoint()
+    reg = Registry(tmp_path / "reg")
+    final = publish_final(ref.out, reg.root, encoders=encoders)
+    got = reg.load(final).agent.state_dict()
+    want = ref.learner.agent.state_dict()
+    assert got.keys() == want.keys() and all(torch.equal(got[k], want[k]) for k in want)
+
+    rows = pretrain_scale(ref.out, 3, [4, 2], reg.root, tmp_path / "pre", encoders=encoders, log=lambda _: None)
+    assert [r["updates"] for r in rows] == [2, 4] and [r["bundle"] for r in rows] == ["ggt-qmix-simple@2", "ggt-qmix-simple@3"]
+    assert all(0.0 <= r["agreement"] <= 1.0 for r in rows)
+    a, b = (reg.load(r["bundle"]).agent.state_dict() for r in rows)
+    assert any(not torch.equal(a[k], b[k]) for k in a), "two more updates changed nothing"
+    with pytest.raises(ValueError, match="fewer than"):
+        pretrain_scale(ref.out, 999, [1], reg.root, tmp_path / "pre2", encoders=encoders)
