@@ -190,8 +190,24 @@ ROW_PAUSE_S = 15.0
 """Quiet time before each fleet run: the previous fleet's processes have exited, but the machine is still settling (page cache, exiting routers)."""
 
 
+QUIET_MAX_S = 60.0
+"""After the pause, wait (up to this long) until the machine is quiet: the previous fleet's 66 processes take a while to go."""
+
+
+def runnable() -> int:
+    """Processes running or ready to run right now (/proc/stat procs_running, this reader included)."""
+    for line in Path("/proc/stat").read_text().splitlines():
+        if line.startswith("procs_running"):
+            return int(line.split()[1])
+    return 1
+
+
 def settle() -> None:
     time.sleep(ROW_PAUSE_S)
+    quiet, t_end = 0, time.monotonic() + QUIET_MAX_S
+    while quiet < 3 and time.monotonic() < t_end:  # three looks in a row, 0.5 s apart, with nothing else runnable
+        quiet = quiet + 1 if runnable() <= 1 else 0
+        time.sleep(0.5)
 
 
 REALTIME_WARMUP_TICKS = 10

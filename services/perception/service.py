@@ -40,7 +40,10 @@ from services.transport import DECISION_QOS, ZenohSettings, heartbeat, open_sess
 
 log = logging.getLogger("perception")
 STREAM_TYPES = {"nav": Nav, "camera": Camera, "sonar": Sonar, "radar": Radar}
-POLL_S = 0.01
+POLL_S = 0.2
+"""Longest wait for a sample while no step is pending (bounds shutdown time, not latency): the worker
+otherwise sleeps exactly until the earliest pending step's grace deadline. (Waking every 10 ms instead
+cost 16 vessels' perception ~1,600 wake-ups a second on two cores.)"""
 
 
 @dataclass
@@ -116,10 +119,16 @@ class PerceptionService:
             self._logged.add(kind)
             log.warning("perception %d: %s (%s); further ones are only counted", self.cfg.usv, kind, detail)
 
+    def _wait_s(self, now: float) -> float:
+        """How long the worker may sleep: until the earliest pending step's grace deadline, else `POLL_S`."""
+        if not self._pending:
+            return POLL_S
+        return min(POLL_S, max(0.0, min(deadline for deadline, _ in self._pending.values()) - now))
+
     def _loop(self) -> None:
         while not self._stopping.is_set():
             try:
-                key, payload = self._inbox.get(timeout=POLL_S)
+                key, payload = self._inbox.get(timeout=self._wait_s(time.monotonic()))
             except queue.Empty:
                 key = None
             try:

@@ -50,6 +50,9 @@ from services.transport import DECISION_QOS, ZenohSettings, heartbeat, open_sess
 
 log = logging.getLogger("sim")
 POLL_S = 0.002
+TICK_WAIT_S = 0.05
+"""Within a tick the loop sleeps until the next sample or the tick's deadline, looking at the stop flag at least this often
+(polling every 2 ms instead was 500 wake-ups a second of the process every vessel waits on)."""
 
 
 SLIP_SHARE = 0.5
@@ -201,10 +204,10 @@ class SimService:
                 self.schedule_slips += 1
                 if self.schedule_slips == 1:
                     log.warning("sim: a real-time tick started late; re-anchored the schedule (further slips are only counted)")
-            while time.monotonic() < deadline:
+            while (now := time.monotonic()) < deadline:
                 if stop.is_set():
                     return None
-                self._handle_inbox(tick)
+                self._handle_inbox(tick, min(TICK_WAIT_S, deadline - now))  # a sample wakes it at once
                 expected = self._policies_alive if self._policy_seen and not self.cfg.wait_for_lost else None
                 if self.cfg.mode == "lockstep" and self.book.complete(expected):
                     break
@@ -217,9 +220,9 @@ class SimService:
             self._publish(done)
         return self.sim.episode_metrics(0)
 
-    def _handle_inbox(self, tick: int) -> None:
+    def _handle_inbox(self, tick: int, timeout_s: float = POLL_S) -> None:
         try:
-            kind, payload = self._inbox.get(timeout=POLL_S)
+            kind, payload = self._inbox.get(timeout=timeout_s)
         except queue.Empty:
             return
         if kind == "action":
