@@ -76,7 +76,7 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
     conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
     # No shared-memory transport: with it on (Zenoh's default) every process that publishes keeps a
     # 16 MB pool and maps its publishers' pools, ~35 MB of each vessel process's RSS for samples of a few
-    # kB that cross loopback TCP as fast (benchmarks/fleet.py measures both).
+    # kB that cross loopback TCP as well (docs/architecture.md "Process footprint").
     conf.insert_json5("transport/shared_memory/enabled", "false")
     if settings.mode == "router":
         conf.insert_json5("adminspace", '{enabled: true, permissions: {read: true, write: false}}')

@@ -1,8 +1,8 @@
 """The vision export, optimised by ONNX Runtime for this machine's CPU once, kept on disk.
 
 ONNX Runtime's full graph optimisation (`ORT_ENABLE_ALL`: the NCHWc convolution layout among
-others) runs the vision net in 0.74 ms instead of 1.8 ms, but optimising while a session is built
-costs a vessel's perception process ~26 MB of peak RSS it never gives back. So the optimised graph
+others) is what makes the vision net fast on a CPU, but optimising while a session is built
+leaves a peak in a vessel's perception process's RSS (VmHWM) that it never gives back. So the optimised graph
 is made once per (export, ONNX Runtime version, CPU) by a short-lived child process
 (`python -m services.perception.vision_cache SRC DST`) and cached under
 `$USV_FLEET_CACHE` (default `~/.cache/usv-fleet-twin`)/vision/; every vessel then loads it with
