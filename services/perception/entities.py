@@ -59,6 +59,10 @@ def global_block_cells(rows: int, cols: int, size: int = GLOBAL_SIZE) -> int:
     return k
 
 
+ROW_SUM_MIN_GRIDS = 16
+"""`global_views` sums rows one call per row from this many grids on (the fast lane's B·N); below, NumPy's cumsum is cheaper."""
+
+
 def global_views(grid_BHW: np.ndarray, xy_B2: np.ndarray, cell_m: float, size: int = GLOBAL_SIZE) -> np.ndarray:
     """(B, 2, G, G) egocentric global views of B belief grids (1 = believed covered), centred on each position.
 
@@ -71,8 +75,18 @@ def global_views(grid_BHW: np.ndarray, xy_B2: np.ndarray, cell_m: float, size: i
     g = np.asarray(grid_BHW, np.float32)
     B, H, W = g.shape
     k = global_block_cells(H, W, size)
-    sat_u = np.zeros((B, H + 1, W + 1), np.float64)
-    sat_u[:, 1:, 1:] = (1.0 - np.clip(g, 0.0, 1.0)).cumsum(1).cumsum(2)
+    sat_u = np.zeros((B, H + 1, W + 1), np.float32)
+    u = sat_u[:, 1:, 1:]
+    np.subtract(np.float32(1.0), np.clip(g, 0.0, 1.0), out=u)
+    # = .cumsum(1).cumsum(2), bit for bit (the same sequential float32 sums), in place. For many grids (the fast
+    # lane's B·N) NumPy's cumsum along the middle axis was half the time and one (B, W) add per row is faster;
+    # for one grid (a vessel's perception) the per-row calls cost more than they save.
+    if B >= ROW_SUM_MIN_GRIDS:
+        for r in range(1, H):
+            np.add(u[:, r], u[:, r - 1], out=u[:, r])
+    else:
+        np.cumsum(u, axis=1, out=u)
+    np.cumsum(u, axis=2, out=u)
     xy = np.asarray(xy_B2, np.float64).reshape(B, 2)
     ok = np.isfinite(xy).all(1)
     xy = np.where(ok[:, None], xy, 0.0)
@@ -83,7 +97,7 @@ def global_views(grid_BHW: np.ndarray, xy_B2: np.ndarray, cell_m: float, size: i
     re = np.clip(r0[:, None] + edges[None], 0, H)  # (B, G+1)
     ce = np.clip(c0[:, None] + edges[None], 0, W)
     b = np.arange(B)[:, None, None]
-    corner = sat_u[b, re[:, :, None], ce[:, None, :]]  # (B, G+1, G+1)
+    corner = sat_u[b, re[:, :, None], ce[:, None, :]].astype(np.float64)  # (B, G+1, G+1)
     unc = corner[:, 1:, 1:] - corner[:, :-1, 1:] - corner[:, 1:, :-1] + corner[:, :-1, :-1]
     inside = (re[:, 1:] - re[:, :-1])[:, :, None] * (ce[:, 1:] - ce[:, :-1])[:, None, :]
     out = np.stack([unc, inside], 1).astype(np.float32) / np.float32(k * k)

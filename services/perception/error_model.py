@@ -61,7 +61,7 @@ CONDITIONS: tuple[str, ...] = ("plain", "closing", "crowded", "crowded_closing")
 
 def crowded_obstacles(pos_BM2: np.ndarray, r_BM: np.ndarray, gap_m: float) -> np.ndarray:
     """(B, M) an obstacle's surface lies within `gap_m` of another obstacle's surface."""
-    gap = np.linalg.norm(pos_BM2[:, :, None] - pos_BM2[:, None], axis=-1) - r_BM[:, :, None] - r_BM[:, None]
+    gap = _norm(pos_BM2[:, :, None] - pos_BM2[:, None]) - r_BM[:, :, None] - r_BM[:, None]
     M = pos_BM2.shape[1]
     gap[:, np.arange(M), np.arange(M)] = np.inf
     return (gap < gap_m).any(-1) if M else np.zeros(r_BM.shape, bool)
