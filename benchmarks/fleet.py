@@ -214,10 +214,49 @@ REALTIME_WARMUP_TICKS = 10
 """Real-time rows leave out the first 2 s (processes' first frames, page faults); the rest is steady state."""
 
 
-def realtime_row(n_usv: int, seconds: float, bundle: str, out: Path) -> dict:
+class SpeedProbe:
+    """How fast this machine is right now: CPU ms of one vessel's perception step, alone on one thread.
+
+    The host's speed drifts (a shared machine: the same code measured 4.9 and 6.7 ms per step within
+    twenty minutes), and a real-time row is only as good as the CPU it ran on, so every real-time row
+    carries this figure, measured just before it on the same recorded sensor samples (complex, 4
+    vessels, 30 steps of a boustrophedon fleet)."""
+
+    def __init__(self, n_usv: int = 4, steps: int = 30) -> None:
+        from services.perception.config import PerceptionConfig
+        from services.perception.encoders import load_encoder_bundle
+        from services.perception.pipeline import PerceptionPipeline
+        from services.policy.baselines import make_policy
+        from services.sim.config import make_config
+        from services.sim.core import BatchedSim
+
+        cfg = make_config("complex", n_usv=n_usv)
+        self._encoders = load_encoder_bundle(runtime="onnx")
+        self._encoders.warm_up()
+        sim = BatchedSim(cfg, batch=1, seed=50_000)
+        driver = make_policy("boustrophedon", cfg)
+        self._samples = []
+        for _ in range(steps):
+            self._samples.append((sim.time_s, sim.sensor_messages_batch(0)))
+            sim.step(driver.act_sim(sim))
+        self._pipelines = lambda: [PerceptionPipeline(i, n_usv, cfg, self._encoders, PerceptionConfig()) for i in range(n_usv)]
+
+    def perception_ms(self) -> float:
+        """Mean thread CPU ms per vessel-step over the recorded samples (fresh pipelines each call)."""
+        pipes, cpu = self._pipelines(), []
+        for t, msgs in self._samples:
+            for i, pipe in enumerate(pipes):
+                c0 = time.thread_time()
+                pipe.step(t, msgs[i])
+                cpu.append(time.thread_time() - c0)
+        return round(1e3 * float(np.mean(cpu)), 3)
+
+
+def realtime_row(n_usv: int, seconds: float, bundle: str, out: Path, probe: SpeedProbe | None = None) -> dict:
     """A real-time run (5 ticks/s) of `seconds`: the decision tick from the first sensor sample out to the last on-time action."""
     run = f"rt{n_usv}"
     cmd = fleet_cmd(run, out, n_usv, ["--mode", "realtime", "--duration", str(seconds), "--bundle", bundle, "--record-no-images"])
+    speed = probe.perception_ms() if probe is not None else None
     load_before = os.getloadavg()
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     kinds = KindSampler(proc.pid)
@@ -251,6 +290,7 @@ def realtime_row(n_usv: int, seconds: float, bundle: str, out: Path) -> dict:
         "peak_rss_by_kind": kinds.by_kind(),
         "cores_used_by_kind": kinds.cpu_by_kind(wall),
         "load_avg_1m_before_after": [round(load_before[0], 2), round(os.getloadavg()[0], 2)],
+        "probe_perception_ms": speed,  # this machine's speed just before the row (`SpeedProbe`)
     }
 
 
@@ -416,6 +456,8 @@ def main() -> int:
     p.add_argument("--bundle", default="baseline:boustrophedon", help="policy for every vessel (a bundle, or baseline:NAME)")
     p.add_argument("--realtime-s", type=float, default=0.0, help="also run each size in real time this long (the decision tick at 5 ticks/s)")
     p.add_argument("--realtime-sizes", type=int, nargs="*", default=None, help="sizes for --realtime-s (default: --sizes)")
+    p.add_argument("--realtime-repeats", type=int, default=1,
+                   help="run the real-time sizes this many times over (interleaved); a size holds real time only if every run of it does")
     p.add_argument("--soak-minutes", type=float, default=0.0)
     p.add_argument("--n-usv", type=int, default=4, help="soak fleet size")
     p.add_argument("--out", default="runs/bench-fleet")
@@ -457,19 +499,26 @@ def main() -> int:
         print(f"{r['n_usv']:>4} " + " ".join(cells) + f" {f'{before:.1f} -> {after:.1f}':>12}")
     if args.realtime_s:
         result["realtime"] = rt = []
-        for n in args.realtime_sizes or args.sizes:
-            settle()
-            rt.append(realtime_row(n, args.realtime_s, args.bundle, out))
+        probe = SpeedProbe()
+        for repeat in range(max(1, args.realtime_repeats)):
+            for n in args.realtime_sizes or args.sizes:
+                settle()
+                rt.append({**realtime_row(n, args.realtime_s, args.bundle, out, probe), "repeat": repeat})
         print(f"\nreal time, {args.realtime_s:.0f} s per size (first {REALTIME_WARMUP_TICKS} ticks left out): first sensor sample out -> last on-time action")
-        print(f"{'usv':>4} {'ticks':>6} {'slips':>6} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'on time':>8} {'all on time':>12} {'holds':>6} {'load 1m':>12}")
+        print(f"{'usv':>4} {'run':>4} {'ticks':>6} {'slips':>6} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'on time':>8} {'all on time':>12} {'holds':>6} "
+              f"{'probe ms':>9} {'load 1m':>12}")  # fmt: skip
         for r in rt:
             before, after = r["load_avg_1m_before_after"]
-            print(f"{r['n_usv']:>4} {r['ticks']:>6} {r['schedule_slips']:>6} {r['tick_p50_ms']:>7.1f} {r['tick_p99_ms']:>7.1f} {r['tick_max_ms']:>7.1f} {r['on_time_share']:>8.1%} "
-                  f"{r['ticks_all_on_time']:>12.1%} {str(r['holds_realtime']):>6} {f'{before:.1f} -> {after:.1f}':>12}")  # fmt: skip
+            print(f"{r['n_usv']:>4} {r['repeat']:>4} {r['ticks']:>6} {r['schedule_slips']:>6} {r['tick_p50_ms']:>7.1f} {r['tick_p99_ms']:>7.1f} {r['tick_max_ms']:>7.1f} "
+                  f"{r['on_time_share']:>8.1%} {r['ticks_all_on_time']:>12.1%} {str(r['holds_realtime']):>6} {r['probe_perception_ms']:>9.2f} "
+                  f"{f'{before:.1f} -> {after:.1f}':>12}")  # fmt: skip
         print("cores used per process kind (all its processes, whole run incl. start-up): " + "; ".join(
             f"{r['n_usv']} vessels: " + ", ".join(f"{k} {v:.2f}" for k, v in r["cores_used_by_kind"].items()) for r in rt))
-        ok = [r["n_usv"] for r in rt if r["holds_realtime"]]
+        print("probe ms: one vessel's perception step alone on one thread just before the row (this machine's speed then)")
+        sizes = sorted({r["n_usv"] for r in rt})
+        ok = [n for n in sizes if all(r["holds_realtime"] for r in rt if r["n_usv"] == n)]
         result["largest_realtime_fleet_measured_in_real_time"] = max(ok) if ok else None
+        result["realtime_repeats"] = max(1, args.realtime_repeats)
     if args.soak_minutes:
         result["soak"] = s = soak(args.soak_minutes, args.n_usv, args.bundle, out)
         print(json.dumps(s, indent=2))

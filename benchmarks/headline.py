@@ -171,10 +171,19 @@ def rows() -> list[tuple[str, str, str, str, str]]:
         if one and d20:
             out.append((f"fleet across hosts (network namespaces, {hosts['n_usv']} vessels, shore on a third host): tick p99, one host / 20 ms between hosts",
                         f"{one['tick_p99_ms']:.0f} / {d20['tick_p99_ms']:.0f} ms", "reported beside one host", "", "fleet_hosts.json"))  # fmt: skip
-    for r in _get(fleet, "realtime", default=[]):
-        out.append((f"whole fleet, {r['n_usv']} vessels, real time (5 ticks/s, {r['seconds']:.0f} s): sensors out → last on-time action",
-                    f"p50 {r['tick_p50_ms']:.0f} / p99 {r['tick_p99_ms']:.0f} ms; {r['on_time_share']:.1%} of decisions on time",
-                    "tick p99 ≤ 200 ms, ≥ 99 % on time", _met(bool(r["holds_realtime"])), "fleet.json"))  # fmt: skip
+    realtime = _get(fleet, "realtime", default=[])
+    for n in sorted({r["n_usv"] for r in realtime}):
+        runs = [r for r in realtime if r["n_usv"] == n]  # every repeat of this size (`--realtime-repeats`)
+
+        def each(key: str, fmt: str, runs=runs) -> str:
+            return " / ".join(format(r[key], fmt) for r in runs if r.get(key) is not None)
+
+        label = f"{len(runs)} runs of {runs[0]['seconds']:.0f} s" if len(runs) > 1 else f"{runs[0]['seconds']:.0f} s"
+        probe = each("probe_perception_ms", ".1f")
+        out.append((f"whole fleet, {n} vessels, real time (5 ticks/s, {label}): sensors out → last on-time action",
+                    f"p50 {each('tick_p50_ms', '.0f')}, p99 {each('tick_p99_ms', '.0f')} ms; {each('on_time_share', '.1%')} of decisions on time"
+                    + (f" (machine speed probe {probe} ms)" if probe else ""),
+                    "tick p99 ≤ 200 ms, ≥ 99 % on time, every run", _met(all(bool(r["holds_realtime"]) for r in runs)), "fleet.json"))  # fmt: skip
     soak = _get(_load("fleet_soak.json"), "soak")
     if soak:
         growth = soak.get("rss_growth_pct", 100.0 * (soak["rss_second_half_mean_mb"] / soak["rss_first_half_mean_mb"] - 1))

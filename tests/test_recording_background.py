@@ -84,3 +84,23 @@ def test_a_record_that_fails_is_counted_and_the_rest_is_still_written(tmp_path):
     rec.close()
     assert rec.errors == 1
     assert [json.loads(d)["n"] for t, _, _, d in _messages(path) if t == "sim/applied"] == [7]
+
+
+def test_in_real_time_the_writer_waits_for_the_ticks_slack_but_never_longer_than_its_bound(tmp_path):
+    """hold() (the tick's samples go out) pauses the writer; release() (the last action is in) lets it
+    write; a hold nobody releases lasts at most `max_hold_s`, so a fleet without slack is still recorded."""
+    rec = BackgroundRecorder(McapRecorder(tmp_path / "run.mcap", make_config("complex")), max_hold_s=5.0)
+    written = threading.Event()
+    rec.hold()
+    rec.call(lambda _r: written.set())
+    assert not written.wait(0.3)  # the tick is on: nothing written
+    rec.release()
+    assert written.wait(2.0)  # its slack: written at once
+    short = BackgroundRecorder(McapRecorder(tmp_path / "short.mcap", make_config("complex")), max_hold_s=0.2)
+    late = threading.Event()
+    short.hold()
+    short.call(lambda _r: late.set())
+    assert late.wait(3.0)  # never released: written after the bound
+    for r in (rec, short):
+        r.close()
+        assert r.errors == 0

@@ -247,10 +247,21 @@ class BackgroundRecorder:
     `fn(recorder, ...)`; `sample(...)` (from any thread) holds a bus sample until the next
     `drain(t_s)`, which writes every sample that arrived before it stamped `t_s` (the sim
     drains after each tick's publications, as it did when it wrote them itself).
+
+    In real time the writer also keeps out of the decision tick: `hold()` (the tick's sensor
+    samples go out) pauses it before its next item, `release()` (the tick's last action is in,
+    or its deadline passed) lets it go on. At 16 vessels it needs ~0.12 of a core, which the
+    vessels' perception and policy would otherwise share with it while they decide; in the
+    tick's slack it costs them nothing. It never waits longer than `max_hold_s` per hold (a
+    fleet with no slack is still recorded, late), and the recording is the same either way.
     """
 
-    def __init__(self, recorder: McapRecorder) -> None:
+    def __init__(self, recorder: McapRecorder, max_hold_s: float = 0.2) -> None:
         self.recorder = recorder
+        self.max_hold_s = max_hold_s
+        self._slack = threading.Event()
+        self._slack.set()
+        self._held_since = 0.0
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._held: list[tuple[str, bytes, str]] = []  # writer thread only
         self.last_sample_s = 0.0
@@ -270,6 +281,21 @@ class BackgroundRecorder:
         """Run `fn(recorder, *args)` on the writer thread, after everything handed over before it."""
         self._q.put(("call", (fn, args)))
 
+    def hold(self) -> None:
+        """The decision tick started: the writer pauses before its next item (at most `max_hold_s`)."""
+        self._held_since = time.monotonic()
+        self._slack.clear()
+
+    def release(self) -> None:
+        """The decision tick is over (every action in, or the deadline): the writer goes on."""
+        self._slack.set()
+
+    def _wait_for_slack(self) -> None:
+        if not self._slack.is_set():
+            left = self._held_since + self.max_hold_s - time.monotonic()
+            if left > 0:
+                self._slack.wait(left)
+
     def drain(self, t_s: float, own_zid: str) -> None:
         """Write the samples that arrived before now at recording time `t_s`; `own_zid`'s are the sim's own."""
         self.backlog_max = max(self.backlog_max, self._q.qsize())
@@ -277,6 +303,7 @@ class BackgroundRecorder:
 
     def close(self) -> None:
         """Write everything handed over, stop the thread and close the file (idempotent)."""
+        self.release()
         if self._thread.is_alive():
             self._q.put(("stop", None))
             self._thread.join()
@@ -292,11 +319,13 @@ class BackgroundRecorder:
                     self._held.append(arg)
                 elif kind == "call":
                     fn, args = arg
+                    self._wait_for_slack()
                     fn(self.recorder, *args)
                 else:
                     t_s, own = arg
                     held, self._held = self._held, []
                     for key, payload, zid in held:
+                        self._wait_for_slack()
                         source = SIM_SOURCE if zid == own else source_name(zid)
                         self.recorder.write_sample(key, payload, t_s, source=source, zid=zid or None)
             except Exception:  # noqa: BLE001 - one bad record must not end the recording

@@ -15,7 +15,9 @@ Every sample the sim publishes carries Zenoh source info (its publisher's id), s
 subscriber) can tell the sim's clock, truth and sensor samples from anyone else's on the same keys.
 
 Zenoh callbacks only enqueue; the main loop does the tick's work and hands the recording to a writer
-thread (`BackgroundRecorder`), so recording does not make a real-time tick late.
+thread (`BackgroundRecorder`), so recording does not make a real-time tick late; in real time the writer
+also waits for the tick's slack (from the tick's last action to the next tick), so it does not take CPU
+from the vessels while they decide.
 """
 
 from __future__ import annotations
@@ -209,8 +211,13 @@ class SimService:
                     return None
                 self._handle_inbox(tick, min(TICK_WAIT_S, deadline - now))  # a sample wakes it at once
                 expected = self._policies_alive if self._policy_seen and not self.cfg.wait_for_lost else None
-                if self.cfg.mode == "lockstep" and self.book.complete(expected):
-                    break
+                if self.book.complete(expected):
+                    if self.cfg.mode == "lockstep":
+                        break
+                    if self._rec is not None:
+                        self._rec.release()  # the tick's slack: the recorder may write
+            if self._rec is not None:
+                self._rec.release()
             actions, failsafe = self.book.resolve()
             self.failsafe_holds += int(failsafe.sum())
             res = self.sim.step(actions[None])
@@ -262,6 +269,8 @@ class SimService:
 
     def _publish(self, done: bool) -> None:
         sim, t = self.sim, self.sim.time_s
+        if self._rec is not None and self.cfg.mode == "realtime":
+            self._rec.hold()  # the vessels decide now: the recorder waits for the tick's slack
         t_out = time.monotonic()
         for i, msgs in enumerate(sim.sensor_messages_batch(0)):
             for stream, msg in msgs.items():
@@ -318,6 +327,7 @@ class SimService:
         machine the last step's samples can still be in flight when the run ends."""
         if self._rec is None:
             return
+        self._rec.release()
         t_end = time.monotonic() + max_s
         while time.monotonic() < t_end and time.monotonic() - self._rec.last_sample_s < quiet_s:
             time.sleep(0.02)
