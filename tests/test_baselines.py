@@ -169,7 +169,7 @@ def test_route_field_is_the_exact_8_connected_travel_cost():
     H, W, cell = 18, 25, 5.0
     cost = np.where(rng.random((2, H, W)) < 0.3, 10.0, 1.0)  # a maze of hazard cells
     src = np.array([[2, 3], [15, 20]])
-    field = route_field(cost, src, cell, max_rounds=100)
+    field = route_field(cost, src, cell)
     r, c = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
     for a in range(2):
         rows, cols, w = [], [], []

@@ -71,8 +71,6 @@ HAZARD_COST = 10.0
 ROUTE_AHEAD_M = 15.0
 """With no straight line to the target, steer for the point of its route this far (travel) from the vessel."""
 SQRT2 = math.sqrt(2.0)
-ROUTE_CHUNK = 16
-"""Vessels per `route_field` pass: larger batches leave the cache (a 512-vessel field is 15 MB a sweep)."""
 OFF_MAP_M = -1e6
 """Where a point without a position fix is put: outside every grid."""
 
@@ -106,67 +104,44 @@ def avoid(desired_A: np.ndarray, nav_A7: np.ndarray, kin_AK7: np.ndarray, mask_A
 
 
 @functools.lru_cache(maxsize=4)
-def _diagonals(H: int, W: int) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
-    """The grid's two diagonal families as (flat cell index (D, L), valid (D, L)): cells of one diagonal in order, padded."""
-    L = min(H, W)
-    out = []
-    for sign in (1, -1):  # c - r constant (north-east), c + r constant (north-west)
-        r, c = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
-        key = (c - sign * r).ravel()
-        order = np.lexsort((r.ravel(), key))
-        keys = key[order]
-        starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
-        pos = np.arange(H * W) - np.repeat(starts, np.diff(np.r_[starts, H * W]))
-        diag = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, H * W]))
-        idx = np.zeros((len(starts), L), np.int64)
-        valid = np.zeros((len(starts), L), bool)
-        idx[diag, pos], valid[diag, pos] = order, True
-        out.append((idx, valid))
-    return tuple(out)
+def _grid_graph(H: int, W: int):
+    """The 8-connected H×W grid as a CSR matrix (edges sorted by source cell) and each edge's target cell and step length (1 or √2 cells)."""
+    from scipy.sparse import csr_matrix
+
+    r, c = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
+    src, dst, step = [], [], []
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            ok = bool(dy or dx) & (r + dy >= 0) & (r + dy < H) & (c + dx >= 0) & (c + dx < W)
+            src.append((r * W + c)[ok])
+            dst.append(((r + dy) * W + c + dx)[ok])
+            step.append(np.full(int(ok.sum()), SQRT2 if dy and dx else 1.0))
+    src, dst, step = np.concatenate(src), np.concatenate(dst), np.concatenate(step)
+    order = np.lexsort((dst, src))
+    src, dst, step = src[order], dst[order], step[order]
+    graph = csr_matrix((step.copy(), dst, np.searchsorted(src, np.arange(H * W + 1))), shape=(H * W, H * W))
+    return graph, dst, step
 
 
-def _sweeps(d: np.ndarray, total: np.ndarray, back: np.ndarray, axis: int) -> np.ndarray:
-    """Exact min-plus passes both ways along `axis`: d[i] = min over j of d[j] + the cost of entering the cells from j to i."""
-    d = total + np.minimum.accumulate(d - total, axis=axis)
-    return back + np.flip(np.minimum.accumulate(np.flip(d - back, axis), axis=axis), axis)
-
-
-def route_field(cost_AHW: np.ndarray, src_rc_A2: np.ndarray, cell_m: float, max_rounds: int = 12) -> np.ndarray:
+def route_field(cost_AHW: np.ndarray, src_rc_A2: np.ndarray, cell_m: float) -> np.ndarray:
     """(A, H, W) travel cost, metres of open water, from each source cell to every cell (8-connected grid).
 
-    Entering a cell costs its `cost` times the step (cell_m, or √2·cell_m on a diagonal). A
-    round is exact min-plus sweeps both ways along rows, columns and both diagonals (along a
-    line, d[i] = min over j of d[j] + the cost of entering the cells from j to i: a running
-    minimum of d − cumulative cost); rounds repeat until no cell improves by a millimetre
-    (one round per turn of the route: 2–4 round a few contacts).
+    Entering a cell costs its `cost` times the step (cell_m, or √2·cell_m on a diagonal): Dijkstra on
+    that grid graph (SciPy's, one source per vessel; ~0.6 ms a 60×60 harbour, 6× the min-plus line
+    sweeps it replaces, which the demonstrator's rounds spent most of their time in).
     """
+    from scipy.sparse.csgraph import dijkstra
+
     A, H, W = cost_AHW.shape
-    if A > ROUTE_CHUNK:  # many worlds' vessels at once (training): in cache-sized chunks, 2-3x faster per vessel at 512
-        return np.concatenate([route_field(cost_AHW[i : i + ROUTE_CHUNK], src_rc_A2[i : i + ROUTE_CHUNK], cell_m, max_rounds) for i in range(0, A, ROUTE_CHUNK)])
-    step = (cost_AHW * cell_m).reshape(A, H * W)
-    lines = []
-    for axis in (1, 2):
-        grid = step.reshape(A, H, W)
-        lines.append((None, axis, np.cumsum(grid, axis=axis), np.flip(np.cumsum(np.flip(grid, axis), axis=axis), axis)))
-    for idx, valid in _diagonals(H, W):
-        g = np.where(valid, step[:, idx] * SQRT2, 0.0)  # (A, D, L)
-        lines.append(((idx, valid), 2, np.cumsum(g, axis=2), np.flip(np.cumsum(np.flip(g, 2), axis=2), 2)))
-    d = np.full((A, H * W), np.inf)
-    d[np.arange(A), src_rc_A2[:, 0] * W + src_rc_A2[:, 1]] = 0.0
-    for _ in range(max_rounds):
-        before = d
-        for diag, axis, total, back in lines:
-            if diag is None:
-                d = _sweeps(d.reshape(A, H, W), total, back, axis).reshape(A, H * W)
-            else:
-                idx, valid = diag
-                g = np.where(valid, d[:, idx], np.inf)
-                out = _sweeps(g, total, back, axis)
-                d = d.copy()
-                d[:, idx[valid]] = out[:, valid]
-        if np.all(d >= before - 1e-3):
-            break
-    return d.reshape(A, H, W)
+    graph, dst, step = _grid_graph(H, W)
+    graph = graph.copy()  # its own weights: the cached graph is shared
+    length = step * float(cell_m)
+    flat = np.asarray(cost_AHW, np.float64).reshape(A, H * W)
+    out = np.empty((A, H * W))
+    for a in range(A):
+        graph.data[:] = flat[a, dst] * length
+        out[a] = dijkstra(graph, directed=True, indices=int(src_rc_A2[a, 0] * W + src_rc_A2[a, 1]))
+    return out.reshape(A, H, W)
 
 
 def route_waypoint(field_AHW: np.ndarray, target_A: np.ndarray, ahead_m: float) -> np.ndarray:
