@@ -127,8 +127,8 @@ def route_field(cost_AHW: np.ndarray, src_rc_A2: np.ndarray, cell_m: float) -> n
     """(A, H, W) travel cost, metres of open water, from each source cell to every cell (8-connected grid).
 
     Entering a cell costs its `cost` times the step (cell_m, or √2·cell_m on a diagonal): Dijkstra on
-    that grid graph (SciPy's, one source per vessel; ~0.6 ms a 60×60 harbour, 6× the min-plus line
-    sweeps it replaces, which the demonstrator's rounds spent most of their time in).
+    that grid graph (SciPy's, one source per vessel; it replaced min-plus line sweeps, which the
+    demonstrator's rounds spent most of their time in).
     """
     from scipy.sparse.csgraph import dijkstra
 
