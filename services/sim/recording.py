@@ -250,9 +250,9 @@ class BackgroundRecorder:
 
     In real time the writer also keeps out of the decision tick: `hold()` (the tick's sensor
     samples go out) pauses it before its next item, `release()` (the tick's last action is in,
-    or its deadline passed) lets it go on. At 16 vessels it needs ~0.12 of a core, which the
-    vessels' perception and policy would otherwise share with it while they decide; in the
-    tick's slack it costs them nothing. It never waits longer than `max_hold_s` per hold (a
+    or its deadline passed) lets it go on. With many vessels it is most of the sim process's
+    CPU, which the vessels' perception and policy would otherwise share with it while they
+    decide; in the tick's slack it costs them nothing. It never waits longer than `max_hold_s` per hold (a
     fleet with no slack is still recorded, late), and the recording is the same either way.
     """
 
