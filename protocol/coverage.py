@@ -56,3 +56,20 @@ class CoverageGrid:
 def grid_shape(map_w_m: float, map_h_m: float, cell_m: float = CELL_M) -> tuple[int, int]:
     """(rows, cols) of the coverage grid over a map_w × map_h harbour (at least one cell each way)."""
     return max(1, int(round(map_h_m / cell_m))), max(1, int(round(map_w_m / cell_m)))
+
+
+def home_regions(n_usv: int, map_w_m: float, map_h_m: float, cell_m: float = CELL_M) -> np.ndarray:
+    """(N, rows, cols) bool: each vessel's home region, an equal-area near-square block division of the grid.
+
+    Known to every vessel from its index and the fleet's size alone (no link needed): the frontier
+    planner works its own region first, and the policy sees its region in the global view
+    (`coverage_global` channel 2). Vessels 0..nx-1 (launched west to east) get the south row."""
+    if n_usv < 1:
+        raise ValueError(f"home regions need at least one vessel, got {n_usv}")
+    H, W = grid_shape(map_w_m, map_h_m, cell_m)
+    nx = max(d for d in range(1, n_usv + 1) if n_usv % d == 0 and d * d <= n_usv * map_w_m / map_h_m) if n_usv > 1 else 1
+    ny = n_usv // nx
+    rows = np.minimum(np.arange(H) * ny // H, ny - 1)
+    cols = np.minimum(np.arange(W) * nx // W, nx - 1)
+    owner = rows[:, None] * nx + cols[None, :]
+    return owner[None] == np.arange(n_usv)[:, None, None]

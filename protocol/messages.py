@@ -23,8 +23,9 @@ MAX_OBSTACLES = 10
 ENTITY_RANGE_M = 30.0
 GLOBAL_SIZE = 24
 """Blocks per side of an entity frame's `coverage_global` (the whole harbour in view from anywhere in it)."""
-GLOBAL_CHANNELS = 2
-"""Channels of `coverage_global`: believed-uncovered share, in-harbour share of each block."""
+GLOBAL_CHANNELS = 3
+"""Channels of `coverage_global`: believed-uncovered share, in-harbour share, home-region share of each block
+(a frame from before the home region has the first two; a bundle reads the channels it was trained on)."""
 
 KINEMATICS_COLUMNS: tuple[str, ...] = ("rel_x", "rel_y", "rel_vx", "rel_vy", "radius", "type", "confidence")
 """Raw per-token kinematics the policy's graph needs: relative to Self, metres and m/s."""

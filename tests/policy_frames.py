@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from protocol.messages import N_KIN, N_TOKENS, NAV_COLUMNS, EntityFrame, TokenType
+from protocol.messages import GLOBAL_CHANNELS, GLOBAL_SIZE, N_KIN, N_TOKENS, NAV_COLUMNS, EntityFrame, TokenType
 
 SPEC = "spec-test"
 DIMS = {"vision": 16, "sonar": 8, "state": 8}
@@ -47,7 +47,7 @@ def make_frame(
         nav=nav,
         coverage_crop=crop if crop is not None else np.zeros((16, 16), np.float32),
         stream_stamps_s=np.full(4, 2.0 * seq),
-        coverage_global=np.zeros((2, 24, 24), np.float32),
+        coverage_global=np.zeros((GLOBAL_CHANNELS, GLOBAL_SIZE, GLOBAL_SIZE), np.float32),
     )
 
 

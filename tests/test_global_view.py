@@ -19,13 +19,13 @@ from services.sim.core import BatchedSim
 from tests.policy_frames import DIMS, make_frame
 
 
-def reference_view(grid_HW: np.ndarray, x: float, y: float, cell_m: float, size: int) -> np.ndarray:
+def reference_view(grid_HW: np.ndarray, x: float, y: float, cell_m: float, size: int, region_HW: np.ndarray | None = None) -> np.ndarray:
     """The definition, cell by cell: block (i, j) holds the cells r0 + i·k … r0 + (i+1)·k − 1 (and columns alike)."""
     H, W = grid_HW.shape
     k = global_block_cells(H, W, size)
     r0 = int(np.floor(y / cell_m)) - (size // 2) * k - k // 2
     c0 = int(np.floor(x / cell_m)) - (size // 2) * k - k // 2
-    out = np.zeros((2, size, size))
+    out = np.zeros((3, size, size))
     for i in range(size):
         for j in range(size):
             for r in range(r0 + i * k, r0 + (i + 1) * k):
@@ -33,6 +33,7 @@ def reference_view(grid_HW: np.ndarray, x: float, y: float, cell_m: float, size:
                     if 0 <= r < H and 0 <= c < W:
                         out[0, i, j] += 1.0 - grid_HW[r, c]
                         out[1, i, j] += 1.0
+                        out[2, i, j] += 0.0 if region_HW is None else float(region_HW[r, c])
     return out / (k * k)
 
 
@@ -41,10 +42,37 @@ def test_block_sums_match_the_cell_by_cell_definition(shape):
     rng = np.random.default_rng(sum(shape))
     H, W = shape
     grids = (rng.random((5, H, W)) < 0.4).astype(np.float32)
+    regions = rng.random((5, H, W)) < 0.3
     xy = np.column_stack([rng.uniform(-10, W * 5 + 10, 5), rng.uniform(-10, H * 5 + 10, 5)])
-    got = global_views(grids, xy, 5.0, size=12)
+    got = global_views(grids, xy, 5.0, size=12, region_BHW=regions)
+    bare = global_views(grids, xy, 5.0, size=12)
     for b in range(5):
-        np.testing.assert_allclose(got[b], reference_view(grids[b], *xy[b], 5.0, 12), atol=1e-6)
+        np.testing.assert_allclose(got[b], reference_view(grids[b], *xy[b], 5.0, 12, regions[b]), atol=1e-6)
+        np.testing.assert_allclose(bare[b], reference_view(grids[b], *xy[b], 5.0, 12), atol=1e-6)  # no region: channel 2 zeros
+
+
+def test_every_lane_shows_each_vessel_its_own_home_region():
+    """Channel 2 is the vessel's home region (`home_regions`, from its index and the fleet's size): the regions of
+    a fleet tile the harbour, so at one position the vessels' channel 2 views add up to its channel 1."""
+    from protocol.coverage import home_regions
+    from services.perception.pipeline import PerceptionPipeline
+
+    cfg = make_config("complex")
+    regions = home_regions(cfg.n_usv, cfg.map_w, cfg.map_h, cfg.cell_m)
+    assert regions.sum(0).max() == 1 and regions.sum(0).min() == 1 and len({int(r.sum()) for r in regions}) == 1
+    grid = np.zeros((cfg.n_usv, *regions.shape[1:]), np.float32)
+    at = np.full((cfg.n_usv, 2), 150.0)
+    views = global_views(grid, at, cfg.cell_m, region_BHW=regions)
+    np.testing.assert_allclose(views[:, 2].sum(0), views[0, 1], atol=1e-6)
+    model = BatchedCoverageBelief(1, cfg.n_usv, cfg.map_w, cfg.map_h, cfg.cell_m, cfg.swath_radius)
+    np.testing.assert_allclose(model.global_views(at[None])[0], views, atol=1e-6)
+    from services.perception.encoders import load_encoder_bundle
+
+    encoders = load_encoder_bundle(runtime="numpy")
+    for i in range(cfg.n_usv):  # the vessel's perception: its own region
+        np.testing.assert_array_equal(PerceptionPipeline(i, cfg.n_usv, cfg, encoders).region, regions[i])
+    truth = TruthPerception(cfg)
+    np.testing.assert_array_equal(truth.regions, regions)
 
 
 def test_the_whole_harbour_is_in_view_from_every_corner_and_the_own_cell_is_central():
@@ -88,7 +116,9 @@ def test_batched_belief_errorless_model_and_truth_frames_give_the_same_view():
     pts = np.array([[[[40.0, 60.0]], [[200.0, 250.0]]]])
     belief.mark(pts, np.ones((1, 2, 1), bool))
     single.mark(pts[0, 1])
-    np.testing.assert_allclose(belief.global_views(np.array([[[1.0, 2.0], [120.0, 80.0]]]))[0, 1], single.global_at(120.0, 80.0))
+    np.testing.assert_allclose(
+        belief.global_views(np.array([[[1.0, 2.0], [120.0, 80.0]]]))[0, 1], single.global_at(120.0, 80.0, region_HW=belief.regions[1])
+    )
 
 
 def test_frame_round_trips_and_the_network_reads_the_view():

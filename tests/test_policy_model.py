@@ -26,7 +26,7 @@ def _ggt_params(cfg: AgentConfig, feature_width: int) -> int:
 def test_parameter_counts_of_every_variant_at_default_widths():
     cfg = AgentConfig()
     counts = {v: count_parameters(build_agent(v, cfg)) for v in VARIANTS}
-    assert counts["ggt"] == _ggt_params(cfg, 224) == 783_369
+    assert counts["ggt"] == _ggt_params(cfg, 224) == 857_097
     assert _ggt_params(dataclasses.replace(cfg, use_global=False), 224) == 619_273 == count_parameters(build_agent("ggt", dataclasses.replace(cfg, use_global=False)))
     assert counts["transformer"] == counts["ggt"]  # same network, only the mask differs
     assert 0.55e6 <= counts["mlp"] <= 0.65e6  # paper: QMIX agent ≈0.6 M

@@ -15,7 +15,7 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from protocol.codec import encode, json_schema, to_json
-from protocol.messages import N_KIN, N_TOKENS, TransitionRecord
+from protocol.messages import GLOBAL_CHANNELS, N_KIN, N_TOKENS, TransitionRecord
 from services.mixer_trainer.replay import NStepAccumulator, ReplayBuffer
 from services.mixer_trainer.shards import (
     MESSAGE_ENCODING,
@@ -41,7 +41,7 @@ def make_record(i: int, n: int = 3, f: int = 8, s: int = 5) -> TransitionRecord:
         next_kinematics=rng.normal(size=(n, N_TOKENS, N_KIN)).astype(np.float32),
         next_mask=rng.random((n, N_TOKENS)) > 0.5, next_flags=np.ones(n, np.uint16),
         next_crop=rng.random((n, 4, 4)).astype(np.float32), next_state=rng.normal(size=s).astype(np.float32),
-        obs_global=rng.random((n, 2, 3, 3)).astype(np.float32), next_global=rng.random((n, 2, 3, 3)).astype(np.float32),
+        obs_global=rng.random((n, GLOBAL_CHANNELS, 3, 3)).astype(np.float32), next_global=rng.random((n, GLOBAL_CHANNELS, 3, 3)).astype(np.float32),
     )
 
 

@@ -63,15 +63,19 @@ ROW_SUM_MIN_GRIDS = 16
 """`global_views` sums rows one call per row from this many grids on (the fast lane's B·N); below, NumPy's cumsum is cheaper."""
 
 
-def global_views(grid_BHW: np.ndarray, xy_B2: np.ndarray, cell_m: float, size: int = GLOBAL_SIZE) -> np.ndarray:
-    """(B, 2, G, G) egocentric global views of B belief grids (1 = believed covered), centred on each position.
+def global_views(
+    grid_BHW: np.ndarray, xy_B2: np.ndarray, cell_m: float, size: int = GLOBAL_SIZE, region_BHW: np.ndarray | None = None
+) -> np.ndarray:
+    """(B, 3, G, G) egocentric global views of B belief grids (1 = believed covered), centred on each position.
 
     The whole harbour at a coarse scale (Theile, Bayerlein et al.'s global map for coverage
     planning): block (i, j) spans `global_block_cells` cells each way, block (G//2, G//2) holds
     the vessel's own cell; channel 0 is the share of the block's cells that lie in the harbour and
-    are believed uncovered (the work left there), channel 1 the share that lies in the harbour.
-    North-up, row i northward like the crop. A position that is not finite gives all zeros.
-    Exact block sums from one summed-area table per grid (corners clipped to the harbour)."""
+    are believed uncovered (the work left there), channel 1 the share that lies in the harbour,
+    channel 2 the share in the vessel's home region (`region_BHW`, `protocol.coverage.home_regions`:
+    the division of labour every vessel knows from its index; zeros when None). North-up, row i
+    northward like the crop. A position that is not finite gives all zeros. Exact block sums from
+    summed-area tables (corners clipped to the harbour)."""
     g = np.asarray(grid_BHW, np.float32)
     B, H, W = g.shape
     k = global_block_cells(H, W, size)
@@ -100,7 +104,13 @@ def global_views(grid_BHW: np.ndarray, xy_B2: np.ndarray, cell_m: float, size: i
     corner = sat_u[b, re[:, :, None], ce[:, None, :]].astype(np.float64)  # (B, G+1, G+1)
     unc = corner[:, 1:, 1:] - corner[:, :-1, 1:] - corner[:, 1:, :-1] + corner[:, :-1, :-1]
     inside = (re[:, 1:] - re[:, :-1])[:, :, None] * (ce[:, 1:] - ce[:, :-1])[:, None, :]
-    out = np.stack([unc, inside], 1).astype(np.float32) / np.float32(k * k)
+    home = np.zeros_like(unc)
+    if region_BHW is not None:
+        sat_r = np.zeros((B, H + 1, W + 1), np.float64)
+        sat_r[:, 1:, 1:] = np.asarray(region_BHW, bool).reshape(B, H, W).cumsum(1).cumsum(2)  # integer counts: exact
+        rc = sat_r[b, re[:, :, None], ce[:, None, :]]
+        home = rc[:, 1:, 1:] - rc[:, :-1, 1:] - rc[:, 1:, :-1] + rc[:, :-1, :-1]
+    out = np.stack([unc, inside, home], 1).astype(np.float32) / np.float32(k * k)
     out[~ok] = 0.0
     assert out.shape[1] == GLOBAL_CHANNELS
     return out
@@ -140,6 +150,6 @@ class CoverageBelief:
             out[rr0 - r0 : rr1 - r0, cc0 - c0 : cc1 - c0] = self.grid[rr0:rr1, cc0:cc1]
         return out
 
-    def global_at(self, x: float, y: float, size: int = GLOBAL_SIZE) -> np.ndarray:
-        """(2, G, G) egocentric global view of this belief (`global_views`)."""
-        return global_views(self.grid[None], np.array([[x, y]]), self.cell_m, size)[0]
+    def global_at(self, x: float, y: float, size: int = GLOBAL_SIZE, region_HW: np.ndarray | None = None) -> np.ndarray:
+        """(3, G, G) egocentric global view of this belief (`global_views`; `region_HW`: the vessel's home region)."""
+        return global_views(self.grid[None], np.array([[x, y]]), self.cell_m, size, None if region_HW is None else region_HW[None])[0]

@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from protocol.coverage import CoverageGrid
+from protocol.coverage import CoverageGrid, home_regions
 from protocol.messages import ENTITY_RANGE_M, MAX_OBSTACLES, MAX_TEAMMATES, N_KIN, N_TOKENS, EntityFrame, TokenType
 from services.perception.entities import global_views
 
@@ -268,6 +268,7 @@ class BatchedCoverageBelief:
         self.grid_def = CoverageGrid(map_w, map_h, cell_m, swath_m)
         self.rows, self.cols = self.grid_def.shape
         self.B, self.N, self.crop, self.cell_m, self.swath_m = batch, n_usv, crop, cell_m, swath_m
+        self.regions = home_regions(n_usv, map_w, map_h, cell_m)  # (N, H, W): each vessel's home region
         # stored with a crop-wide border of -1 (outside the harbour), so a crop is one window of it
         self._pad = crop
         self._padded = np.full((batch, n_usv, self.rows + 2 * crop, self.cols + 2 * crop), -1.0, np.float32)
@@ -308,9 +309,10 @@ class BatchedCoverageBelief:
         return out
 
     def global_views(self, xy_BN2: np.ndarray) -> np.ndarray:
-        """(B, N, 2, G, G) egocentric global views (`entities.global_views`)."""
+        """(B, N, 3, G, G) egocentric global views (`entities.global_views`, each vessel's home region in channel 2)."""
         B, N = self.B, self.N
-        g = global_views(self.grid.reshape(B * N, self.rows, self.cols), np.asarray(xy_BN2).reshape(B * N, 2), self.cell_m)
+        regions = np.broadcast_to(self.regions[None], (B, N, self.rows, self.cols)).reshape(B * N, self.rows, self.cols)
+        g = global_views(self.grid.reshape(B * N, self.rows, self.cols), np.asarray(xy_BN2).reshape(B * N, 2), self.cell_m, region_BHW=regions)
         return g.reshape(B, N, *g.shape[1:])
 
 

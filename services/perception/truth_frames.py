@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from protocol.coverage import home_regions
 from protocol.messages import EntityFrame, TokenType
 from services.perception.entities import CoverageBelief, build_entities
 
@@ -29,6 +30,7 @@ class TruthPerception:
             CoverageBelief(scenario_cfg.map_w, scenario_cfg.map_h, scenario_cfg.cell_m, scenario_cfg.swath_radius, crop_cells)
             for _ in range(self.n_usv)
         ]
+        self.regions = home_regions(self.n_usv, scenario_cfg.map_w, scenario_cfg.map_h, scenario_cfg.cell_m)
         self.seq = 0
 
     def reset(self) -> None:
@@ -73,7 +75,7 @@ class TruthPerception:
                     nav=nav,
                     coverage_crop=self.beliefs[i].crop_at(float(own[0]), float(own[1])),
                     stream_stamps_s=np.full(4, float(truth.stamp_s)),
-                    coverage_global=self.beliefs[i].global_at(float(own[0]), float(own[1])),
+                    coverage_global=self.beliefs[i].global_at(float(own[0]), float(own[1]), region_HW=self.regions[i]),
                 )
             )
         self.seq += 1

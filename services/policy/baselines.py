@@ -39,6 +39,7 @@ from dataclasses import replace
 import numpy as np
 
 from protocol.actions import ACTION_DIRS, HEADINGS_RAD, N_ACTIONS
+from protocol.coverage import home_regions
 from protocol.messages import N_KIN, N_TOKENS, EntityFrame, TokenType
 from services.sim.config import ScenarioConfig
 from services.sim.world import CoverageStencil
@@ -376,15 +377,8 @@ class Boustrophedon(_Planner):
 
 
 def block_regions(cfg: ScenarioConfig) -> np.ndarray:
-    """(N, H, W) bool: an equal-area near-square block division of the grid, one block per vessel."""
-    N = cfg.n_usv
-    H, W = cfg.grid_shape
-    nx = max(d for d in range(1, N + 1) if N % d == 0 and d * d <= N * cfg.map_w / cfg.map_h) if N > 1 else 1
-    ny = N // nx
-    rows = np.minimum(np.arange(H) * ny // H, ny - 1)
-    cols = np.minimum(np.arange(W) * nx // W, nx - 1)
-    owner = rows[:, None] * nx + cols[None, :]  # vessels 0..nx-1 (launched west to east) get the south row
-    return owner[None] == np.arange(N)[:, None, None]
+    """(N, H, W) bool: the vessels' home regions (`protocol.coverage.home_regions`) on the scenario's grid."""
+    return home_regions(cfg.n_usv, cfg.map_w, cfg.map_h, cfg.cell_m)
 
 
 class Frontier(_Planner):

@@ -105,7 +105,7 @@ def collect_frames(agent: nn.Module, source: FrameSource, encoders=None) -> Fram
         sim.step(act.reshape(source.worlds, sim.n_usv))
         parts.append(batch)
     cat = {k: torch.cat([p[k] for p in parts]).numpy() for k in ("features", "kinematics", "mask", "crop", "global")}
-    glob = cat["global"] if getattr(agent.cfg, "use_global", False) else None
+    glob = cat["global"][:, : agent.cfg.global_channels] if getattr(agent.cfg, "use_global", False) else None  # the channels its graph takes
     return Frames(cat["features"], cat["kinematics"], cat["mask"], cat["crop"], source=asdict(source), global_BKGG=glob)
 
 

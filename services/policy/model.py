@@ -53,9 +53,10 @@ class AgentConfig:
     """Hidden width of the kinematics MLP embedding teammates and obstacles."""
     q_hidden: int = 128
     """Hidden width of the Q-head MLP."""
-    mlp_hidden: int = 290
-    """Hidden width of the two layers of the `mlp` (QMIX) agent: 0.59 M parameters at default widths with the global view
-    (paper ≈0.6 M; bundles from before the view were 530 wide and keep it in their saved config)."""
+    mlp_hidden: int = 230
+    """Hidden width of the two layers of the `mlp` (QMIX) agent: 0.59 M parameters at default widths with the three-channel
+    global view (paper ≈0.6 M; bundles from before keep their width in their saved config: 530 before the view, 290 with
+    its first two channels)."""
     crop_size: int = 16
     """Side of `EntityFrame.coverage_crop` in cells (docs/contracts.md)."""
     use_crop: bool = True
@@ -96,6 +97,7 @@ class AgentConfig:
         if set(trg) - trg_known:
             raise ValueError(f"TRG config has unknown fields {sorted(set(trg) - trg_known)}")
         d.setdefault("use_global", False)  # saved before the global view: the network has no weights for it
+        d.setdefault("global_channels", 2)  # saved before the home-region channel
         missing = [m for m in MODALITIES if m not in d.get("feature_dims", {m: 0 for m in MODALITIES})]
         if missing:
             raise ValueError(f"feature_dims lacks {missing}; need {list(MODALITIES)}")
@@ -216,11 +218,16 @@ def global_embedding(cfg: AgentConfig, d_out: int) -> nn.Module:
 
 
 def global_input(batch: dict[str, torch.Tensor], cfg: AgentConfig) -> torch.Tensor:
-    """(B, K, G, G) the batch's global view, zeros (no view) when it has none; refuses another shape."""
+    """(B, K, G, G) the batch's global view, zeros (no view) when it has none; refuses another shape.
+
+    A view with more channels than the agent was trained on (frames with the home-region channel,
+    read by a bundle from before it) gives the agent its first K, the ones it knows."""
     g = batch.get("global")
     shape = (cfg.global_channels, cfg.global_size, cfg.global_size)
     if g is None:
         return torch.zeros((batch["features"].shape[0], *shape))
+    if g.ndim == 4 and g.shape[1] > cfg.global_channels:
+        g = g[:, : cfg.global_channels]
     if tuple(g.shape[1:]) != shape:
         raise ValueError(f"global view is {tuple(g.shape[1:])}, this agent needs {shape}")
     return g

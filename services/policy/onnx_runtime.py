@@ -162,6 +162,10 @@ def run(sess, batch: dict) -> np.ndarray:
         feed["crop"] = np.full((n, side, side), -1.0, np.float32)
     if "global" in wanted and "global" not in feed:
         feed["global"] = np.zeros((n, *wanted["global"].shape[1:]), np.float32)
+    if "global" in feed:
+        k = wanted["global"].shape[1]
+        if isinstance(k, int) and feed["global"].ndim == 4 and feed["global"].shape[1] > k:
+            feed["global"] = np.ascontiguousarray(feed["global"][:, :k])  # a graph from before the home-region channel
     return sess.run(["q"], feed)[0]
 
 
