@@ -143,3 +143,27 @@ def test_a_bundle_config_saved_before_the_view_loads_without_it():
     agent = build_agent("ggt", loaded)
     assert not any(k.startswith("embed.global_mlp") for k in agent.state_dict())
     assert AgentConfig.from_dict(cfg.to_dict()).use_global is True
+
+
+def test_a_two_channel_bundle_reads_three_channel_frames_and_a_three_channel_one_refuses_two():
+    """Bundles trained before the home-region channel keep working on today's frames (their first two channels);
+    a network that needs the region refuses a frame without it by name, eager and in ONNX Runtime alike."""
+    from services.policy import onnx_runtime
+
+    rng = np.random.default_rng(4)
+    frames = [dataclasses.replace(make_frame(seed=k), coverage_global=rng.random((GLOBAL_CHANNELS, GLOBAL_SIZE, GLOBAL_SIZE)).astype(np.float32)) for k in range(3)]
+    old = build_agent("ggt", AgentConfig(feature_dims=dict(DIMS), global_channels=2)).eval()
+    batch = frames_to_batch(frames)
+    cut = {**batch, "global": batch["global"][:, :2]}
+    with torch.no_grad():
+        torch.testing.assert_close(old(batch), old(cut))
+    sess = onnx_runtime.session(onnx_runtime.export_onnx(old))
+    arrays = onnx_runtime.frames_to_arrays(frames)
+    np.testing.assert_allclose(onnx_runtime.run(sess, arrays), old(cut).detach().numpy(), atol=1e-5)
+    new = build_agent("ggt", AgentConfig(feature_dims=dict(DIMS))).eval()
+    two = {**batch, "global": batch["global"][:, :2]}
+    with pytest.raises(ValueError, match=r"global view is \(2, 24, 24\), this agent needs \(3, 24, 24\)"):
+        new(two)
+    sess3 = onnx_runtime.session(onnx_runtime.export_onnx(new))
+    with pytest.raises(ValueError, match=r"global view is \(2, 24, 24\), this agent needs \(3, 24, 24\)"):
+        onnx_runtime.run(sess3, {**arrays, "global": arrays["global"][:, :2]})

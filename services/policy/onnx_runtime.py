@@ -166,6 +166,8 @@ def run(sess, batch: dict) -> np.ndarray:
         k = wanted["global"].shape[1]
         if isinstance(k, int) and feed["global"].ndim == 4 and feed["global"].shape[1] > k:
             feed["global"] = np.ascontiguousarray(feed["global"][:, :k])  # a graph from before the home-region channel
+        elif isinstance(k, int) and feed["global"].ndim == 4 and feed["global"].shape[1] < k:
+            raise ValueError(f"global view is {tuple(feed['global'].shape[1:])}, this agent needs {tuple(wanted['global'].shape[1:])}")
     return sess.run(["q"], feed)[0]
 
 
