@@ -5,7 +5,8 @@ bundle, recorded without camera images); reports lockstep steps per wall second 
 wall clock in its applied records, start-up left out), tick latency (sensor samples out -> last action in) p50/p99,
 the policy's decision latency p50/p99 from the actions, and memory of the whole process tree.
 Real time holds at 5 steps/s when the tick p99 stays under 200 ms; the largest such size is
-reported. The baseline row is the bare sim stepping the same world in-process (no Zenoh, no
+reported (real-time rows: `--realtime-repeats` runs of each size, a size holding only if every run does, each
+with a speed probe of this machine just before it, `SpeedProbe`). The baseline row is the bare sim stepping the same world in-process (no Zenoh, no
 vessel processes), measured in the same run, so the overhead of the distributed twin is a ratio.
 Memory per process kind (perception, policy, sim, router, shore, supervisor): the largest peak
 RSS (the kernel's high-water mark, VmHWM) of any process of that kind; the vessel targets are
@@ -18,6 +19,8 @@ the recording's step count against the sim's.
 
     python benchmarks/fleet.py --sizes 4 8 --steps 40                # scale
     python benchmarks/fleet.py --sizes 4 --steps 20 --bundle ggt-qmix-complex@2   # quickest: per-kind RSS of the shipped bundle
+    python benchmarks/fleet.py --sizes 4 8 16 32 --steps 100 --realtime-s 60 --realtime-sizes 4 8 16 --realtime-repeats 2 \
+        --bundle ggt-qmix-complex@2                                   # the issue-16 table (fleet.json)
     python benchmarks/fleet.py --soak-minutes 30 --n-usv 4            # soak
 """
 
