@@ -21,7 +21,7 @@ BEGIN, END = "<!-- headline:begin -->", "<!-- headline:end -->"
 EVAL_ORDER = (
     "ggt-qmix-complex", "ggt-qmix-complex-deployed", "transformer-qmix-complex", "mlp-qmix-complex",
     "baseline-frontier", "baseline-frontier-deployed", "baseline-frontier-deployed-truth", "baseline-frontier-deployed-error",
-    "baseline-boustrophedon",
+    "baseline-boustrophedon", "ggt-qmix-complex-n6-deployed", "baseline-frontier-n6-deployed",
 )
 
 
@@ -120,8 +120,16 @@ def rows() -> list[tuple[str, str, str, str, str]]:
             mode += ", the training fast lane's error-model frames"
         if "perception" not in ev:  # written before `./fleet eval` recorded its perception: the world before #12
             mode += ", measured in the world before the #12 change (debris riding the current, moored hazards, quay-aware shield)"
+        if ev.get("overrides"):
+            mode += f", {' '.join(ev['overrides'])}"
         target, verdict = "", ""
-        if name.startswith("ggt"):
+        if name == "ggt-qmix-complex-n6-deployed":
+            ref = _load("eval/baseline-frontier-n6-deployed.json")
+            target = "coverage within 5 points of the frontier planner deployed on the same seeds and fleet, collisions no higher"
+            if ref is not None:
+                r = ref["summary"]
+                verdict = _met(cov["mean"] >= r["coverage_rate"]["mean"] - 0.05 and col["mean"] <= r["collisions"]["mean"])
+        elif name.startswith("ggt"):
             target = "coverage ≥ 95 %, ≤ 1.0 collisions, ahead of frontier (paper 95.3 %, 0.4)"
             verdict = _met(cov["mean"] >= 0.95 and col["mean"] <= 1.0)
         elif name.startswith("mlp"):
