@@ -10,7 +10,7 @@ import torch
 
 from protocol.codec import decode, encode
 from protocol.messages import GLOBAL_CHANNELS, GLOBAL_SIZE, EntityFrame
-from services.perception.entities import CoverageBelief, global_block_cells, global_views
+from services.perception.entities import ROW_SUM_MIN_GRIDS, CoverageBelief, RegionSums, global_block_cells, global_views
 from services.perception.error_model import BatchedCoverageBelief, ErrorModelConfig, ErrorPerception
 from services.perception.truth_frames import TruthPerception
 from services.policy.model import AgentConfig, build_agent, frames_to_batch
@@ -38,17 +38,34 @@ def reference_view(grid_HW: np.ndarray, x: float, y: float, cell_m: float, size:
 
 
 @pytest.mark.parametrize("shape", [(60, 60), (40, 40), (7, 13)])
-def test_block_sums_match_the_cell_by_cell_definition(shape):
+@pytest.mark.parametrize("n_grids", [5, ROW_SUM_MIN_GRIDS + 3])  # one grid's NumPy sums, and the many grids' per-row / per-column adds
+def test_block_sums_match_the_cell_by_cell_definition(shape, n_grids):
     rng = np.random.default_rng(sum(shape))
     H, W = shape
-    grids = (rng.random((5, H, W)) < 0.4).astype(np.float32)
-    regions = rng.random((5, H, W)) < 0.3
-    xy = np.column_stack([rng.uniform(-10, W * 5 + 10, 5), rng.uniform(-10, H * 5 + 10, 5)])
+    grids = (rng.random((n_grids, H, W)) < 0.4).astype(np.float32)
+    regions = rng.random((n_grids, H, W)) < 0.3
+    xy = np.column_stack([rng.uniform(-10, W * 5 + 10, n_grids), rng.uniform(-10, H * 5 + 10, n_grids)])
     got = global_views(grids, xy, 5.0, size=12, region_BHW=regions)
     bare = global_views(grids, xy, 5.0, size=12)
-    for b in range(5):
+    for b in range(n_grids):
         np.testing.assert_allclose(got[b], reference_view(grids[b], *xy[b], 5.0, 12, regions[b]), atol=1e-6)
         np.testing.assert_allclose(bare[b], reference_view(grids[b], *xy[b], 5.0, 12), atol=1e-6)  # no region: channel 2 zeros
+
+
+def test_region_sums_summed_once_give_the_same_views_and_refuse_a_mismatch():
+    """A fleet's regions summed once (`RegionSums`, grid b·N + i reading vessel i's) give the views the masks give."""
+    from protocol.coverage import home_regions
+
+    rng = np.random.default_rng(3)
+    masks = home_regions(4, 300.0, 300.0, 5.0)  # (4, 60, 60)
+    grids = (rng.random((8, 60, 60)) < 0.5).astype(np.float32)
+    xy = rng.uniform(0.0, 300.0, (8, 2))
+    sums = RegionSums(masks, np.tile(np.arange(4), 2))
+    np.testing.assert_array_equal(global_views(grids, xy, 5.0, region_BHW=sums), global_views(grids, xy, 5.0, region_BHW=np.tile(masks, (2, 1, 1))))
+    with pytest.raises(ValueError, match="regions of 4 grids"):
+        global_views(grids, xy, 5.0, region_BHW=RegionSums(masks))  # 4 regions for 8 grids
+    with pytest.raises(ValueError, match="pick rows"):
+        RegionSums(masks, [0, 4])
 
 
 def test_every_lane_shows_each_vessel_its_own_home_region():

@@ -29,6 +29,10 @@ class CameraPreprocessor:
     """Keeps the last few frames of one vessel's camera."""
 
     def __init__(self, cfg: CameraConfig | None = None) -> None:
+        # OpenCV's worker pool off, for the whole process: on a 64×64 frame handing work to a second
+        # thread costs more than it saves, and that thread contends with the other vessels' processes
+        # for the same two cores (4 vessels in real time: perception 0.17 instead of 0.22 cores).
+        cv2.setNumThreads(1)
         self.cfg = cfg = cfg or CameraConfig()
         self.frames: deque[np.ndarray] = deque(maxlen=cfg.smooth_frames)
         self.clahe = cv2.createCLAHE(clipLimit=cfg.clahe_clip, tileGridSize=(cfg.clahe_tiles, cfg.clahe_tiles))
@@ -61,11 +65,11 @@ def detect_objects(image_HW3: np.ndarray, cfg: CameraConfig | None = None) -> np
     """Blobs that stand out from the sea: (bearing, angular width, bottom row fraction) per blob."""
     cfg = cfg or CameraConfig()
     h, w = image_HW3.shape[:2]
-    grey = cv2.cvtColor(image_HW3, cv2.COLOR_RGB2GRAY).astype(np.float32)
     r0, r1 = int(cfg.horizon_band[0] * h), int(cfg.horizon_band[1] * h)
-    band = grey[r0:r1]
+    rows = np.ascontiguousarray(image_HW3[r0:r1])  # per-pixel conversions: only the band is needed
+    band = cv2.cvtColor(rows, cv2.COLOR_RGB2GRAY).astype(np.float32)
     sea = np.median(band, axis=1, keepdims=True)
-    hsv = cv2.cvtColor(image_HW3, cv2.COLOR_RGB2HSV)[r0:r1].astype(np.float32)
+    hsv = cv2.cvtColor(rows, cv2.COLOR_RGB2HSV).astype(np.float32)
     sat_sea = np.median(hsv[:, :, 1], axis=1, keepdims=True)
     diff = np.maximum(np.abs(band - sea), 0.5 * np.abs(hsv[:, :, 1] - sat_sea))
     mask = (diff > cfg.diff_thresh).astype(np.uint8)

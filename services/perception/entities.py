@@ -63,8 +63,27 @@ ROW_SUM_MIN_GRIDS = 16
 """`global_views` sums rows one call per row from this many grids on (the fast lane's B·N); below, NumPy's cumsum is cheaper."""
 
 
+class RegionSums:
+    """Summed-area tables of home regions, built once: a region is fixed for an episode (`protocol.coverage.home_regions`),
+    so `global_views` need not sum it again at every step (the fast lane's B·N regions were a third of its frame time).
+
+    `masks_RHW` are R region masks; `index_B` picks each of B grids' region (default: grid b has region b)."""
+
+    def __init__(self, masks_RHW: np.ndarray, index_B: np.ndarray | None = None) -> None:
+        m = np.asarray(masks_RHW, bool)
+        if m.ndim != 3:
+            raise ValueError(f"region masks must be (R, H, W), got shape {m.shape}")
+        R, H, W = m.shape
+        self.shape = (H, W)
+        self.table = np.zeros((R, H + 1, W + 1), np.int32)
+        self.table[:, 1:, 1:] = m.cumsum(1, dtype=np.int32).cumsum(2)  # counts of cells
+        self.index = np.arange(R) if index_B is None else np.asarray(index_B, np.int64)
+        if self.index.ndim != 1 or (len(self.index) and not (0 <= self.index.min() and self.index.max() < R)):
+            raise ValueError(f"region index must pick rows of the {R} regions, got {self.index}")
+
+
 def global_views(
-    grid_BHW: np.ndarray, xy_B2: np.ndarray, cell_m: float, size: int = GLOBAL_SIZE, region_BHW: np.ndarray | None = None
+    grid_BHW: np.ndarray, xy_B2: np.ndarray, cell_m: float, size: int = GLOBAL_SIZE, region_BHW: np.ndarray | RegionSums | None = None
 ) -> np.ndarray:
     """(B, 3, G, G) egocentric global views of B belief grids (1 = believed covered), centred on each position.
 
@@ -73,24 +92,12 @@ def global_views(
     the vessel's own cell; channel 0 is the share of the block's cells that lie in the harbour and
     are believed uncovered (the work left there), channel 1 the share that lies in the harbour,
     channel 2 the share in the vessel's home region (`region_BHW`, `protocol.coverage.home_regions`:
-    the division of labour every vessel knows from its index; zeros when None). North-up, row i
+    the division of labour every vessel knows from its index; zeros when None; or their `RegionSums`, summed once). North-up, row i
     northward like the crop. A position that is not finite gives all zeros. Exact block sums from
     summed-area tables (corners clipped to the harbour)."""
     g = np.asarray(grid_BHW, np.float32)
     B, H, W = g.shape
     k = global_block_cells(H, W, size)
-    sat_u = np.zeros((B, H + 1, W + 1), np.float32)
-    u = sat_u[:, 1:, 1:]
-    np.subtract(np.float32(1.0), np.clip(g, 0.0, 1.0), out=u)
-    # = .cumsum(1).cumsum(2), bit for bit (the same sequential float32 sums), in place. For many grids (the fast
-    # lane's B·N) NumPy's cumsum along the middle axis was half the time and one (B, W) add per row is faster;
-    # for one grid (a vessel's perception) the per-row calls cost more than they save.
-    if B >= ROW_SUM_MIN_GRIDS:
-        for r in range(1, H):
-            np.add(u[:, r], u[:, r - 1], out=u[:, r])
-    else:
-        np.cumsum(u, axis=1, out=u)
-    np.cumsum(u, axis=2, out=u)
     xy = np.asarray(xy_B2, np.float64).reshape(B, 2)
     ok = np.isfinite(xy).all(1)
     xy = np.where(ok[:, None], xy, 0.0)
@@ -100,17 +107,41 @@ def global_views(
     edges = np.arange(size + 1) * k
     re = np.clip(r0[:, None] + edges[None], 0, H)  # (B, G+1)
     ce = np.clip(c0[:, None] + edges[None], 0, W)
-    b = np.arange(B)[:, None, None]
-    corner = sat_u[b, re[:, :, None], ce[:, None, :]].astype(np.float64)  # (B, G+1, G+1)
-    unc = corner[:, 1:, 1:] - corner[:, :-1, 1:] - corner[:, 1:, :-1] + corner[:, :-1, :-1]
-    inside = (re[:, 1:] - re[:, :-1])[:, :, None] * (ce[:, 1:] - ce[:, :-1])[:, None, :]
-    home = np.zeros_like(unc)
-    if region_BHW is not None:
-        sat_r = np.zeros((B, H + 1, W + 1), np.float64)
-        sat_r[:, 1:, 1:] = np.asarray(region_BHW, bool).reshape(B, H, W).cumsum(1).cumsum(2)  # integer counts: exact
-        rc = sat_r[b, re[:, :, None], ce[:, None, :]]
-        home = rc[:, 1:, 1:] - rc[:, :-1, 1:] - rc[:, 1:, :-1] + rc[:, :-1, :-1]
-    out = np.stack([unc, inside, home], 1).astype(np.float32) / np.float32(k * k)
+    # The summed-area table of the uncovered cells (.cumsum(1).cumsum(2) in float32), only where it is read: sum
+    # down the rows, take each grid's G+1 row edges, then sum along those rows alone (the same sequential float32
+    # sums, bit for bit). For many grids (the fast lane's B·N) one (B, W) add per row beats NumPy's cumsum along
+    # the middle axis, and one add per column beats it along the last (short rows); for one grid (a vessel's
+    # perception) the per-row calls cost more than they save.
+    rows = np.zeros((B, H + 1, W + 1), np.float32)
+    u = rows[:, 1:, 1:]
+    np.subtract(np.float32(1.0), np.clip(g, np.float32(0.0), np.float32(1.0)), out=u)
+    many = B >= ROW_SUM_MIN_GRIDS
+    if many:
+        for r in range(1, H):
+            np.add(u[:, r], u[:, r - 1], out=u[:, r])
+    else:
+        np.cumsum(u, axis=1, out=u)
+    b = np.arange(B)[:, None]
+    sat = rows[b, re]  # (B, G+1, W+1): the row edges' partial sums
+    if many:
+        for c in range(2, W + 1):
+            np.add(sat[:, :, c], sat[:, :, c - 1], out=sat[:, :, c])
+    else:
+        np.cumsum(sat, axis=2, out=sat)
+    at_ce = np.broadcast_to(ce[:, None, :], (B, size + 1, size + 1))
+    corner = np.take_along_axis(sat, at_ce, 2).astype(np.float64)  # (B, G+1, G+1)
+    out = np.empty((B, GLOBAL_CHANNELS, size, size), np.float32)
+    out[:, 0] = corner[:, 1:, 1:] - corner[:, :-1, 1:] - corner[:, 1:, :-1] + corner[:, :-1, :-1]
+    out[:, 1] = (re[:, 1:] - re[:, :-1])[:, :, None] * (ce[:, 1:] - ce[:, :-1])[:, None, :]
+    if region_BHW is None:
+        out[:, 2] = 0.0
+    else:
+        sums = region_BHW if isinstance(region_BHW, RegionSums) else RegionSums(np.asarray(region_BHW, bool).reshape(B, H, W))
+        if sums.shape != (H, W) or len(sums.index) != B:
+            raise ValueError(f"regions of {len(sums.index)} grids of {sums.shape} for {B} grids of {(H, W)}")
+        rc = np.take_along_axis(sums.table[sums.index[:, None], re], at_ce, 2)  # (B, G+1, G+1) integer counts
+        out[:, 2] = rc[:, 1:, 1:] - rc[:, :-1, 1:] - rc[:, 1:, :-1] + rc[:, :-1, :-1]
+    out /= np.float32(k * k)
     out[~ok] = 0.0
     assert out.shape[1] == GLOBAL_CHANNELS
     return out
@@ -150,6 +181,7 @@ class CoverageBelief:
             out[rr0 - r0 : rr1 - r0, cc0 - c0 : cc1 - c0] = self.grid[rr0:rr1, cc0:cc1]
         return out
 
-    def global_at(self, x: float, y: float, size: int = GLOBAL_SIZE, region_HW: np.ndarray | None = None) -> np.ndarray:
-        """(3, G, G) egocentric global view of this belief (`global_views`; `region_HW`: the vessel's home region)."""
-        return global_views(self.grid[None], np.array([[x, y]]), self.cell_m, size, None if region_HW is None else region_HW[None])[0]
+    def global_at(self, x: float, y: float, size: int = GLOBAL_SIZE, region_HW: np.ndarray | RegionSums | None = None) -> np.ndarray:
+        """(3, G, G) egocentric global view of this belief (`global_views`; `region_HW`: the vessel's home region, or its `RegionSums`)."""
+        region = region_HW if region_HW is None or isinstance(region_HW, RegionSums) else np.asarray(region_HW)[None]
+        return global_views(self.grid[None], np.array([[x, y]]), self.cell_m, size, region)[0]

@@ -43,7 +43,7 @@ import numpy as np
 
 from protocol.coverage import CoverageGrid, home_regions
 from protocol.messages import ENTITY_RANGE_M, MAX_OBSTACLES, MAX_TEAMMATES, N_KIN, N_TOKENS, EntityFrame, TokenType
-from services.perception.entities import global_views
+from services.perception.entities import RegionSums, global_views
 
 KINDS: tuple[str, ...] = ("teammate", "surface", "submerged")
 """Kinds of true object the model reports, in table order."""
@@ -269,6 +269,7 @@ class BatchedCoverageBelief:
         self.rows, self.cols = self.grid_def.shape
         self.B, self.N, self.crop, self.cell_m, self.swath_m = batch, n_usv, crop, cell_m, swath_m
         self.regions = home_regions(n_usv, map_w, map_h, cell_m)  # (N, H, W): each vessel's home region
+        self._region_sums = RegionSums(self.regions, np.tile(np.arange(n_usv), batch))  # grid b·N + i has vessel i's
         # stored with a crop-wide border of -1 (outside the harbour), so a crop is one window of it
         self._pad = crop
         self._padded = np.full((batch, n_usv, self.rows + 2 * crop, self.cols + 2 * crop), -1.0, np.float32)
@@ -311,8 +312,7 @@ class BatchedCoverageBelief:
     def global_views(self, xy_BN2: np.ndarray) -> np.ndarray:
         """(B, N, 3, G, G) egocentric global views (`entities.global_views`, each vessel's home region in channel 2)."""
         B, N = self.B, self.N
-        regions = np.broadcast_to(self.regions[None], (B, N, self.rows, self.cols)).reshape(B * N, self.rows, self.cols)
-        g = global_views(self.grid.reshape(B * N, self.rows, self.cols), np.asarray(xy_BN2).reshape(B * N, 2), self.cell_m, region_BHW=regions)
+        g = global_views(self.grid.reshape(B * N, self.rows, self.cols), np.asarray(xy_BN2).reshape(B * N, 2), self.cell_m, region_BHW=self._region_sums)
         return g.reshape(B, N, *g.shape[1:])
 
 

@@ -19,7 +19,7 @@ from protocol.messages import NAV_COLUMNS, EntityFrame, TokenType
 from services.perception.camera import CameraPreprocessor
 from services.perception.config import PerceptionConfig
 from services.perception.encoders import EncoderBundle, FeatureSpec, load_encoder_bundle, state_vector
-from services.perception.entities import CoverageBelief, build_entities
+from services.perception.entities import CoverageBelief, RegionSums, build_entities
 from services.perception.hazard_map import HazardMap
 from services.perception.sonar import LAYER_DEEP, SonarResult, process_sweep
 from services.perception.sync import SyncBuffer
@@ -84,6 +84,7 @@ class PerceptionPipeline:
         self.coverage = CoverageBelief(s.map_w, s.map_h, s.cell_m, s.swath_m, s.crop_cells)
         # its home region, from its index and the fleet's size (the global view's channel 2)
         self.region = home_regions(self.n_usv, s.map_w, s.map_h, s.cell_m)[self.usv] if 0 <= self.usv < self.n_usv else None
+        self._region_sums = None if self.region is None else RegionSums(self.region[None])  # summed once, not every step
         self.hazards = HazardMap(s.hazard_map)
         self.current = CurrentEstimator(s.tracker.current_memory, s.tracker.current_min_information)
         self.last_sonar: SonarResult | None = None
@@ -211,7 +212,7 @@ class PerceptionPipeline:
             self.coverage.mark(np.vstack([own_xy[None], mates]))
         crop = self.coverage.crop_at(float(own_xy[0]), float(own_xy[1])) if have_pose else np.full((s.crop_cells, s.crop_cells), -1.0, np.float32)
         at = own_xy if have_pose else np.full(2, np.nan)
-        global_view = self.coverage.global_at(float(at[0]), float(at[1]), region_HW=self.region)
+        global_view = self.coverage.global_at(float(at[0]), float(at[1]), region_HW=self._region_sums)
 
         cloud = self.last_sonar.cloud_body_N3 if self.last_sonar is not None else np.zeros((s.sonar.n_points, 3), np.float32)
         self.seq = self.seq + 1 if seq is None else int(seq)

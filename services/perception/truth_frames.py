@@ -13,7 +13,7 @@ import numpy as np
 
 from protocol.coverage import home_regions
 from protocol.messages import EntityFrame, TokenType
-from services.perception.entities import CoverageBelief, build_entities
+from services.perception.entities import CoverageBelief, RegionSums, build_entities
 
 TRUTH_FEATURE_SPEC = "truth"
 """Feature-spec id of truth frames: a learned policy refuses them (failsafe), planners don't care."""
@@ -31,6 +31,7 @@ class TruthPerception:
             for _ in range(self.n_usv)
         ]
         self.regions = home_regions(self.n_usv, scenario_cfg.map_w, scenario_cfg.map_h, scenario_cfg.cell_m)
+        self._region_sums = [RegionSums(r[None]) for r in self.regions]
         self.seq = 0
 
     def reset(self) -> None:
@@ -75,7 +76,7 @@ class TruthPerception:
                     nav=nav,
                     coverage_crop=self.beliefs[i].crop_at(float(own[0]), float(own[1])),
                     stream_stamps_s=np.full(4, float(truth.stamp_s)),
-                    coverage_global=self.beliefs[i].global_at(float(own[0]), float(own[1]), region_HW=self.regions[i]),
+                    coverage_global=self.beliefs[i].global_at(float(own[0]), float(own[1]), region_HW=self._region_sums[i]),
                 )
             )
         self.seq += 1
