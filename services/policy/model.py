@@ -164,6 +164,14 @@ class GatedBlock(nn.Module):
         x = x_BTD + a
         return x + self.ff(self.norm2(x)), w
 
+    def self_only(self, x_BTD: torch.Tensor, mask_HBTT: torch.Tensor) -> torch.Tensor:
+        """The block's output for the Self token alone (B, 1, D): its row of `forward`, for a last block whose
+        other tokens nobody reads (the Q-head reads Self), without their queries and feed-forward."""
+        h = self.norm1(x_BTD)
+        a, _ = self.attn(h[:, :1], h, h, attn_mask=mask_HBTT[:, :1], need_weights=False)
+        x = x_BTD[:, :1] + a
+        return x + self.ff(self.norm2(x))
+
 
 class TokenEmbedding(nn.Module):
     """Self token from the fused feature (+ coverage crop); others from kinematics; + type and position."""
@@ -277,7 +285,10 @@ class AttentionAgent(nn.Module):
         x = self.embed(batch)
         mask = self.mask(batch).repeat_interleave(self.cfg.n_heads, dim=0)
         weights = []
-        for block in self.blocks:
+        for i, block in enumerate(self.blocks):
+            if i == len(self.blocks) - 1 and not need_weights:
+                x = block.self_only(x, mask)  # after the last block only Self is read: its row alone
+                break
             x, w = block(x, mask, need_weights)
             if w is not None:
                 weights.append(w)
