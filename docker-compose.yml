@@ -103,6 +103,8 @@ services:
     - '0'
     - --scenario
     - complex
+    - --modalities
+    - state
     depends_on:
       router:
         condition: service_started
@@ -195,6 +197,8 @@ services:
     - '1'
     - --scenario
     - complex
+    - --modalities
+    - state
     depends_on:
       router:
         condition: service_started
@@ -287,6 +291,8 @@ services:
     - '2'
     - --scenario
     - complex
+    - --modalities
+    - state
     depends_on:
       router:
         condition: service_started
@@ -379,6 +385,8 @@ services:
     - '3'
     - --scenario
     - complex
+    - --modalities
+    - state
     depends_on:
       router:
         condition: service_started
@@ -471,6 +479,8 @@ services:
     - '4'
     - --scenario
     - complex
+    - --modalities
+    - state
     depends_on:
       router:
         condition: service_started
@@ -563,6 +573,8 @@ services:
     - '5'
     - --scenario
     - complex
+    - --modalities
+    - state
     depends_on:
       router:
         condition: service_started
@@ -655,6 +667,8 @@ services:
     - '6'
     - --scenario
     - complex
+    - --modalities
+    - state
     depends_on:
       router:
         condition: service_started
@@ -747,6 +761,8 @@ services:
     - '7'
     - --scenario
     - complex
+    - --modalities
+    - state
     depends_on:
       router:
         condition: service_started

@@ -34,6 +34,8 @@ class FleetOptions:
     seed: int = 0
     episodes: int = 0  # 0 = run episodes until stopped
     bundle: str = DEFAULT_BUNDLE  # policy bundle, or baseline:<name>
+    features: str = "auto"
+    """The Self-feature slices the vessels' perception computes: auto (those the bundle reads), all, or a list."""
     record: str | None = None
     record_images: bool = True  # with record: the Foxglove camera images too (docs/recording.md)
     faults: str | None = None
@@ -95,6 +97,28 @@ def host_router_spec(opts: FleetOptions) -> ProcessSpec:
     )  # fmt: skip
 
 
+def perception_modalities(opts: FleetOptions) -> tuple[str, ...]:
+    """What each vessel's perception computes of the Self feature (`--modalities`): with `features="auto"` the
+    slices the fleet's bundle reads (a baseline reads none: state, the cheapest); a bundle this host cannot
+    read gets every slice (its policy process then says what is wrong with it). A swap to a bundle that reads
+    more is refused by the policy process; `--features all` keeps every bundle swappable."""
+    from services.perception.encoders import FEATURE_MODALITIES, check_modalities
+
+    if opts.features == "all":
+        return FEATURE_MODALITIES
+    if opts.features != "auto":
+        return check_modalities(m.strip() for m in opts.features.split(","))
+    if opts.bundle.startswith("baseline:"):
+        return ("state",)
+    from services.policy.bundle import BundleError, Registry, read_header
+
+    try:
+        header = read_header(Registry().resolve(opts.bundle)[1])
+        return check_modalities(header["config"].get("modalities", FEATURE_MODALITIES))
+    except (BundleError, OSError, ValueError, KeyError, TypeError):
+        return FEATURE_MODALITIES
+
+
 def fleet_topology(opts: FleetOptions) -> list[ProcessSpec]:
     """Sim, then (router-i,) perception-i and policy-i for every vessel, then the shore station: those of them
     that run on this host (a joining host starts with its own router)."""
@@ -111,6 +135,7 @@ def fleet_topology(opts: FleetOptions) -> list[ProcessSpec]:
     if opts.record:
         sim_args += ("--record", opts.record) + (() if opts.record_images else ("--record-no-images",))
     procs = [host_router_spec(opts)] if opts.host else []
+    modalities = ("--modalities", ",".join(perception_modalities(opts)))
     if opts.sim:
         procs.append(ProcessSpec("sim", "services.sim", sim_args, "sim", restart=False))
     for i in opts.local_vessels():
@@ -127,7 +152,7 @@ def fleet_topology(opts: FleetOptions) -> list[ProcessSpec]:
             vessel = ("--router", endpoint, "--run", opts.run)
         procs.append(ProcessSpec(
             f"perception-{i}", "services.perception",
-            (*vessel, "--usv", str(i), "--scenario", opts.scenario, *sets), "perception", usv=i,
+            (*vessel, "--usv", str(i), "--scenario", opts.scenario, *modalities, *sets), "perception", usv=i,
         ))
         procs.append(ProcessSpec(
             f"policy-{i}", "services.policy",

@@ -49,6 +49,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="policy bundle NAME@VERSION for every vessel, or baseline:frontier (default: ggt-qmix-<scenario>@latest)",
     )
+    p.add_argument(
+        "--features",
+        default="auto",
+        help="Self-feature slices each vessel's perception computes: auto (those the bundle reads: ggt-qmix-complex@3 reads "
+        "state only, so no vision or PointNet runs), all (any bundle can be swapped in), or a list such as state,sonar",
+    )
     p.add_argument("--mode", default="realtime", choices=("realtime", "lockstep"), help="sim clock")
     p.add_argument("--rate", type=float, default=5.0, help="decision steps per wall second in realtime mode")
     p.add_argument("--episodes", type=int, default=0, help="episodes to run before stopping (0 = until Ctrl-C)")
@@ -111,6 +117,7 @@ def options_from_args(args: argparse.Namespace) -> FleetOptions:
         seed=args.seed,
         episodes=args.episodes,
         bundle=args.bundle or default_bundle(args.scenario),
+        features=args.features,
         record=record,
         record_images=not args.record_no_images,
         faults=faults,

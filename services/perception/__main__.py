@@ -22,6 +22,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--encoder-runtime", choices=("numpy", "onnx"), default="onnx",
                    help="onnx: the vision net on ONNX Runtime, its graph optimised for this CPU once (services/perception/vision_cache.py): "
                         "4x less vision CPU than numpy for ~20 MB more RSS; numpy: no ONNX Runtime in the process")  # fmt: skip
+    p.add_argument("--modalities", default="vision,sonar,state",
+                   help="the Self-feature slices to compute (comma-separated; the others are zeros and the frame's feature spec says so): "
+                        "`fleet up` passes those its bundle reads")  # fmt: skip
     p.add_argument("--grace-ms", type=float, default=50.0, help="wait for a step's remaining samples after its first one")
     add_zenoh_arguments(p)
     return p
@@ -37,7 +40,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         scenario = scenario_from_args(args)
-        pipe = PerceptionPipeline(args.usv, scenario.n_usv, scenario, load_encoder_bundle(args.encoders, runtime=args.encoder_runtime))
+        modalities = [m.strip() for m in args.modalities.split(",") if m.strip()]
+        pipe = PerceptionPipeline(args.usv, scenario.n_usv, scenario, load_encoder_bundle(args.encoders, runtime=args.encoder_runtime, modalities=modalities))
     except (EncoderBundleError, ValueError) as exc:
         print(f"perception {args.usv}: cannot start: {exc}", file=sys.stderr)
         return 2

@@ -47,10 +47,14 @@ class CameraPreprocessor:
         lab[:, :, 0] = self.clahe.apply(lab[:, :, 0])
         return cv2.cvtColor(lab, cv2.COLOR_LAB2RGB)
 
-    def process(self, image_HW3: np.ndarray, fresh: bool = True) -> CameraResult:
-        """Add a frame (when fresh) and return the encoder image and detections."""
+    def process(self, image_HW3: np.ndarray, fresh: bool = True, for_encoder: bool = True) -> CameraResult:
+        """Add a frame (when fresh) and return the encoder image and detections. `for_encoder=False` (no vision
+        net reads it): the detections alone; the image returned is the frame as it came."""
         img = np.ascontiguousarray(image_HW3, np.uint8)
         if not fresh and self.last is not None:
+            return self.last
+        if not for_encoder:
+            self.last = CameraResult(image_HW3=img, detections_D3=detect_objects(self._clahe(img), self.cfg))
             return self.last
         self.frames.append(img.astype(np.float32))
         w = np.array([0.5**i for i in range(len(self.frames))][::-1], np.float32)

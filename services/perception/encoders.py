@@ -63,6 +63,36 @@ class FeatureSpec:
         return sum(self.dims.values())
 
 
+FEATURE_MODALITIES: tuple[str, ...] = ("vision", "sonar", "state")
+"""The Self feature's slices, in their order in the vector (`FeatureSpec.dims`)."""
+SPEC_MODALITY_SEP = ";"
+"""An entity frame's `feature_spec` is the encoder bundle's id, or that id + ";" + the slices computed (comma-separated)."""
+
+
+def check_modalities(modalities) -> tuple[str, ...]:
+    """The modalities in layout order; refuses an unknown or an empty set."""
+    got = tuple(modalities)
+    bad = [m for m in got if m not in FEATURE_MODALITIES]
+    if bad or not got:
+        raise ValueError(f"modalities {list(got)}: choose from {list(FEATURE_MODALITIES)} (at least one)")
+    return tuple(m for m in FEATURE_MODALITIES if m in got)
+
+
+def frame_feature_spec(spec_id: str, modalities=FEATURE_MODALITIES) -> str:
+    """The `feature_spec` an entity frame carries: `spec_id` when every slice is computed; else `spec_id;state` (say),
+    the slices left out being zeros. A policy that reads a slice the frame lacks refuses it (`frame_provides`)."""
+    mods = check_modalities(modalities)
+    return spec_id if mods == FEATURE_MODALITIES else spec_id + SPEC_MODALITY_SEP + ",".join(mods)
+
+
+def frame_provides(frame_spec: str, spec_id: str, needs=FEATURE_MODALITIES) -> bool:
+    """Whether a frame of `frame_spec` carries every slice a policy trained on encoders `spec_id` reads (`needs`)."""
+    base, sep, tail = frame_spec.partition(SPEC_MODALITY_SEP)
+    if base != spec_id:
+        return False
+    return set(needs) <= (set(tail.split(",")) if sep else set(FEATURE_MODALITIES))
+
+
 # ----------------------------------------------------------------------------- modules (torch: pretraining)
 
 _TORCH_NAMES = ("BasicBlock", "ResNet18", "PointNet", "StateMLP", "Encoders", "fuse_resnet")
@@ -289,15 +319,17 @@ def _max_pool(x_BHWC: np.ndarray) -> np.ndarray:
 class NumpyEncoders:
     """The frozen `Encoders` forward in NumPy (float32, BatchNorm folded): Self features [vision | sonar | state]."""
 
-    def __init__(self, cfg: EncoderConfig, weights: dict[str, np.ndarray], vision_session=None) -> None:
+    def __init__(self, cfg: EncoderConfig, weights: dict[str, np.ndarray], vision_session=None, vision: bool = True) -> None:
         """`vision_session`: an ONNX Runtime session of the vision net (`export_vision_onnx`) to run it
-        instead of the NumPy convolutions (`benchmarks/encoder_runtime.py`); its NumPy weights are then not built."""
-        keep = (lambda k: not k.startswith("vision.")) if vision_session is not None else (lambda k: True)
+        instead of the NumPy convolutions (`benchmarks/encoder_runtime.py`); its NumPy weights are then not built.
+        `vision=False`: no vision net at all (a fleet whose policy reads no vision slice); `vision` then refuses."""
+        self.has_vision = vision
+        keep = (lambda k: not k.startswith("vision.")) if vision_session is not None or not vision else (lambda k: True)
         w = {k: np.asarray(v, np.float32) for k, v in weights.items() if not k.endswith("num_batches_tracked") and keep(k)}
         self.cfg = cfg
         self.vision_session = vision_session
         self._sonar_last: tuple = (None, None)  # (clouds' shape and bytes, their features) of the last `sonar` call
-        if vision_session is None:
+        if vision_session is None and vision:
             self.stem = _fold_bn(w, "vision.stem.0", "vision.stem.1")
             self.blocks = []  # (conv1, conv2, down or None, stride) per basic block
             for i in range(8):
@@ -312,6 +344,8 @@ class NumpyEncoders:
         self.state_mlp = [(w[f"state.net.{j}.weight"].T.copy(), w[f"state.net.{j}.bias"]) for j in (0, 2)]
 
     def vision(self, img_BHW3: np.ndarray) -> np.ndarray:
+        if not self.has_vision:
+            raise RuntimeError("these encoders were built without the vision net (vision=False)")
         x = np.asarray(img_BHW3).astype(np.float32) / np.float32(127.5) - np.float32(1.0)
         if self.vision_session is not None:
             return self.vision_session.run(None, {VISION_INPUT: np.ascontiguousarray(x.transpose(0, 3, 1, 2))})[0]
@@ -349,8 +383,15 @@ class NumpyEncoders:
             x = _relu(x @ w + b)
         return x
 
-    def __call__(self, img_BHW3: np.ndarray, pts_BN3: np.ndarray, state_BS: np.ndarray) -> np.ndarray:
-        return np.concatenate([self.vision(img_BHW3), self.sonar(pts_BN3), self.state(state_BS)], axis=1)
+    def __call__(self, img_BHW3: np.ndarray, pts_BN3: np.ndarray, state_BS: np.ndarray, modalities: tuple[str, ...] = FEATURE_MODALITIES) -> np.ndarray:
+        """[vision | sonar | state] (B, F); a slice not in `modalities` is not computed and reads zeros."""
+        b, cfg = len(state_BS), self.cfg
+        parts = {
+            "vision": (lambda: self.vision(img_BHW3), cfg.vision_dim),
+            "sonar": (lambda: self.sonar(pts_BN3), cfg.sonar_dim),
+            "state": (lambda: self.state(state_BS), cfg.state_dim),
+        }
+        return np.concatenate([run() if m in modalities else np.zeros((b, dim), np.float32) for m, (run, dim) in parts.items()], axis=1)
 
 
 # ----------------------------------------------------------------------------- vision on ONNX Runtime
@@ -459,6 +500,8 @@ class EncoderBundle:
     """The file the bundle was loaded from (where its vision export is cached)."""
     runtime_note: str = ""
     """What `warm_up` built, in words (a vessel logs it)."""
+    modalities: tuple[str, ...] = FEATURE_MODALITIES
+    """The Self-feature slices `encode` computes (the rest are zeros): a vessel computes only what its policy reads."""
     _model: object = None
 
     @property
@@ -474,7 +517,11 @@ class EncoderBundle:
 
     def warm_up(self) -> None:
         """Build the inference network and run it once, so the first real decision is not the slow one."""
-        if self.runtime_name == "onnx":
+        self.modalities = check_modalities(self.modalities)
+        if self.runtime_name in ("numpy", "onnx") and "vision" not in self.modalities:
+            self.runtime_note = f"computing {', '.join(self.modalities)} only: no vision net"
+            self.runtime = NumpyEncoders(self.cfg, self.weights, vision=False)
+        elif self.runtime_name == "onnx":
             export = current_vision_export(self.path, self.spec.id) if self.path is not None else None
             if export is None:
                 self.runtime_note = f"no current vision export beside {self.path}: NumPy convolutions (`./fleet perception export-onnx` makes it)"
@@ -498,12 +545,20 @@ class EncoderBundle:
         if self.runtime is None:
             self.warm_up()
         if self.runtime_name in ("numpy", "onnx"):
-            return self.runtime(img_BHW3, pts_BN3, state_BS)
+            return self.runtime(img_BHW3, pts_BN3, state_BS, self.modalities)
         import torch
 
         with torch.inference_mode():
             out = self.runtime(torch.from_numpy(np.ascontiguousarray(img_BHW3)), torch.from_numpy(np.ascontiguousarray(pts_BN3, np.float32)), torch.from_numpy(np.ascontiguousarray(state_BS, np.float32)))
-        return out.numpy()
+        out = out.numpy()
+        if self.modalities != FEATURE_MODALITIES:  # the same zeros as the NumPy runtimes give
+            start = 0
+            for m in FEATURE_MODALITIES:
+                width = int(self.spec.dims[m])
+                if m not in self.modalities:
+                    out[:, start : start + width] = 0.0
+                start += width
+        return out
 
 
 def _config_json(cfg: EncoderConfig) -> str:
@@ -565,8 +620,9 @@ def save_encoder_bundle(bundle: EncoderBundle, path: str | Path) -> Path:
     return path
 
 
-def load_encoder_bundle(path: str | Path | None = None, runtime: str = "torch") -> EncoderBundle:
-    """Load and verify a bundle (default: the shipped one under models/encoders/) without torch; `runtime` as in `EncoderBundle`."""
+def load_encoder_bundle(path: str | Path | None = None, runtime: str = "torch", modalities=FEATURE_MODALITIES) -> EncoderBundle:
+    """Load and verify a bundle (default: the shipped one under models/encoders/) without torch; `runtime` and
+    `modalities` (the slices it computes) as in `EncoderBundle`."""
     from safetensors.numpy import load
 
     path = Path(path or DEFAULT_BUNDLE)
@@ -590,7 +646,11 @@ def load_encoder_bundle(path: str | Path | None = None, runtime: str = "torch") 
         raise EncoderBundleError(f"encoder bundle {path} hashes to {got} but claims {want}: corrupt or edited; restore it")
     if runtime not in RUNTIMES:
         raise EncoderBundleError(f"unknown encoder runtime {runtime!r}; expected {', '.join(RUNTIMES)}")
-    bundle = EncoderBundle(cfg=cfg, weights=tensors, spec=FeatureSpec(id=want, dims=json.loads(meta["dims"])), card=card, runtime_name=runtime, path=path)
+    try:
+        mods = check_modalities(modalities)
+    except ValueError as exc:
+        raise EncoderBundleError(str(exc)) from exc
+    bundle = EncoderBundle(cfg=cfg, weights=tensors, spec=FeatureSpec(id=want, dims=json.loads(meta["dims"])), card=card, runtime_name=runtime, path=path, modalities=mods)
     try:
         NumpyEncoders(cfg, bundle.weights)
     except (KeyError, ValueError) as exc:

@@ -18,7 +18,13 @@ from protocol.keys import SENSOR_STREAMS
 from protocol.messages import NAV_COLUMNS, EntityFrame, TokenType
 from services.perception.camera import CameraPreprocessor
 from services.perception.config import PerceptionConfig
-from services.perception.encoders import EncoderBundle, FeatureSpec, load_encoder_bundle, state_vector
+from services.perception.encoders import (
+    EncoderBundle,
+    FeatureSpec,
+    frame_feature_spec,
+    load_encoder_bundle,
+    state_vector,
+)
 from services.perception.entities import CoverageBelief, RegionSums, build_entities
 from services.perception.hazard_map import HazardMap
 from services.perception.sonar import LAYER_DEEP, SonarResult, process_sweep
@@ -155,7 +161,7 @@ class PerceptionPipeline:
 
         # Camera.
         if cam_msg is not None:
-            cam = self.camera.process(cam_msg.image, fresh=sel.fresh["camera"])
+            cam = self.camera.process(cam_msg.image, fresh=sel.fresh["camera"], for_encoder="vision" in self.encoders.modalities)
             image, detections = cam.image_HW3, cam.detections_D3 if sel.fresh["camera"] else np.zeros((0, 3))
         else:
             image, detections = np.zeros((64, 64, 3), np.uint8), np.zeros((0, 3))
@@ -276,7 +282,7 @@ class PerceptionPipeline:
             usv=self.usv,
             seq=p.seq,
             stamp_s=p.t_s,
-            feature_spec=self.encoders.spec.id,
+            feature_spec=frame_feature_spec(self.encoders.spec.id, self.encoders.modalities),
             flags=p.flags,
             features=np.asarray(features_F, np.float32),
             kinematics=p.kinematics,

@@ -28,6 +28,7 @@ import numpy as np
 
 from protocol.actions import HEADINGS_RAD, N_ACTIONS
 from protocol.messages import Action, ActionFlag, Command, EntityFrame, StreamFlag
+from services.perception.encoders import FEATURE_MODALITIES, frame_provides
 from services.policy.onnx_runtime import frames_to_arrays
 from services.policy.shield import ShieldConfig, shield_batch
 
@@ -74,6 +75,8 @@ class Policy(Protocol):
     """Bundle string published in every Action (`ggt-qmix-complex@3`, `baseline:boustrophedon`)."""
     feature_spec: str | None
     """Feature-spec id the policy needs; None = any (baselines read kinematics and nav only)."""
+    modalities: tuple[str, ...]
+    """The Self-feature slices it reads (`encoders.FEATURE_MODALITIES`); a frame that lacks one is refused."""
 
     def evaluate(self, frames: Sequence[EntityFrame], batch: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray | None]:
         """(scores (B, 9) ranking the actions, Q-values (B, 9) or None); `batch` is `frames_to_arrays(frames)`."""
@@ -88,6 +91,7 @@ class LearnedPolicy:
         self.name = bundle.ref
         self.feature_spec: str | None = bundle.feature_spec
         self.feature_width = bundle.agent.cfg.feature_width
+        self.modalities = tuple(bundle.agent.cfg.modalities)
 
     def evaluate(self, frames: Sequence[EntityFrame], batch: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray | None]:
         import torch
@@ -108,6 +112,7 @@ class BaselinePolicy:
         self.name = f"baseline:{name}"
         self.feature_spec: str | None = None
         self.feature_width = None
+        self.modalities: tuple[str, ...] = ()
         self.baseline = baseline
 
     def evaluate(self, frames: Sequence[EntityFrame], batch: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray | None]:
@@ -127,9 +132,13 @@ def baseline_scores(actions_B: np.ndarray) -> np.ndarray:
     return scores
 
 
-def failsafe_reason(frame: EntityFrame, feature_spec: str | None, feature_width: int | None) -> str | None:
-    """Why this frame must not reach the policy, or None. Names are the counter keys."""
-    if feature_spec is not None and frame.feature_spec != feature_spec:
+def failsafe_reason(
+    frame: EntityFrame, feature_spec: str | None, feature_width: int | None, modalities: tuple[str, ...] = FEATURE_MODALITIES
+) -> str | None:
+    """Why this frame must not reach the policy, or None. Names are the counter keys. A frame of the policy's
+    encoders that computes only some Self-feature slices (`encoders.frame_feature_spec`) passes when it has
+    every slice the policy reads (`modalities`)."""
+    if feature_spec is not None and not frame_provides(frame.feature_spec, feature_spec, modalities):
         return "feature_spec_mismatch"
     if frame.flags & StreamFlag.NAV_MISSING:
         return "nav_missing"
@@ -230,7 +239,7 @@ class Decider:
             st = self._vessel(f.usv)
             if st.start_xy is None and not f.flags & StreamFlag.NAV_MISSING and np.isfinite(f.nav[:2]).all():
                 st.start_xy = (float(f.nav[0]), float(f.nav[1]))
-            reason = failsafe_reason(f, policy.feature_spec, getattr(policy, "feature_width", None))
+            reason = failsafe_reason(f, policy.feature_spec, getattr(policy, "feature_width", None), getattr(policy, "modalities", FEATURE_MODALITIES))
             if reason is not None:
                 flags[i] |= ActionFlag.FAILSAFE
                 self.counters["failsafe"] += 1

@@ -366,7 +366,7 @@ def _explain_one(d: Decision, recomputed, capture: _Capture, cfg) -> Explanation
     radii = (rad[None] + rad[:, None]).numpy()
     gap = torch.linalg.vector_norm(rel_pos, dim=-1).numpy() - radii
 
-    fs = failsafe_reason(frame, policy.feature_spec, getattr(policy, "feature_width", None))
+    fs = failsafe_reason(frame, policy.feature_spec, getattr(policy, "feature_width", None), policy.modalities)
     flags = int(recomputed.flags)
     if flags & ActionFlag.FAILSAFE or flags & ActionFlag.HOLD_COMMANDED:
         scores, kind = None, "none"

@@ -379,7 +379,7 @@ def load_int8_policy(path: str | Path, bundle: LoadedBundle, threads: int = 1) -
     meta = read_int8_meta(path)
     if meta.get("weights_sha256") != bundle.header["weights_sha256"]:
         raise BundleError(f"INT8 model {path} was made from {meta.get('bundle')} (other weights), not {bundle.ref}; rewrite it for this bundle")
-    return onnx_runtime.OnnxPolicy(bundle.ref, bundle.feature_spec, bundle.agent.cfg.feature_width, Path(path).read_bytes(), threads)
+    return onnx_runtime.OnnxPolicy(bundle.ref, bundle.feature_spec, bundle.agent.cfg.feature_width, Path(path).read_bytes(), threads, bundle.agent.cfg.modalities)
 
 
 def main(argv: list[str] | None = None) -> int:

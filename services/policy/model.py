@@ -22,10 +22,11 @@ from torch import nn
 
 from protocol.actions import N_ACTIONS
 from protocol.messages import ENTITY_RANGE_M, GLOBAL_CHANNELS, GLOBAL_SIZE, N_KIN, N_TOKENS, EntityFrame, TokenType
+from services.perception.encoders import FEATURE_MODALITIES
 from services.policy.onnx_runtime import batch_arrays, frames_to_arrays
 from services.policy.trg import COL, TRGConfig, attention_mask, build_trg, padding_adjacency
 
-MODALITIES: tuple[str, ...] = ("vision", "sonar", "state")
+MODALITIES: tuple[str, ...] = FEATURE_MODALITIES
 """Order of the slices in `EntityFrame.features` (the feature spec lays them out so)."""
 N_TYPES = 5
 """Type embedding rows: SELF, TEAMMATE, OBSTACLE_SURFACE, OBSTACLE_SUBMERGED, then PAD."""

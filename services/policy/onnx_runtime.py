@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from protocol.messages import N_KIN, N_TOKENS, EntityFrame
+from services.perception.encoders import FEATURE_MODALITIES
 
 INPUTS: tuple[str, ...] = ("features", "kinematics", "mask", "crop", "global")
 """The agent's named inputs; a graph exported before the global view (entity frame v2) has the first four."""
@@ -174,9 +175,9 @@ def run(sess, batch: dict) -> np.ndarray:
 class OnnxPolicy:
     """A Decider policy backed by an ONNX Runtime session (same name and feature spec as its bundle)."""
 
-    def __init__(self, name: str, feature_spec: str | None, feature_width: int, model, threads: int = 1) -> None:
-        """`model`: ONNX bytes, or a session already built by `session()`."""
-        self.name, self.feature_spec, self.feature_width = name, feature_spec, feature_width
+    def __init__(self, name: str, feature_spec: str | None, feature_width: int, model, threads: int = 1, modalities: tuple[str, ...] = FEATURE_MODALITIES) -> None:
+        """`model`: ONNX bytes, or a session already built by `session()`; `modalities`: the Self-feature slices it reads."""
+        self.name, self.feature_spec, self.feature_width, self.modalities = name, feature_spec, feature_width, tuple(modalities)
         self.sess = session(model, threads) if isinstance(model, bytes | bytearray) else model
 
     def evaluate(self, frames: Sequence[EntityFrame], batch: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray | None]:

@@ -30,6 +30,7 @@ from protocol import ProtocolError, decode, encode
 from protocol.beacon import stamp_attachment
 from protocol.keys import Keys
 from protocol.messages import ActionFlag, EntityFrame, ShoreCommand
+from services.perception.encoders import FEATURE_MODALITIES, SPEC_MODALITY_SEP, frame_provides
 from services.policy.bundle import DEFAULT_ROOT, BundleError, Registry
 from services.policy.decide import BaselinePolicy, Decider, DeciderConfig, LearnedPolicy, Policy
 from services.policy.onboard import OnboardReporter, mode_from_action_flags
@@ -71,7 +72,8 @@ def load_policy(
 
         export = registry.onnx(ref, expect_feature_spec, allow_files=allow_files)
         sess = onnx_runtime.session(export.model)
-        return onnx_runtime.OnnxPolicy(export.ref, export.feature_spec, onnx_runtime.feature_width(sess), sess)
+        modalities = export.header.get("config", {}).get("modalities", FEATURE_MODALITIES)
+        return onnx_runtime.OnnxPolicy(export.ref, export.feature_spec, onnx_runtime.feature_width(sess), sess, modalities=modalities)
     raise BundleError(f"unknown runtime {runtime!r}; expected torch or onnx")
 
 
@@ -112,6 +114,8 @@ class PolicyService:
         self._stopping = threading.Event()
         self._session: zenoh.Session | None = None
         self._sn = 0
+        self._frame_spec: str | None = None
+        """The feature spec of the last frame decided on (None before the first)."""
 
     def start(self) -> None:
         s = self._session = open_session(self._settings)
@@ -160,6 +164,7 @@ class PolicyService:
             if frame.usv != self.cfg.usv:
                 self.counters["foreign_frames"] += 1
                 continue
+            self._frame_spec = frame.feature_spec  # what this vessel's perception computes: a swap must fit it
             action = self.decider.decide(frame)
             action.latency_ms = (time.perf_counter() - t0) * 1e3
             if action.flags & ActionFlag.FAILSAFE and _decade(self.counters["failsafe"]):
@@ -220,6 +225,14 @@ class PolicyService:
                     str(req.get("to", "")), self.registry, self.cfg.feature_spec or self._active_spec(), self.cfg.scenario,
                     self.cfg.runtime, self.cfg.allow_bundle_files,
                 )  # fmt: skip
+                frames = self._frame_spec
+                same_encoders = frames is not None and frames.partition(SPEC_MODALITY_SEP)[0] == policy.feature_spec
+                if same_encoders and not frame_provides(frames, policy.feature_spec, policy.modalities):
+                    raise BundleError(
+                        f"{policy.name} reads the Self-feature slices {', '.join(policy.modalities)}, and this vessel's frames "
+                        f"are {frames!r} (its perception computes only what the running bundle reads): start the fleet "
+                        "with `--features all` to swap between bundles that read different slices"
+                    )
                 self.decider.stage(policy)
                 self.counters["swap_requests"] += 1
                 return {**self.status(), "ok": True, "next": policy.name}
