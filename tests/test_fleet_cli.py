@@ -33,6 +33,11 @@ def test_up_refuses_an_unknown_bundle_before_starting_anything():
     assert r.returncode == 2 and "cannot use bundle nosuch@3" in r.stderr
 
 
+def test_up_refuses_an_unknown_feature_slice_by_name():
+    r = _fleet("up", "--features", "state,radar", "--bundle", "baseline:frontier")
+    assert r.returncode == 2 and "modalities ['state', 'radar']: choose from ['vision', 'sonar', 'state']" in r.stderr
+
+
 def test_up_refuses_a_bad_fault_file(tmp_path):
     bad = tmp_path / "f.yaml"
     bad.write_text("faults: [{at_s: 1, kind: meteor}]")

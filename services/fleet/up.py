@@ -36,7 +36,13 @@ from services.fleet.hosts import (
     rule_set,
     write_bundles,
 )
-from services.fleet.topology import FleetOptions, default_bundle, fleet_topology, vessel_router_endpoint
+from services.fleet.topology import (
+    FleetOptions,
+    default_bundle,
+    fleet_topology,
+    perception_modalities,
+    vessel_router_endpoint,
+)
 from services.sim.config import SCENARIOS, add_scenario_arguments, scenario_from_args
 
 
@@ -203,9 +209,10 @@ def run(args: argparse.Namespace) -> int:
         return run_joined(args)
     try:
         opts = replace(options_from_args(args), python=sys.executable)
+        perception_modalities(opts)  # a bad --features list is refused here, by name
         remote = remote_hosts(args, opts.n_usv)
         off_host = faults_off_host(load_faults(opts.faults, opts.n_usv), opts.n_usv, remote) if opts.faults and remote else []
-    except ValueError as exc:  # a bad --set override, fault file (FaultFileError) or --remote-host
+    except ValueError as exc:  # a bad --set override, --features list, fault file (FaultFileError) or --remote-host
         print(f"fleet up: {exc}", file=sys.stderr)
         return 2
     if off_host:
