@@ -125,11 +125,15 @@ class KindSampler:
         return out
 
 
+SCENARIO_SETS: list[str] = []
+"""`--set K=V` scenario overrides every fleet run of this benchmark gets (e.g. `stagger_sensors=false`)."""
+
+
 def fleet_cmd(run: str, out: Path, n_usv: int, extra: list[str]) -> list[str]:
     return [
         sys.executable, "-m", "services.fleet", "up", "--run", run, "--n-usv", str(n_usv), "--scenario", "complex",
         "--router-port", str(free_tcp_port()), "--api-port", str(free_tcp_port()), "--map-port", "-1",
-        "--record", str(out / f"{run}.mcap"), *extra,
+        "--record", str(out / f"{run}.mcap"), *extra, *(a for kv in SCENARIO_SETS for a in ("--set", kv)),
     ]
 
 
@@ -464,10 +468,15 @@ def main() -> int:
     p.add_argument("--soak-minutes", type=float, default=0.0)
     p.add_argument("--n-usv", type=int, default=4, help="soak fleet size")
     p.add_argument("--out", default="runs/bench-fleet")
+    p.add_argument("--set", action="append", default=[], metavar="K=V",
+                   help="scenario override for every fleet run (repeatable), e.g. stagger_sensors=false for the sensors in phase")
+    p.add_argument("--results", default=None,
+                   help="file name under benchmarks/results (default: fleet.json, or fleet_soak.json for a soak alone)")
     p.add_argument("--soak-reanalyse", action="store_true",
                    help="recompute the soak's recording-derived figures (faults, records per tick, blind runs) from <out>/soak.mcap "
                         "and <out>/soak-faults.yaml into fleet_soak.json, keeping its RSS samples")  # fmt: skip
     args = p.parse_args()
+    SCENARIO_SETS[:] = args.set
     out = ROOT / args.out
     out.mkdir(parents=True, exist_ok=True)
     if args.soak_reanalyse:
@@ -480,7 +489,7 @@ def main() -> int:
         print(json.dumps({k: v for k, v in s.items() if k != "worst_blind_runs"}, indent=2))
         print(f"wrote {path}")
         return 0
-    result: dict = {"machine": {"cpus": os.cpu_count(), "mem_gb": round(psutil.virtual_memory().total / 2**30, 1)}, "bundle": args.bundle}
+    result: dict = {"machine": {"cpus": os.cpu_count(), "mem_gb": round(psutil.virtual_memory().total / 2**30, 1)}, "bundle": args.bundle, "scenario_overrides": args.set}
     rows = []
     for n in args.sizes:
         settle()
@@ -526,7 +535,7 @@ def main() -> int:
         result["soak"] = s = soak(args.soak_minutes, args.n_usv, args.bundle, out)
         print(json.dumps(s, indent=2))
     RESULTS.mkdir(parents=True, exist_ok=True)
-    name = "fleet_soak.json" if args.soak_minutes and not args.sizes else "fleet.json"
+    name = args.results or ("fleet_soak.json" if args.soak_minutes and not args.sizes else "fleet.json")
     (RESULTS / name).write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {RESULTS / name}")
     return 0

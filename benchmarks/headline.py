@@ -120,6 +120,8 @@ def rows() -> list[tuple[str, str, str, str, str]]:
             mode += ", the training fast lane's error-model frames"
         if "perception" not in ev:  # written before `./fleet eval` recorded its perception: the world before #12
             mode += ", measured in the world before the #12 change (debris riding the current, moored hazards, quay-aware shield)"
+        if "sensor_phases" not in ev and ev.get("perception", "sensors") == "sensors":  # written before `stagger_sensors`
+            mode += ", the fleet's sensors in phase (measured before `stagger_sensors`; `--set stagger_sensors=false` repeats it)"
         if ev.get("overrides"):
             mode += f", {' '.join(ev['overrides'])}"
         target, verdict = "", ""

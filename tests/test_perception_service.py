@@ -135,3 +135,33 @@ def test_service_process_runs_the_shipped_bundle_and_exits_cleanly_on_sigterm(ze
             proc.kill()
             proc.wait()
         sub.undeclare()
+
+
+def test_a_step_waits_for_sonar_only_where_this_vessels_phase_pings(zenoh_router, zenoh_client, run_name):
+    # Vessel 1 of a staggered fleet pings on odd steps (`sensor_phase`): its even steps are decided as soon as nav,
+    # camera and radar are in, its odd ones wait (here: a 5 s grace) for the sonar.
+    from services.sim.config import make_config, sensor_phase
+
+    keys = Keys(run_name)
+    phase = sensor_phase(make_config("complex", n_usv=2), "sonar", 1)
+    assert phase == 1
+    pipe = PerceptionPipeline(1, 2, None, random_bundle(0, SMALL))
+    svc = PerceptionService(PerceptionServiceConfig(usv=1, run=run_name, grace_s=5.0, sonar_phase=phase), pipe, client_settings(zenoh_router))
+    frames: list[EntityFrame] = []
+    sub = zenoh_client.declare_subscriber(keys.entities(1), lambda s: frames.append(decode(s.payload.to_bytes(), expect=EntityFrame)))
+    svc.start()
+    try:
+        pubs = {s: zenoh_client.declare_publisher(keys.sensor(1, s)) for s in ("nav", "camera", "sonar", "radar")}
+        time.sleep(0.5)
+        for step in (0, 1):
+            for stream, msg in samples(1, step, 10.0).items():
+                if stream != "sonar":
+                    pubs[stream].put(encode(msg))
+        assert wait_for(lambda: len(frames) >= 1, 3.0) and frames[0].seq == 0  # step 0: no sonar due, decided at once
+        time.sleep(1.0)
+        assert len(frames) == 1  # step 1 waits for its sonar
+        pubs["sonar"].put(encode(Sonar(usv=1, seq=0, stamp_s=2.01, points=np.zeros((0, 3), np.float32))))
+        assert wait_for(lambda: len(frames) >= 2, 3.0) and frames[1].seq == 1
+    finally:
+        svc.stop()
+        sub.undeclare()

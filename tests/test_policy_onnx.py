@@ -56,5 +56,10 @@ def test_service_loads_a_bundle_into_onnx_runtime(tmp_path):
     frames = [random_frame(np.random.default_rng(i)) for i in range(4)]
     batch = frames_to_batch(frames)
     assert np.abs(onnx.evaluate(frames, batch)[0] - eager.evaluate(frames, batch)[0]).max() < 1e-4
+    one = onnx_runtime.OnnxPolicy("x", None, 0, onnx_runtime.export_onnx(eager.bundle.agent), one_frame=True)
+    assert one._any is None  # a vessel's policy builds only the batch-1 session
+    singles = np.concatenate([one.evaluate([f], frames_to_batch([f]))[0] for f in frames])
+    assert np.abs(singles - eager.evaluate(frames, batch)[0]).max() < 1e-4
+    assert one._any is None and np.abs(one.evaluate(frames, batch)[0] - singles).max() < 1e-4  # a batch: the general session
     with pytest.raises(BundleError, match="unknown runtime"):
         load_policy("ggt@1", reg, runtime="tensorrt")

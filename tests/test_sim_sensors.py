@@ -63,6 +63,41 @@ def test_sonar_every_second_step_others_every_step():
     assert due == [(True, True, True, True), (True, True, False, True)] * 3
 
 
+@pytest.mark.parametrize("stagger", [True, False])
+def test_sonar_phases_are_staggered_across_the_fleet(stagger):
+    cfg = make_config("complex", n_usv=5, sonar_dropout=0.0, stagger_sensors=stagger)
+    sim = BatchedSim(cfg, batch=2, seed=3)
+    pinged, seqs = [], []
+    for _ in range(4):
+        pinged.append([sim.sensor_messages(b, i)["sonar"] is not None for b in range(2) for i in range(5)])
+        seqs.append([m["sonar"].seq for m in sim.sensor_messages_batch(1) if m["sonar"] is not None])
+        sim.step(np.zeros((2, 5), dtype=int))
+    even = [i % 2 == 0 for i in range(5)] * 2
+    if stagger:  # half the fleet pings on even steps, the other half on odd ones; each vessel's seq counts its own pings
+        assert pinged == [even, [not e for e in even]] * 2
+        assert seqs == [[0, 0, 0], [0, 0], [1, 1, 1], [1, 1]]
+    else:
+        assert pinged == [[True] * 10, [False] * 10] * 2
+        assert seqs == [[0] * 5, [], [1] * 5, []]
+
+
+def test_vessel_view_keeps_each_vessels_last_sonar_contacts_between_its_pings():
+    # Two vessels 40 m apart face each other (each in the other's sonar fan, out of radar range): vessel 0 pings
+    # on even steps, vessel 1 on odd ones, and neither loses its contact on the other's steps.
+    cfg = make_config("simple", n_usv=2, n_obstacles=0, current_speed=0.0, vortex_speed=0.0, radar_range=1.0)
+    sim = BatchedSim(cfg, batch=1, seed=0)
+    w = sim.w
+    w.pos_BN2[0] = [[100.0, 100.0], [100.0, 140.0]]
+    w.wp_BN2[:] = w.pos_BN2
+    w.heading_BN[0] = [np.pi / 2, -np.pi / 2]
+    sim._render()
+    held = []
+    for _ in range(4):
+        held.append(sim.vessel_view()[2].any(1).tolist())
+        sim.step(np.zeros((1, 2), dtype=int))
+    assert held == [[True, False]] + [[True, True]] * 3
+
+
 def test_stamps_are_jittered_and_seq_counts_samples():
     sim = BatchedSim(make_config("simple"), batch=1, seed=0)
     stamps, seqs = [], []

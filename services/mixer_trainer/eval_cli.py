@@ -101,7 +101,8 @@ def run(args: argparse.Namespace) -> int:
         mode += ", ground-truth entity frames"
     elif args.perception == "error":
         mode += ", fast-lane error-model entity frames"
-    report = {"policy": name, "mode": mode, "perception": args.perception, "scenario": args.scenario, "overrides": args.overrides, "seeds": seeds, "summary": summary, "episodes": rows, "wall_s": round(time.perf_counter() - t0, 1)}
+    report = {"policy": name, "mode": mode, "perception": args.perception, "scenario": args.scenario, "overrides": args.overrides,
+              "sensor_phases": "staggered" if cfg.stagger_sensors else "in phase", "seeds": seeds, "summary": summary, "episodes": rows, "wall_s": round(time.perf_counter() - t0, 1)}
     md = markdown_table(f"{name} on {args.scenario}, {mode}", summary, len(rows))
     if observer is not None:
         from services.mixer_trainer.anatomy import markdown

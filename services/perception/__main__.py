@@ -9,7 +9,7 @@ import sys
 import threading
 from pathlib import Path
 
-from services.sim.config import add_scenario_arguments, scenario_from_args
+from services.sim.config import add_scenario_arguments, scenario_from_args, sensor_phase
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,7 +46,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"perception {args.usv}: cannot start: {exc}", file=sys.stderr)
         return 2
     cfg = PerceptionServiceConfig(
-        usv=args.usv, run=args.run, grace_s=args.grace_ms / 1e3, sonar_period=scenario.sonar_period, episode_steps=scenario.episode_steps
+        usv=args.usv, run=args.run, grace_s=args.grace_ms / 1e3, sonar_period=scenario.sonar_period,
+        sonar_phase=sensor_phase(scenario, "sonar", args.usv), episode_steps=scenario.episode_steps
     )
     service = PerceptionService(cfg, pipe, client_settings(args.router))
     stop = threading.Event()

@@ -36,6 +36,7 @@ from protocol import ProtocolError, decode, encode
 from protocol.clock import ClockGuard, ClockRules, Tick
 from protocol.keys import SENSOR_STREAMS, Keys
 from protocol.messages import Camera, Clock, Nav, Radar, Sonar
+from services.sim.config import sensor_due
 from services.transport import DECISION_QOS, ZenohSettings, heartbeat, open_session
 
 log = logging.getLogger("perception")
@@ -54,6 +55,9 @@ class PerceptionServiceConfig:
     """Wall-clock wait for the rest of a step's samples once the step has begun (late ones are dropped)."""
     sonar_period: int = 2
     """Sonar comes every this many steps: only those steps wait for it."""
+    sonar_phase: int = 0
+    """This vessel's sonar phase (`services.sim.config.sensor_phase`): the steps that wait for sonar are those where
+    `sensor_due(step, sonar_period, sonar_phase)`."""
     episode_steps: int | None = None
     """The scenario's episode length (`ScenarioConfig.episode_steps`): a clock tick beyond it is refused. None = not known."""
     sample_lead_steps: int = 2
@@ -226,7 +230,7 @@ class PerceptionService:
         """Take every decision that is complete or past its grace deadline, oldest first."""
         for step in sorted(self._pending):
             deadline, got = self._pending[step]
-            need = {"nav", "camera", "radar"} | ({"sonar"} if step % self.cfg.sonar_period == 0 else set())
+            need = {"nav", "camera", "radar"} | ({"sonar"} if sensor_due(step, self.cfg.sonar_period, self.cfg.sonar_phase) else set())
             if need <= got or now >= deadline:
                 del self._pending[step]
                 if step > self._last_step:

@@ -71,9 +71,10 @@ def load_policy(
         from services.policy import onnx_runtime
 
         export = registry.onnx(ref, expect_feature_spec, allow_files=allow_files)
-        sess = onnx_runtime.session(export.model)
         modalities = export.header.get("config", {}).get("modalities", FEATURE_MODALITIES)
-        return onnx_runtime.OnnxPolicy(export.ref, export.feature_spec, onnx_runtime.feature_width(sess), sess, modalities=modalities)
+        policy = onnx_runtime.OnnxPolicy(export.ref, export.feature_spec, 0, export.model, modalities=modalities, one_frame=True)
+        policy.feature_width = onnx_runtime.feature_width(policy._one)
+        return policy
     raise BundleError(f"unknown runtime {runtime!r}; expected torch or onnx")
 
 

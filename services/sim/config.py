@@ -139,6 +139,11 @@ class ScenarioConfig:
     """Sonar ping every this many decision steps (docs/architecture.md §2: every second step)."""
     radar_period: int = 1
     """Radar sweep every this many decision steps (docs/architecture.md §2)."""
+    stagger_sensors: bool = True
+    """Vessel i's camera, sonar and radar run `i % period` steps out of phase with vessel 0's (`sensor_phase`): the
+    fleet's sensors are not clocked together, so a fleet's sonar work is spread over the steps instead of landing
+    on every second one (16 vessels in real time: the even ticks had taken 120 ms, the odd ones 80). Nav stays in
+    phase (its dead reckoning steps by `nav_period`). False: every vessel samples on steps divisible by the period."""
     stamp_jitter_s: float = 0.1
     """Std of a sample's timestamp around the step time, s: well inside the ±25 % sync window."""
     nav_dropout: float = 0.0
@@ -274,6 +279,18 @@ SCENARIOS: dict[str, ScenarioConfig] = {
 
 def field_names() -> tuple[str, ...]:
     return tuple(f.name for f in fields(ScenarioConfig))
+
+
+def sensor_phase(cfg: ScenarioConfig, stream: str, usv: int) -> int:
+    """Steps by which vessel `usv`'s `stream` runs ahead of vessel 0's: it samples on the steps where
+    `sensor_due(step, period, phase)` (`stagger_sensors`; nav is never staggered)."""
+    period = int(getattr(cfg, f"{stream}_period"))
+    return usv % period if cfg.stagger_sensors and stream != "nav" else 0
+
+
+def sensor_due(step, period: int, phase):
+    """Whether a stream of this period and phase samples at `step` (ints or arrays of phases)."""
+    return (step + phase) % period == 0
 
 
 def make_config(name: str = "complex", **overrides: Any) -> ScenarioConfig:

@@ -30,7 +30,7 @@ from protocol.messages import (
     Truth,
 )
 from services.sim import metrics, sensors
-from services.sim.config import ScenarioConfig
+from services.sim.config import ScenarioConfig, sensor_due, sensor_phase
 from services.sim.world import (
     CoverageStencil,
     NearPairs,
@@ -80,6 +80,7 @@ class BatchedSim:
         self.batch = int(batch)
         self.n_usv = cfg.n_usv
         self.streams = _streams(sensors)
+        self._phase = {s: np.array([sensor_phase(cfg, s, i) for i in range(self.n_usv)]) for s in SENSOR_STREAMS}
         self.stencil = CoverageStencil(cfg)
         self._base_seed = int(seed)
         self.episode = -1
@@ -114,7 +115,8 @@ class BatchedSim:
         self._milestone_cells = np.zeros(self.batch, dtype=np.int64)
         self._milestone_path = np.zeros(self.batch)
         self._sst = sensors.new_sensor_state(self.cfg, self.w, self._srng)
-        self._contacts: dict[str, tuple[np.ndarray, np.ndarray, float] | None] = {"radar": None, "sonar": None}
+        self._contacts: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray] | None] = {"radar": None, "sonar": None}
+        """Per stream: (vessel index, contact rows, sample time per row) of each vessel's latest sample."""
         self._render()
 
     @property
@@ -181,19 +183,21 @@ class BatchedSim:
 
     # ------------------------------------------------------------------ sensors
     def _render(self) -> None:
-        """Sample every stream that is due at this step (shared schedule, per-vessel dropouts)."""
+        """Sample every stream that is due at this step (each vessel's own phase, `sensor_phase`; per-vessel dropouts)."""
         cfg, w, st, rng = self.cfg, self.w, self._sst, self._srng
         B, N = self.batch, self.n_usv
         self._samples: dict[str, dict | None] = {}
+        self._due: dict[str, np.ndarray] = {}
         for stream in SENSOR_STREAMS:
-            period = getattr(cfg, f"{stream}_period")
-            if stream not in self.streams or self.step_index % period:
+            due_N = sensor_due(self.step_index, getattr(cfg, f"{stream}_period"), self._phase[stream])
+            if stream not in self.streams or not due_N.any():
                 self._samples[stream] = None
                 continue
-            dropped = rng.random((B, N)) < getattr(cfg, f"{stream}_dropout")
+            self._due[stream] = due_N
+            dropped = (rng.random((B, N)) < getattr(cfg, f"{stream}_dropout")) | ~due_N  # not due: no sample, as if lost
             stamp = np.maximum(self.time_s + rng.normal(0.0, cfg.stamp_jitter_s, (B, N)), 0.0)
             seq = st.seq[stream].copy()
-            st.seq[stream] += 1
+            st.seq[stream] += due_N
             sample = {"dropped": dropped, "stamp": stamp, "seq": seq}
             if stream == "nav":
                 sample["data"] = sensors.render_nav(cfg, w, st, rng)
@@ -226,7 +230,12 @@ class BatchedSim:
             other = TokenType.OBSTACLE_SURFACE if stream == "radar" else TokenType.OBSTACLE_SUBMERGED
             small = rows[:, 2] <= self.cfg.usv_radius + 0.5
             kind = np.where(small, float(TokenType.TEAMMATE), float(other))[:, None]
-            self._contacts[stream] = (agent, np.concatenate([rel, rows[:, 2:3], kind], 1), self.time_s)
+            new = (agent, np.concatenate([rel, rows[:, 2:3], kind], 1), np.full(len(agent), self.time_s))
+            old, due_A = self._contacts[stream], np.tile(self._due[stream], self.batch)
+            if old is not None and not due_A.all():  # vessels out of phase keep their last sample's contacts
+                keep = ~due_A[old[0]]
+                new = tuple(np.concatenate([o[keep], n]) for o, n in zip(old, new))
+            self._contacts[stream] = new
 
     def vessel_view(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """What each vessel knows, as entity-frame arrays over all B·N vessels.
@@ -247,7 +256,7 @@ class BatchedSim:
             agent = np.concatenate([p[0] for p in parts])
             rows = np.concatenate([p[1] for p in parts])
             # A contact from an older sample moves back by the vessel's own (dead-reckoned) travel since.
-            age = np.concatenate([np.full(len(p[0]), self.time_s - p[2]) for p in parts])
+            age = self.time_s - np.concatenate([p[2] for p in parts])
             rel = rows[:, 0:2] - nav[agent, 4:6] * age[:, None]
             dist = np.hypot(rel[:, 0], rel[:, 1])
             order = np.lexsort((dist, agent))
