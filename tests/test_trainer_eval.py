@@ -7,7 +7,7 @@ import json
 import pytest
 
 from services.fleet.cli import main
-from services.perception.encoders import random_bundle, save_encoder_bundle
+from services.perception.encoders import FEATURE_MODALITIES, random_bundle, save_encoder_bundle
 from services.policy.bundle import Registry
 from services.policy.model import AgentConfig, build_agent
 
@@ -33,6 +33,9 @@ def test_eval_prints_and_writes_mean_std_table(setup, policy, deployed, capsys):
     report = json.loads(out.with_suffix(".json").read_text())
     assert report["policy"] == name and ("shield" in report["mode"]) and report["seeds"] == [1000, 1001] and len(report["episodes"]) == 2
     assert {"coverage_rate", "collisions", "synergy", "path_efficiency", "energy"} <= set(report["summary"])
+    # perception computes what the policy reads, as a vessel's does: the state slice for a planner, all for this agent
+    assert report["feature_slices"] == (list(FEATURE_MODALITIES) if policy == "bundle" else ["state"])
+    assert report["sensor_phases"] == "staggered"
     assert "±" in out.with_suffix(".md").read_text() and "coverage_rate" in capsys.readouterr().out
 
 

@@ -140,6 +140,21 @@ def test_fast_lane_demonstrations_act_on_the_lanes_frames(encoders, model_file, 
     assert len({tuple(r.actions) for r in recs}) > 1  # the planner moved the vessels
 
 
+def test_the_demonstrator_labels_the_frames_the_agent_acts_in(encoders, model_file, tmp_path):
+    from services.mixer_trainer.transitions import NO_EXPERT
+
+    extra = ('task.demo_policy="frontier"', "task.demo_steps=12", "task.expert_labels=true", "algorithm.expert_weight=1.0")
+    t = Trainer(tiny(model_file, *extra), tmp_path / "run", encoders=encoders)
+    t.train(stop_after_rounds=2)
+    n = t.replay.count
+    demo, expert = t.replay.cols["demo"][:n], t.replay.cols["expert"][:n]
+    assert demo.any() and (~demo).any()
+    assert (expert[demo] == NO_EXPERT).all()  # demonstrations carry their own actions
+    assert (expert[~demo] < 9).all() and len(np.unique(expert[~demo])) > 1  # every agent frame labelled, and not by one action
+    with pytest.raises(ValueError, match="needs a demonstrator"):
+        Trainer(tiny(model_file, "task.expert_labels=true"), tmp_path / "none", encoders=encoders)
+
+
 def test_fast_lane_run_with_a_learner_process_makes_every_update_and_ends_with_its_weights(encoders, model_file, tmp_path):
     a = Trainer(tiny(model_file), tmp_path / "a", encoders=encoders)
     a.train()

@@ -162,6 +162,28 @@ def test_demo_rows_teach_the_greedy_policy_the_demonstrators_actions():
     assert off.update(cols, w)["margin_loss"] == 0.0
 
 
+def test_expert_labels_teach_the_agents_own_rows_and_leave_demo_and_unlabelled_rows_alone():
+    from services.mixer_trainer.transitions import NO_EXPERT
+
+    torch.manual_seed(0)
+    learner = Learner(AlgorithmConfig(mixer="qmix", lr=3e-3, expert_weight=1.0, demo_weight=0.0), "mlp", AGENT_CFG, N, S)
+    cols = sample_cols(b=5, seed=11)
+    cols["demo"][:] = False
+    cols["expert"] = ((cols["actions"].astype(int) + 4) % 9).astype(np.uint8)  # the demonstrator would have done otherwise
+    cols["expert"][4] = NO_EXPERT  # row 4: nobody labelled it
+    w = np.ones(5, np.float32)
+    assert learner.update(cols, w)["expert_loss"] > 0
+    for _ in range(150):
+        out = learner.update(cols, w)
+    with torch.no_grad():
+        greedy = learner.agent(agent_batch(cols)).view(5, N, -1).argmax(-1).numpy()
+    assert (greedy[:4] == cols["expert"][:4]).all() and out["expert_loss"] < 0.1
+    cols["demo"][:] = True  # demo rows have their own term (on the actions taken)
+    assert learner.update(cols, w)["expert_loss"] == 0.0
+    cols["demo"][:] = False
+    assert Learner(AlgorithmConfig(mixer="qmix"), "mlp", AGENT_CFG, N, S).update(cols, w)["expert_loss"] == 0.0  # λ = 0: off
+
+
 def test_shield_veto_term_pushes_a_vetoed_action_below_the_one_the_shield_took():
     from services.mixer_trainer.learner import shield_veto_loss
 

@@ -83,7 +83,7 @@ def test_replay_over_the_ram_budget_goes_to_memmap(tmp_path):
 def test_bytes_per_transition_counts_every_column():
     shape = TransitionShape(n_agents=8, feature_dim=288, state_dim=100)
     per_frame = 8 * (288 * 4 + 16 * 7 * 4 + 16 + 16 * 16 * 2 + 3 * 24 * 24 * 2) + 100 * 4  # ... crop f16, global view (3 channels) f16
-    assert shape.bytes_per_transition == 2 * per_frame + 8 + 8 + 4 + 4 + 1  # actions, proposed, reward, discount, demo
+    assert shape.bytes_per_transition == 2 * per_frame + 8 + 8 + 8 + 4 + 4 + 1  # actions, proposed, expert, reward, discount, demo
 
 
 def episode_steps(rewards, done_at=None, truncated_at=None):
@@ -130,6 +130,28 @@ def test_the_action_chosen_before_the_shield_rides_with_the_first_step():
     without = {k: v for k, v in tr.items() if k != "proposed"}
     slots = replay.add(without)
     np.testing.assert_array_equal(replay.cols["proposed"][slots], tr["actions"])  # a batch without it: nothing vetoed
+
+
+def test_the_demonstrators_label_rides_with_the_first_step_and_defaults_to_none(tmp_path):
+    from services.mixer_trainer.transitions import NO_EXPERT
+
+    acc = NStepAccumulator(n_envs=1, n_step=2, gamma=0.5)
+    steps = episode_steps([1.0, 1.0, 1.0], done_at=2)
+    for t, s in enumerate(steps):
+        s["expert"] = np.full((1, 2), 3 + t, np.uint8)
+    got = [acc.push(s) for s in steps]
+    tr = {k: np.concatenate([g[k] for g in got if g]) for k in got[-1]}
+    assert tr["expert"][:, 0].tolist() == [3, 4, 5]
+    replay = ReplayBuffer(SHAPE, capacity=8)
+    slots = replay.add({k: v for k, v in tr.items() if k != "expert"})
+    assert (replay.cols["expert"][slots] == NO_EXPERT).all()  # a batch without labels: nobody labelled it
+    replay.save_columns(tmp_path / "cols.npz")
+    with np.load(tmp_path / "cols.npz") as z:  # a snapshot from before the column still loads
+        np.savez(tmp_path / "old.npz", **{k: z[k] for k in z.files if k != "expert"})
+    again = ReplayBuffer(SHAPE, capacity=8)
+    again.load_state_dict(replay.state_dict())
+    again.load_columns(tmp_path / "old.npz")
+    assert (again.cols["expert"][: again.count] == NO_EXPERT).all()
 
 
 def test_truncated_episode_bootstraps_from_its_last_frame():

@@ -81,6 +81,8 @@ class Collector:
         self.obs: dict[str, np.ndarray] = {}
         self.frames: list = []
         self.shield = None
+        self.expert = None
+        """A demonstrator that labels every frame the agent acts in (`task.expert_labels`); None: no labels."""
         """`ShieldConfig` when collected actions pass the runtime shield (`task.shield`); None: as the agent chose."""
         self.shield_vetoes = 0
         """Collected actions the shield changed."""
@@ -112,10 +114,12 @@ class Collector:
 
         `actions_EN` (E, N), when given, is what a demonstrator chose: `q_fn` and ε are not used."""
         obs = self.obs
-        q = None
+        q, expert_EN = None, None
         if actions_EN is None:
             q = self._q_values(q_fn, obs)
             actions_EN = epsilon_greedy(q, epsilon, rng).reshape(self.n_envs, self.n_agents)
+            if self.expert is not None:  # what the demonstrator would do in the frames the agent acts in (DAgger)
+                expert_EN = self.demo_actions(self.expert)
         proposed_EN = actions_EN
         if self.shield is not None:
             actions_EN = self.shielded(actions_EN, q)
@@ -123,7 +127,7 @@ class Collector:
         nxt = self._observe()
         live = self.live_E.copy()
         demo_E = np.full(self.n_envs, is_demo_bundle(self.bundle_tag))
-        tr = step_columns(obs, nxt, actions_EN, res.reward_B, res.done_B, res.truncated_B, demo_E, proposed_EN)
+        tr = step_columns(obs, nxt, actions_EN, res.reward_B, res.done_B, res.truncated_B, demo_E, proposed_EN, expert_EN)
         self.returns_E += np.where(live, res.reward_B, 0.0)
         if self.shard_dir is not None:
             self._write_shards(obs, nxt, tr, live)

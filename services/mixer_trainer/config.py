@@ -71,6 +71,10 @@ class AlgorithmConfig:
     """Demonstrations stay in the replay for good (DQfD, Hester et al. 2018): the ring overwrites only later
     transitions. Without it a 50 000-slot replay had dropped the 25 600 demonstrations by 76 800 env steps, when the
     run's greedy validation had fallen from 84.6 % to 38.3 % coverage (session 7, runs/s7-ggt-global)."""
+    expert_weight: float = 0.0
+    """With `task.expert_labels`: λ of the imitation term (`demo_loss`, as on demo rows) on the agent's own rows towards the action the
+    demonstrator would have taken in that frame (DAgger, Ross et al. 2011: the expert labels the states the learner
+    visits, not only its own); 0 turns it off."""
     veto_weight: float = 1.0
     """With `task.shield`: λ of the veto term, mean over the agents whose chosen action the shield replaced of
     max(0, Q_i(o, a_chosen) − Q_i(o, a_taken) + veto_margin): the replay holds only actions the shield let
@@ -102,6 +106,9 @@ class TaskConfig:
     (~50x the env steps per CPU-second; the agent then reads only the state slice of the Self feature, docs/training.md)."""
     error_model: str = ""
     """Fast lane: the error model's JSON; empty means models/perception_error/<scenario>.json (made by its `calibrate`)."""
+    expert_labels: bool = False
+    """The demonstrator (`demo_policy`) also labels every frame the agent acts in after the demonstrations: the replay's
+    `expert` column, for `algorithm.expert_weight`."""
     shield: bool = False
     """Every collected action (the agent's, ε's and the demonstrator's) passes the runtime safety shield, as a deployed
     vessel's does (`services.policy.shield.shield_batch`); the replay stores the action the vessel took."""

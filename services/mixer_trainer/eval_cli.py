@@ -57,7 +57,9 @@ def run(args: argparse.Namespace) -> int:
         return 2
     seeds = seeds[: args.episodes]
     cfg = make_config(args.scenario, **parse_overrides(args.overrides))
-    encoders = load_encoder_bundle(args.encoders)
+    # Perception runs as a deployed vessel's does (`fleet up --features auto`, the encoders on ONNX Runtime / NumPy):
+    # it computes the Self-feature slices the policy reads, the state slice alone for a baseline or a state-only agent.
+    encoders = load_encoder_bundle(args.encoders, runtime="onnx", modalities=("state",))
     reset = None
     if args.bundle.startswith("baseline:"):
         name = args.bundle
@@ -78,6 +80,8 @@ def run(args: argparse.Namespace) -> int:
 
         bundle = Registry(args.registry).load(args.bundle, expect_feature_spec=encoders.spec.id, allow_files=True)  # the operator's own command line
         name = bundle.ref
+        if tuple(bundle.agent.cfg.modalities) != encoders.modalities:
+            encoders = load_encoder_bundle(args.encoders, runtime="onnx", modalities=bundle.agent.cfg.modalities)
         if args.deployed:
             from services.policy.decide import LearnedPolicy
 
@@ -102,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
     elif args.perception == "error":
         mode += ", fast-lane error-model entity frames"
     report = {"policy": name, "mode": mode, "perception": args.perception, "scenario": args.scenario, "overrides": args.overrides,
-              "sensor_phases": "staggered" if cfg.stagger_sensors else "in phase", "seeds": seeds, "summary": summary, "episodes": rows, "wall_s": round(time.perf_counter() - t0, 1)}
+              "sensor_phases": "staggered" if cfg.stagger_sensors else "in phase", "feature_slices": list(encoders.modalities), "seeds": seeds, "summary": summary, "episodes": rows, "wall_s": round(time.perf_counter() - t0, 1)}
     md = markdown_table(f"{name} on {args.scenario}, {mode}", summary, len(rows))
     if observer is not None:
         from services.mixer_trainer.anatomy import markdown

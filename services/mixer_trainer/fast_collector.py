@@ -63,6 +63,8 @@ class FastCollector(Collector):
         self.obs: dict[str, np.ndarray] = {}
         self._frame: dict[str, np.ndarray] = {}
         self.shield = None
+        self.expert = None
+        """A demonstrator that labels every frame the agent acts in (`task.expert_labels`); None: no labels."""
         self.shield_vetoes = 0
         self.failsafe_holds = 0
 

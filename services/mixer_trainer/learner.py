@@ -35,7 +35,7 @@ from torch.nn import functional as F
 
 from services.mixer_trainer.config import AlgorithmConfig
 from services.mixer_trainer.mixers import build_mixer
-from services.mixer_trainer.transitions import NEXT, OPTIONAL_COLUMNS, proposed_of
+from services.mixer_trainer.transitions import NEXT, NO_EXPERT, OPTIONAL_COLUMNS, expert_of, proposed_of
 from services.policy.model import AgentConfig, AttentionAgent, batch_from_arrays, build_agent
 
 QFunction = Callable[[dict[str, torch.Tensor]], torch.Tensor]
@@ -170,11 +170,15 @@ class Learner:
         margin_loss = torch.zeros(())
         demo_B = torch.as_tensor(np.asarray(cols.get("demo", np.full(b, OPTIONAL_COLUMNS["demo"])), dtype=bool))
         if cfg.demo_weight > 0 and bool(demo_B.any()):
-            if cfg.demo_loss == "ce":
-                margin_loss = F.cross_entropy(q_BNA[demo_B].flatten(0, 1) / cfg.demo_temperature, actions_BN[demo_B].flatten())
-            else:
-                margin_loss = large_margin_loss(q_BNA[demo_B], actions_BN[demo_B], cfg.demo_margin)
+            margin_loss = imitation_loss(q_BNA[demo_B].flatten(0, 1), actions_BN[demo_B].flatten(), cfg)
             loss = loss + cfg.demo_weight * margin_loss * demo_B.float().mean()
+        expert_loss = torch.zeros(())
+        if cfg.expert_weight > 0:
+            expert_BN = torch.as_tensor(expert_of(cols).astype(np.int64))
+            labelled_BN = (expert_BN != NO_EXPERT) & ~demo_B[:, None]
+            if bool(labelled_BN.any()):
+                expert_loss = imitation_loss(q_BNA[labelled_BN], expert_BN[labelled_BN], cfg)
+                loss = loss + cfg.expert_weight * expert_loss * labelled_BN.float().mean()
         veto_loss = torch.zeros(())
         proposed_BN = torch.as_tensor(proposed_of(cols).astype(np.int64))
         vetoed_BN = proposed_BN != actions_BN
@@ -190,7 +194,7 @@ class Learner:
         return {
             "td_loss": float(loss.detach()), "q_mean": float(q_mean), "grad_norm": float(grad_norm), "td_abs": td_abs.numpy(),
             "margin_loss": float(margin_loss.detach()), "demo_agreement": demo_agreement(q_BNA.detach(), actions_BN, demo_B),
-            "veto_loss": float(veto_loss.detach()), "vetoed_share": float(vetoed_BN.float().mean()),
+            "veto_loss": float(veto_loss.detach()), "expert_loss": float(expert_loss.detach()), "vetoed_share": float(vetoed_BN.float().mean()),
         }
 
     @torch.no_grad()
@@ -323,6 +327,13 @@ def _learner_main(conn, cfg, agent_name, agent_cfg, n_agents, state_dim, torch_t
         except Exception:  # the trainer raises it with this text; the child has nothing more to do
             conn.send(("error", traceback.format_exc()))
             return
+
+
+def imitation_loss(q_LA: torch.Tensor, actions_L: torch.Tensor, cfg: AlgorithmConfig) -> torch.Tensor:
+    """The imitation term over L agent rows towards `actions_L`, in the form `cfg.demo_loss` names (`margin` or `ce`)."""
+    if cfg.demo_loss == "ce":
+        return F.cross_entropy(q_LA / cfg.demo_temperature, actions_L)
+    return large_margin_loss(q_LA.unsqueeze(0), actions_L.unsqueeze(0), cfg.demo_margin)
 
 
 def large_margin_loss(q_DNA: torch.Tensor, actions_DN: torch.Tensor, margin: float) -> torch.Tensor:

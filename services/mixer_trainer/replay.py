@@ -22,7 +22,15 @@ from pathlib import Path
 
 import numpy as np
 
-from services.mixer_trainer.transitions import OPTIONAL_COLUMNS, TransitionShape, next_side, pair, proposed_of
+from services.mixer_trainer.transitions import (
+    NO_EXPERT,
+    OPTIONAL_COLUMNS,
+    TransitionShape,
+    expert_of,
+    next_side,
+    pair,
+    proposed_of,
+)
 
 
 class SumTree:
@@ -105,7 +113,7 @@ class ReplayBuffer:
         m = len(batch["reward"]) if batch else 0
         if m == 0:
             return np.zeros(0, dtype=np.int64)
-        batch = {**{k: np.full(m, v) for k, v in OPTIONAL_COLUMNS.items()}, "proposed": proposed_of(batch), **batch}
+        batch = {**{k: np.full(m, v) for k, v in OPTIONAL_COLUMNS.items()}, "proposed": proposed_of(batch), "expert": expert_of(batch), **batch}
         missing = set(self.cols) - set(batch)
         if missing:
             raise ValueError(f"replay batch lacks columns {sorted(missing)}")
@@ -172,6 +180,9 @@ class ReplayBuffer:
     def load_columns(self, path: str | Path) -> None:
         with np.load(path) as z:
             for k, col in self.cols.items():
+                if k == "expert" and k not in z:  # saved before the demonstrator labelled agent frames
+                    col[: self.count] = NO_EXPERT
+                    continue
                 col[: len(z[k])] = z[k]
 
 
@@ -225,6 +236,7 @@ class NStepAccumulator:
         tr = pair(first, next_side(last))
         tr["actions"] = first["actions"]
         tr["proposed"] = proposed_of(first)
+        tr["expert"] = expert_of(first)
         tr["reward"] = np.float32(ret)
         tr["discount"] = np.float32(disc)
         tr["demo"] = np.bool_(first.get("demo", OPTIONAL_COLUMNS["demo"]))

@@ -130,6 +130,10 @@ class Trainer:
             from services.policy.baselines import make_policy
 
             self.demonstrator = make_policy(cfg.task.demo_policy, self.scenario, batch=cfg.task.n_envs, seed=ex.seed)
+        if cfg.task.expert_labels:
+            if self.demonstrator is None:
+                raise ValueError("task.expert_labels needs a demonstrator to label the agent's frames: set task.demo_policy")
+            self.collector.expert = self.demonstrator
         self.history: list[float] = []
         self.agreement: list[float] = []
         self.episodes: list[dict] = []
@@ -169,7 +173,7 @@ class Trainer:
                 self.round_is_demo = self.env_steps < demo_steps
                 self.collector.bundle_tag = f"{DEMO_BUNDLE_PREFIX}{self.cfg.task.demo_policy}" if self.round_is_demo else f"training:{self.out.name}"
                 self.collector.begin(round_seed(ex.seed, self.round))
-                if self.round_is_demo:
+                if self.round_is_demo or self.collector.expert is not None:
                     self.demonstrator.reset()
                 self.in_round = True
             if self.round_is_demo:
@@ -291,6 +295,8 @@ class Trainer:
         if self.logger is not None and out.get("updates", self.learner.updates) % 50 == 0:
             self.logger.scalar("losses/q_values", out["q_mean"], self.env_steps)
             self.logger.scalar("losses/grad_norm", out["grad_norm"], self.env_steps)
+            if self.cfg.task.expert_labels and "expert_loss" in out:
+                self.logger.scalar("losses/expert_loss", out["expert_loss"], self.env_steps)
             if self.cfg.task.shield and "veto_loss" in out:
                 self.logger.scalar("losses/veto_loss", out["veto_loss"], self.env_steps)
                 self.logger.scalar("charts/vetoed_share", out["vetoed_share"], self.env_steps)

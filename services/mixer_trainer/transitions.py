@@ -60,12 +60,17 @@ FRAME_COLUMNS: tuple[str, ...] = tuple(name for name, col in FRAME.items() if co
 """Per side, the frame columns a step and the replay keep (all but `flags`)."""
 
 STEP_COLUMNS: dict[str, type] = {
-    "actions": np.uint8, "proposed": np.uint8, "reward": np.float32, "done": np.bool_, "truncated": np.bool_, "demo": np.bool_,
+    "actions": np.uint8, "proposed": np.uint8, "expert": np.uint8, "reward": np.float32, "done": np.bool_, "truncated": np.bool_,
+    "demo": np.bool_,
 }
-"""A step's columns beside its frame pair: (E, N) actions (taken) and proposed (chosen before the shield), (E,) the rest."""
+"""A step's columns beside its frame pair: (E, N) actions (taken), proposed (chosen before the shield) and expert (what
+the demonstrator would have done in that frame, `NO_EXPERT` where it was not asked), (E,) the rest."""
+NO_EXPERT = 255
+"""`expert` where no demonstrator labelled the frame."""
 REPLAY_COLUMNS: dict[str, tuple[tuple[str, ...], type]] = {
     "actions": (("n_agents",), np.uint8),
     "proposed": (("n_agents",), np.uint8),
+    "expert": (("n_agents",), np.uint8),
     "reward": ((), np.float32),
     "discount": ((), np.float32),
     "demo": ((), np.bool_),
@@ -78,6 +83,11 @@ OPTIONAL_COLUMNS = {"demo": False}
 def proposed_of(cols: dict[str, np.ndarray]) -> np.ndarray:
     """The actions chosen before the shield; where a step, record or batch has none, the actions taken (nothing vetoed)."""
     return cols["proposed"] if "proposed" in cols else cols["actions"]
+
+
+def expert_of(cols: dict[str, np.ndarray]) -> np.ndarray:
+    """The demonstrator's labels; where a step, record or batch has none, `NO_EXPERT` everywhere."""
+    return cols["expert"] if "expert" in cols else np.full(np.shape(cols["actions"]), NO_EXPERT, np.uint8)
 
 
 def is_demo_bundle(bundle: str) -> bool:
@@ -142,11 +152,15 @@ def frames_to_arrays(frames: list[EntityFrame], state_ES: np.ndarray, n_envs: in
 def step_columns(
     obs: dict[str, np.ndarray], nxt: dict[str, np.ndarray], actions_EN: np.ndarray, reward_E: np.ndarray,
     done_E: np.ndarray, truncated_E: np.ndarray, demo_E: np.ndarray, proposed_EN: np.ndarray | None = None,
+    expert_EN: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
-    """E worlds' 1-step transitions, the input of `NStepAccumulator.push`; `proposed_EN` None: nothing was vetoed."""
+    """E worlds' 1-step transitions, the input of `NStepAccumulator.push`; `proposed_EN` None: nothing was vetoed;
+    `expert_EN` None: no demonstrator labels."""
     step = pair(obs, nxt)
     proposed = actions_EN if proposed_EN is None else proposed_EN
-    given = {"actions": actions_EN, "proposed": proposed, "reward": reward_E, "done": done_E, "truncated": truncated_E, "demo": demo_E}
+    expert = np.full(np.shape(actions_EN), NO_EXPERT) if expert_EN is None else expert_EN
+    given = {"actions": actions_EN, "proposed": proposed, "expert": expert, "reward": reward_E, "done": done_E, "truncated": truncated_E,
+             "demo": demo_E}  # fmt: skip
     step.update({name: np.asarray(given[name]).astype(dtype) for name, dtype in STEP_COLUMNS.items()})
     return step
 

@@ -248,9 +248,9 @@ class BackgroundRecorder:
     `drain(t_s)`, which writes every sample that arrived before it stamped `t_s` (the sim
     drains after each tick's publications, as it did when it wrote them itself).
 
-    In real time the writer also keeps out of the decision tick: `hold()` (the tick's sensor
-    samples go out) pauses it before its next item, `release()` (the tick's last action is in,
-    or its deadline passed) lets it go on. With many vessels it is most of the sim process's
+    In real time the writer also keeps out of the decision tick: `hold()` (at a tick's deadline,
+    through the step and the next tick's publications, until its vessels have decided) pauses it
+    before its next item, `release()` (the tick's last action is in) lets it go on. With many vessels it is most of the sim process's
     CPU, which the vessels' perception and policy would otherwise share with it while they
     decide; in the tick's slack it costs them nothing. It never waits longer than `max_hold_s` per hold (a
     fleet with no slack is still recorded, late), and the recording is the same either way.
@@ -282,9 +282,11 @@ class BackgroundRecorder:
         self._q.put(("call", (fn, args)))
 
     def hold(self) -> None:
-        """The decision tick started: the writer pauses before its next item (at most `max_hold_s`)."""
-        self._held_since = time.monotonic()
-        self._slack.clear()
+        """The writer pauses before its next item, at most `max_hold_s` from the start of this hold (a hold while held
+        goes on from the first)."""
+        if self._slack.is_set():
+            self._held_since = time.monotonic()
+            self._slack.clear()
 
     def release(self) -> None:
         """The decision tick is over (every action in, or the deadline): the writer goes on."""

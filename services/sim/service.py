@@ -26,7 +26,7 @@ import logging
 import queue
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import zenoh
@@ -57,6 +57,11 @@ TICK_WAIT_S = 0.05
 (polling every 2 ms instead was 500 wake-ups a second of the process every vessel waits on)."""
 
 
+TX_QUEUE_BATCHES = 16
+"""The sim session's send queue for its decision-priority traffic, in 64 kB batches (Zenoh's default: 2). A tick's
+sensor samples are ~18 kB per vessel (16 vessels: ~300 kB) and go out in one burst; with two batches each `put` waited
+for the router to read the last, which on two busy cores took 26 ms a tick on average (84 ms p99, 4 of 4 CPU ms in
+Python) and made real-time ticks start late. With 16 (1 MB, allocated as used) the burst is queued at once."""
 SLIP_SHARE = 0.5
 """A real-time tick that starts with less than this share of its period left is re-anchored to a full period."""
 
@@ -102,7 +107,8 @@ class SimService:
         self._t_last_action = None  # when the tick's last on-time action came in
         self._t_start = time.monotonic()  # `wall_s` of the applied records counts from here
         self.faults = SensorFaults()
-        self._settings = zenoh_settings
+        queue_key = "transport/link/tx/queue/size/interactive_high"  # DECISION_QOS's priority
+        self._settings = replace(zenoh_settings, extra={queue_key: TX_QUEUE_BATCHES, **zenoh_settings.extra})
         self._inbox: queue.Queue = queue.Queue()
         self.recorder = McapRecorder(cfg.record, scenario, FoxgloveConfig(camera_images=cfg.record_images)) if cfg.record else None
         self._rec = BackgroundRecorder(self.recorder) if self.recorder is not None else None
@@ -217,7 +223,12 @@ class SimService:
                     if self._rec is not None:
                         self._rec.release()  # the tick's slack: the recorder may write
             if self._rec is not None:
-                self._rec.release()
+                # Real time: the writer keeps out of the step and the next tick's publications too (it runs in the slack
+                # between the last action and the deadline), so the step does not wait on it for the GIL.
+                if self.cfg.mode == "realtime":
+                    self._rec.hold()
+                else:
+                    self._rec.release()
             actions, failsafe = self.book.resolve()
             self.failsafe_holds += int(failsafe.sum())
             res = self.sim.step(actions[None])
