@@ -6,7 +6,9 @@ wall clock in its applied records, start-up left out), tick latency (sensor samp
 the policy's decision latency p50/p99 from the actions, and memory of the whole process tree.
 Real time holds at 5 steps/s when the tick p99 stays under 200 ms; the largest such size is
 reported (real-time rows: `--realtime-repeats` runs of each size, a size holding only if every run does, each
-with a speed probe of this machine just before it, `SpeedProbe`). The baseline row is the bare sim stepping the same world in-process (no Zenoh, no
+with a speed probe of this machine just before it, `SpeedProbe`; a real-time run holds when its tick p99 is at
+most 200 ms, ≥ 99 % of its decisions are on time and, from 2026-12-25 on, it keeps ≥ 99 % of 5 ticks per wall
+second after its warm-up ticks, `steps_per_s`). The baseline row is the bare sim stepping the same world in-process (no Zenoh, no
 vessel processes), measured in the same run, so the overhead of the distributed twin is a ratio.
 Memory per process kind (perception, policy, sim, router, shore, supervisor): the largest peak
 RSS (the kernel's high-water mark, VmHWM) of any process of that kind; the vessel targets are
@@ -47,6 +49,8 @@ from tests.net import free_tcp_port  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 REALTIME_TICK_MS = 200.0  # 5 steps per wall second
+REALTIME_RATE = 1e3 / REALTIME_TICK_MS
+"""Ticks per wall second a real-time run must keep (within 1 %, after its warm-up ticks)."""
 KINDS = ("perception", "policy", "sim", "router", "shore", "supervisor")
 RSS_TARGET_MB = {"perception": 200.0, "policy": 150.0}
 """Per-process peak RSS the lean vessel processes must stay under (issue 16)."""
@@ -282,18 +286,21 @@ def realtime_row(n_usv: int, seconds: float, bundle: str, out: Path, probe: Spee
     all_on_time = (src == "policy").all(axis=1) if src.size else np.zeros(0, bool)
     on_time = float((src == "policy").mean()) if src.size else float("nan")
     p99 = float(np.nanpercentile(last, 99)) if np.isfinite(last).any() else float("nan")
+    wall = np.array([a["wall_s"] for a in applied])
+    steps_per_s = float((len(wall) - 1) / (wall[-1] - wall[0])) if len(wall) > 1 and wall[-1] > wall[0] else float("nan")
     return {
         "n_usv": n_usv,
         "mode": "realtime",
         "seconds": seconds,
         "ticks": len(applied),
         "schedule_slips": sum(slips.values()),  # ticks the sim started late and re-anchored (real time not held there)
+        "steps_per_s": steps_per_s,  # ticks per wall second after the warm-up ticks (the sim's wall clock): 5 when real time holds
         "tick_p50_ms": float(np.nanpercentile(last, 50)) if np.isfinite(last).any() else float("nan"),
         "tick_p99_ms": p99,
         "tick_max_ms": float(np.nanmax(last)) if np.isfinite(last).any() else float("nan"),
         "ticks_all_on_time": float(all_on_time.mean()) if all_on_time.size else float("nan"),
         "on_time_share": on_time,
-        "holds_realtime": bool(p99 <= REALTIME_TICK_MS and on_time >= 0.99),
+        "holds_realtime": bool(p99 <= REALTIME_TICK_MS and on_time >= 0.99 and not steps_per_s < REALTIME_RATE * 0.99),
         "peak_rss_by_kind": kinds.by_kind(),
         "cores_used_by_kind": kinds.cpu_by_kind(wall),
         "load_avg_1m_before_after": [round(load_before[0], 2), round(os.getloadavg()[0], 2)],
@@ -518,12 +525,12 @@ def main() -> int:
                 rt.append({**realtime_row(n, args.realtime_s, args.bundle, out, probe), "repeat": repeat})
         print(f"\nreal time, {args.realtime_s:.0f} s per size (first {REALTIME_WARMUP_TICKS} ticks left out): first sensor sample out -> last on-time action")
         print(f"{'usv':>4} {'run':>4} {'ticks':>6} {'slips':>6} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'on time':>8} {'all on time':>12} {'holds':>6} "
-              f"{'probe ms':>9} {'load 1m':>12}")  # fmt: skip
+              f"{'probe ms':>9} {'steps/s':>8} {'load 1m':>12}")  # fmt: skip
         for r in rt:
             before, after = r["load_avg_1m_before_after"]
             print(f"{r['n_usv']:>4} {r['repeat']:>4} {r['ticks']:>6} {r['schedule_slips']:>6} {r['tick_p50_ms']:>7.1f} {r['tick_p99_ms']:>7.1f} {r['tick_max_ms']:>7.1f} "
                   f"{r['on_time_share']:>8.1%} {r['ticks_all_on_time']:>12.1%} {str(r['holds_realtime']):>6} {r['probe_perception_ms']:>9.2f} "
-                  f"{f'{before:.1f} -> {after:.1f}':>12}")  # fmt: skip
+                  f"{r.get('steps_per_s', float('nan')):>8.3f} {f'{before:.1f} -> {after:.1f}':>12}")  # fmt: skip
         print("cores used per process kind (all its processes, whole run incl. start-up): " + "; ".join(
             f"{r['n_usv']} vessels: " + ", ".join(f"{k} {v:.2f}" for k, v in r["cores_used_by_kind"].items()) for r in rt))
         print("probe ms: one vessel's perception step alone on one thread just before the row (this machine's speed then)")

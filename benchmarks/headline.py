@@ -19,7 +19,7 @@ RESULTS = ROOT / "benchmarks" / "results"
 README = ROOT / "README.md"
 BEGIN, END = "<!-- headline:begin -->", "<!-- headline:end -->"
 EVAL_ORDER = (
-    "ggt-qmix-complex", "ggt-qmix-complex-deployed", "transformer-qmix-complex", "mlp-qmix-complex",
+    "ggt-qmix-complex", "ggt-qmix-complex-deployed", "ggt-qmix-complex-v3-deployed", "transformer-qmix-complex", "mlp-qmix-complex",
     "baseline-frontier", "baseline-frontier-deployed", "baseline-frontier-deployed-truth", "baseline-frontier-deployed-error",
     "baseline-boustrophedon", "ggt-qmix-complex-n6-deployed", "baseline-frontier-n6-deployed",
 )
