@@ -129,10 +129,15 @@ def run_child(root: Path, kind: str, args: dict, timeout_s: float = 1800) -> dic
 
 
 def extract_today(tmp: Path, rev: str) -> tuple[Path, str]:
-    """`git archive REV services protocol` into tmp/today; (folder, short commit)."""
+    """`git archive REV services protocol` (and REV's perception-error models: the loop's fast lane reads the
+    error model in the format of its own code) into tmp/today; (folder, short commit)."""
     old = tmp / "today"
     old.mkdir()
-    archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "services", "protocol"], capture_output=True, check=True)
+    paths = ["services", "protocol"]
+    listed = subprocess.run(["git", "-C", str(ROOT), "ls-tree", "-d", "--name-only", rev, "models/perception_error"], capture_output=True, text=True)
+    if listed.stdout.strip():
+        paths.append("models/perception_error")
+    archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev, *paths], capture_output=True, check=True)
     subprocess.run(["tar", "-x", "-C", str(old)], input=archive.stdout, check=True)
     commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", rev], capture_output=True, text=True, check=True).stdout.strip()
     return old, commit
@@ -204,7 +209,7 @@ def bench_learner(old: Path, data: Path, frames: dict, agents: list[str], update
 def bench_loop(old: Path, tmp: Path, quick: bool) -> dict:
     n_envs, episode_steps, upc = (16, 60, 2) if quick else (32, 150, 2)
     base = [
-        'task.scenario="complex"', 'task.lane="fast"', f'task.error_model="{ERROR_MODEL}"', f"task.n_envs={n_envs}", "task.shards=false",
+        'task.scenario="complex"', 'task.lane="fast"', f"task.n_envs={n_envs}", "task.shards=false",
         f'task.overrides={{"episode_steps": {episode_steps}}}', f"experiment.budget_steps={n_envs * episode_steps}",
         "experiment.eval_episodes=0", "experiment.checkpoint_every=100000000", f"algorithm.updates_per_collect={upc}",
         f"algorithm.learning_starts={n_envs * 20}", 'model.agent="ggt"',
@@ -212,6 +217,8 @@ def bench_loop(old: Path, tmp: Path, quick: bool) -> dict:
     variants = [("today, one process", old, base), ("new, one process", ROOT, base), ("new, learner process", ROOT, [*base, "experiment.learner_process=true"])]
     out = {"n_envs": n_envs, "episode_steps": episode_steps, "updates_per_collect": upc, "overrides": base, "runs": {}}
     for name, root, overrides in variants:
+        model = root / "models" / "perception_error" / "complex.json"
+        overrides = [f'task.error_model="{model if model.exists() else ERROR_MODEL}"', *overrides]
         la = loadavg()
         r = run_child(root, "loop", {"overrides": overrides, "out": str(tmp / name.replace(" ", "_").replace(",", ""))})
         r["loadavg_1min"] = la

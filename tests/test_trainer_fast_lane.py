@@ -155,6 +155,26 @@ def test_the_demonstrator_labels_the_frames_the_agent_acts_in(encoders, model_fi
         Trainer(tiny(model_file, "task.expert_labels=true"), tmp_path / "none", encoders=encoders)
 
 
+def test_label_fleets_of_other_sizes_are_labelled_by_the_demonstrator_and_taught(encoders, model_file, tmp_path):
+    extra = ('task.demo_policy="frontier"', "task.demo_steps=12", "task.label_fleets=[2, 3]", "task.label_envs=2", "algorithm.label_batch=16")
+    t = Trainer(tiny(model_file, *extra), tmp_path / "run", encoders=encoders)
+    assert [(f.n_usv, f.collector.n_agents, f.collector.n_envs) for f in t.label_fleets] == [(2, 2, 2), (3, 3, 2)]
+    t.train(stop_after_rounds=2)  # a demo round (the planner acts) and an agent round (it labels)
+    per_round = 6 * 2 * (2 + 3)  # steps × worlds × vessels of both label fleets
+    assert len(t.labels) == 2 * per_round
+    assert [f.env_steps for f in t.label_fleets] == [24, 24] and t.env_steps == 24  # counted apart from the budget
+    labels = t.labels.cols["expert"][: len(t.labels), 0]
+    assert (labels < 9).all() and len(np.unique(labels)) > 1
+    assert all(len(f.episodes) == 4 for f in t.label_fleets)
+    rows = t.summary()["label_fleets"]
+    assert [r["n_usv"] for r in rows] == [2, 3] and all(r["coverage_last5"] > 0 for r in rows)
+    for bad in ("task.label_fleets=[4]", "task.label_fleets=[2, 2]"):  # the scenario's own size; twice the same
+        with pytest.raises(ValueError, match="distinct fleet sizes"):
+            Trainer(tiny(model_file, 'task.demo_policy="frontier"', bad), tmp_path / "bad", encoders=encoders)
+    with pytest.raises(ValueError, match="needs a demonstrator"):
+        Trainer(tiny(model_file, "task.label_fleets=[2]"), tmp_path / "none", encoders=encoders)
+
+
 def test_fast_lane_run_with_a_learner_process_makes_every_update_and_ends_with_its_weights(encoders, model_file, tmp_path):
     a = Trainer(tiny(model_file), tmp_path / "a", encoders=encoders)
     a.train()

@@ -184,6 +184,30 @@ def test_expert_labels_teach_the_agents_own_rows_and_leave_demo_and_unlabelled_r
     assert Learner(AlgorithmConfig(mixer="qmix"), "mlp", AGENT_CFG, N, S).update(cols, w)["expert_loss"] == 0.0  # λ = 0: off
 
 
+def test_label_frames_of_another_fleet_size_teach_the_agent_and_weigh_nothing_when_off():
+    from services.mixer_trainer.replay import LabelBuffer
+
+    torch.manual_seed(0)
+    learner = Learner(AlgorithmConfig(mixer="qmix", lr=3e-3, demo_weight=0.0, label_weight=1.0), "mlp", AGENT_CFG, N, S)
+    cols, w = sample_cols(b=5, seed=12), np.ones(5, np.float32)
+    other = sample_cols(b=4, seed=13)  # frames of a fleet of N = 3 go in as 12 single frames
+    buf = LabelBuffer(TransitionShape(n_agents=N, feature_dim=8, state_dim=S, crop_size=4), capacity=64)
+    wanted = ((other["actions"].astype(int) + 2) % 9).astype(np.uint8)
+    wanted[3, 0] = 255  # NO_EXPERT: left out
+    assert buf.add(other, np.ones(4, bool), wanted) == 11 and len(buf) == 11
+    labels = {k: v[:11] for k, v in buf.cols.items()}  # every frame once, in order
+    assert labels["features"].shape == (11, 1, 8)
+    assert learner.update(cols, w, labels)["label_loss"] > 0
+    for _ in range(150):
+        out = learner.update(cols, w, labels)
+    with torch.no_grad():
+        greedy = learner.agent(agent_batch(labels)).argmax(-1).numpy()
+    assert (greedy == labels["expert"][:, 0]).all() and out["label_loss"] < 0.1
+    off = Learner(AlgorithmConfig(mixer="qmix", label_weight=0.0), "mlp", AGENT_CFG, N, S)
+    assert off.update(cols, w, labels)["label_loss"] == 0.0
+    assert buf.sample(5, np.random.default_rng(0))["kinematics"].shape[:2] == (5, 1)
+
+
 def test_shield_veto_term_pushes_a_vetoed_action_below_the_one_the_shield_took():
     from services.mixer_trainer.learner import shield_veto_loss
 

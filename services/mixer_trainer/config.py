@@ -75,6 +75,13 @@ class AlgorithmConfig:
     """With `task.expert_labels`: λ of the imitation term (`demo_loss`, as on demo rows) on the agent's own rows towards the action the
     demonstrator would have taken in that frame (DAgger, Ross et al. 2011: the expert labels the states the learner
     visits, not only its own); 0 turns it off."""
+    label_weight: float = 1.0
+    """With `task.label_fleets`: λ of the imitation term (`demo_loss`) on a `label_batch` of frames from the label
+    fleets, each towards the demonstrator's action; 0 turns it off."""
+    label_batch: int = 128
+    """Vessel frames from the label buffer per update (a replay batch of 32 complex transitions holds 256)."""
+    label_capacity: int = 200_000
+    """Vessel frames the label buffer holds (~3 kB each in RAM); the oldest are overwritten."""
     veto_weight: float = 1.0
     """With `task.shield`: λ of the veto term, mean over the agents whose chosen action the shield replaced of
     max(0, Q_i(o, a_chosen) − Q_i(o, a_taken) + veto_margin): the replay holds only actions the shield let
@@ -109,6 +116,13 @@ class TaskConfig:
     expert_labels: bool = False
     """The demonstrator (`demo_policy`) also labels every frame the agent acts in after the demonstrations: the replay's
     `expert` column, for `algorithm.expert_weight`."""
+    label_fleets: list[int] = field(default_factory=list)
+    """Fleet sizes (e.g. `[4, 6]`) the agent also acts in, beside the scenario's own, in `label_envs` worlds each, stepped
+    with every collection step: the demonstrator acts there during the demonstrations and labels the agent's frames
+    after (DAgger over fleet sizes; the frames go to a `replay.LabelBuffer` for `algorithm.label_weight`, not the
+    replay, whose rows have one fleet size). Needs `demo_policy`; their steps are not part of the budget."""
+    label_envs: int = 8
+    """Worlds per label fleet."""
     shield: bool = False
     """Every collected action (the agent's, ε's and the demonstrator's) passes the runtime safety shield, as a deployed
     vessel's does (`services.policy.shield.shield_batch`); the replay stores the action the vessel took."""

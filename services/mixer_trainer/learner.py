@@ -136,8 +136,11 @@ class Learner:
         self.agent.eval()
         return self.agent(batch)
 
-    def update(self, cols: dict[str, np.ndarray], weights_B: np.ndarray) -> dict[str, float | np.ndarray]:
-        """One gradient step on a replay sample; returns losses and |δ| (B,) for the priorities."""
+    def update(self, cols: dict[str, np.ndarray], weights_B: np.ndarray, labels: dict[str, np.ndarray] | None = None) -> dict[str, float | np.ndarray]:
+        """One gradient step on a replay sample; returns losses and |δ| (B,) for the priorities.
+
+        `labels`: a `replay.LabelBuffer` sample (frames of other fleet sizes with the demonstrator's action); its
+        imitation term, weighted `label_weight`, joins the step."""
         cfg = self.cfg
         self.agent.train()
         b, n = cols["actions"].shape
@@ -179,6 +182,11 @@ class Learner:
             if bool(labelled_BN.any()):
                 expert_loss = imitation_loss(q_BNA[labelled_BN], expert_BN[labelled_BN], cfg)
                 loss = loss + cfg.expert_weight * expert_loss * labelled_BN.float().mean()
+        label_loss = torch.zeros(())
+        if labels is not None and cfg.label_weight > 0:
+            q_LA = self._frames(labels).q(self.agent)
+            label_loss = imitation_loss(q_LA, torch.as_tensor(labels["expert"].reshape(-1).astype(np.int64)), cfg)
+            loss = loss + cfg.label_weight * label_loss
         veto_loss = torch.zeros(())
         proposed_BN = torch.as_tensor(proposed_of(cols).astype(np.int64))
         vetoed_BN = proposed_BN != actions_BN
@@ -194,7 +202,8 @@ class Learner:
         return {
             "td_loss": float(loss.detach()), "q_mean": float(q_mean), "grad_norm": float(grad_norm), "td_abs": td_abs.numpy(),
             "margin_loss": float(margin_loss.detach()), "demo_agreement": demo_agreement(q_BNA.detach(), actions_BN, demo_B),
-            "veto_loss": float(veto_loss.detach()), "expert_loss": float(expert_loss.detach()), "vetoed_share": float(vetoed_BN.float().mean()),
+            "veto_loss": float(veto_loss.detach()), "expert_loss": float(expert_loss.detach()),
+            "label_loss": float(label_loss.detach()), "vetoed_share": float(vetoed_BN.float().mean()),
         }
 
     @torch.no_grad()
@@ -248,8 +257,8 @@ class LearnerProcess:
         self.in_flight = 0
         self.load_state_dict(acting.state_dict())
 
-    def submit(self, idx: np.ndarray, cols: dict[str, np.ndarray], weights_B: np.ndarray) -> None:
-        self._send(("update", idx, cols, weights_B))
+    def submit(self, idx: np.ndarray, cols: dict[str, np.ndarray], weights_B: np.ndarray, labels: dict[str, np.ndarray] | None = None) -> None:
+        self._send(("update", idx, cols, weights_B, labels))
         self.in_flight += 1
 
     def results(self, wait_until: int = UPDATES_IN_FLIGHT) -> list[tuple[np.ndarray, dict]]:
@@ -314,8 +323,8 @@ def _learner_main(conn, cfg, agent_name, agent_cfg, n_agents, state_dim, torch_t
         msg = conn.recv()
         try:
             if msg[0] == "update":
-                _, idx, cols, weights = msg
-                report = learner.update(cols, weights)
+                _, idx, cols, weights, labels = msg
+                report = learner.update(cols, weights, labels)
                 ship = learner.state_dict()["agent"] if learner.updates % weights_every == 0 else None
                 conn.send(("report", idx, {**report, "updates": learner.updates}, ship))
             elif msg[0] == "get_state":

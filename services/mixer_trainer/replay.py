@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from services.mixer_trainer.transitions import (
+    FRAME_COLUMNS,
     NO_EXPERT,
     OPTIONAL_COLUMNS,
     TransitionShape,
@@ -241,3 +242,55 @@ class NStepAccumulator:
         tr["discount"] = np.float32(disc)
         tr["demo"] = np.bool_(first.get("demo", OPTIONAL_COLUMNS["demo"]))
         return tr
+
+
+class LabelBuffer:
+    """A ring of single agent frames, each with the action a demonstrator chose for it (`task.label_fleets`).
+
+    One row is one vessel's frame (the obs side of a step: `transitions.FRAME_COLUMNS` but the mixer's `state`)
+    and its label. Rows carry no team reward and no fleet: frames of fleets of any size share one ring, and the
+    learner's imitation term on them needs nothing else. Sampling is uniform; columns keep a fleet axis of
+    one (`(n, 1, ...)`), so `learner.agent_batch` reads a sample as it reads a replay batch.
+    """
+
+    FRAME_KEYS = tuple(name for name in FRAME_COLUMNS if name != "state")
+
+    def __init__(self, shape: TransitionShape, capacity: int) -> None:
+        if capacity < 1:
+            raise ValueError(f"label buffer capacity must be ≥ 1 frame, got {capacity}")
+        one = TransitionShape(1, shape.feature_dim, shape.state_dim, shape.crop_size, shape.n_tokens, shape.n_kin,
+                              shape.global_channels, shape.global_size).columns()  # fmt: skip
+        self.capacity = capacity
+        self.cols = {name: np.zeros((capacity, *one[name][0]), dtype=one[name][1]) for name in self.FRAME_KEYS}
+        self.cols["expert"] = np.zeros((capacity, 1), dtype=np.uint8)
+        self.cursor = 0
+        self.count = 0
+
+    def __len__(self) -> int:
+        return self.count
+
+    def add(self, step: dict[str, np.ndarray], live_E: np.ndarray, labels_EN: np.ndarray) -> int:
+        """The obs-side frames of the live worlds of a step (`transitions.step_columns`, (E, N, ...)), each with its
+        label; a frame labelled `NO_EXPERT` is left out. Returns the frames added."""
+        labels = np.asarray(labels_EN)[live_E].reshape(-1)
+        keep = labels != NO_EXPERT
+        m = int(keep.sum())
+        if m == 0:
+            return 0
+        if m > self.capacity:
+            raise ValueError(f"{m} frames do not fit a label buffer of {self.capacity}")
+        idx = (self.cursor + np.arange(m)) % self.capacity
+        for name in self.FRAME_KEYS:
+            col = np.asarray(step[name])[live_E]
+            self.cols[name][idx, 0] = col.reshape(-1, *col.shape[2:])[keep]
+        self.cols["expert"][idx, 0] = labels[keep]
+        self.cursor = int((self.cursor + m) % self.capacity)
+        self.count = min(self.capacity, self.count + m)
+        return m
+
+    def sample(self, n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        """n frames drawn uniformly (with replacement), columns `(n, 1, ...)`, labels in `expert`."""
+        if self.count == 0:
+            raise ValueError("cannot sample from an empty label buffer")
+        idx = rng.integers(0, self.count, n)
+        return {name: col[idx] for name, col in self.cols.items()}

@@ -18,6 +18,15 @@ are applied as the reports come back, and the acting copy takes the learner's we
 `experiment.weights_every` updates. The run is then not bit-reproducible (when weights arrive
 depends on timing); the in-process default is.
 
+Label fleets (optional, `task.label_fleets`): beside the scenario's fleet, worlds with other fleet
+sizes are stepped with every collection step, acted by the demonstrator during the demonstrations
+and by the agent (ε-greedy, shielded as the main fleet) after, and every frame is labelled with the
+demonstrator's action. The frames go to a `replay.LabelBuffer`; each update adds the imitation term
+on a sample of them (`algorithm.label_weight`). One bundle then learns how the planner divides the
+work among 4 or 6 vessels too, not only among the scenario's 8. The label fleets' steps are counted
+apart from the budget, and their state is not checkpointed (on resume they start new rounds and an
+empty buffer).
+
 `task.lane` picks the collector: `real` (sensors + perception, `collector.Collector`) or `fast`
 (no sensors, the calibrated perception-error model, `fast_collector.FastCollector`; the agent then
 reads only the state slice of the Self feature, docs/training.md "Fast lane").
@@ -43,7 +52,7 @@ import torch
 from services.mixer_trainer.collector import Collector
 from services.mixer_trainer.config import TrainConfig
 from services.mixer_trainer.learner import Learner, LearnerProcess, beta_at, epsilon_at
-from services.mixer_trainer.replay import NStepAccumulator, ReplayBuffer
+from services.mixer_trainer.replay import LabelBuffer, NStepAccumulator, ReplayBuffer
 from services.mixer_trainer.shards import read_shard, read_shards
 from services.mixer_trainer.transitions import DEMO_BUNDLE_PREFIX, ShardReport, TransitionShape, record_to_step
 from services.policy.model import AgentConfig
@@ -67,6 +76,24 @@ def fast_lane_modalities(agent: str, agent_overrides: dict) -> tuple[str, ...]:
     return ("state",)
 
 
+class LabelFleet:
+    """One fleet size of `task.label_fleets`: its collector, its own demonstrator and rounds."""
+
+    def __init__(self, n_usv: int, collector, demonstrator, seed: int) -> None:
+        self.n_usv, self.collector, self.demonstrator = n_usv, collector, demonstrator
+        self.rng = np.random.default_rng([seed, n_usv])
+        """ε-greedy draws of this fleet: the main fleet's stream stays what it is without label fleets."""
+        self.seed = seed
+        self.round = 0
+        self.in_round = False
+        self.env_steps = 0
+        self.episodes: list[dict] = []
+
+    def round_seed(self) -> int:
+        """The sim seed of this fleet's next round: apart from the main fleet's rounds (and from held-out seeds)."""
+        return round_seed(self.seed * 1_000 + self.n_usv, 1_000_000 + self.round)
+
+
 class Trainer:
     """One training run in `out_dir` (config.json, metrics.csv, tb/, shards/, checkpoint.pt)."""
 
@@ -87,26 +114,9 @@ class Trainer:
         self.scenario = make_config(cfg.task.scenario, **overrides)
         shard_dir = self.out / "shards" if cfg.task.shards else None
         agent_overrides = dict(cfg.model.agent_overrides)
-        if cfg.task.lane == "real":
-            self.collector = Collector(
-                self.scenario, cfg.task.n_envs, encoders, perception_settings, shard_dir=shard_dir,
-                shard_records=cfg.task.shard_records, bundle_tag=f"training:{self.out.name}",
-            )
-        elif cfg.task.lane == "fast":
-            from services.mixer_trainer.fast_collector import FastCollector
-            from services.perception.error_model import load_error_model
-
+        if cfg.task.lane == "fast":
             agent_overrides["modalities"] = fast_lane_modalities(cfg.model.agent, agent_overrides)
-            self.collector = FastCollector(
-                self.scenario, cfg.task.n_envs, encoders, load_error_model(cfg.task.scenario, cfg.task.error_model or None),
-                shard_dir=shard_dir, shard_records=cfg.task.shard_records, bundle_tag=f"training:{self.out.name}",
-            )
-        else:
-            raise ValueError(f"task.lane={cfg.task.lane!r} must be 'real' (sensors + perception) or 'fast' (perception-error model)")
-        if cfg.task.shield:
-            from services.policy.shield import ShieldConfig
-
-            self.collector.shield = ShieldConfig.from_scenario(self.scenario)  # the scenario's, as `python -m services.policy` builds it
+        self.collector = self._collector(self.scenario, cfg.task.n_envs, encoders, perception_settings, shard_dir)
         spec = self.collector.feature_spec
         crop = self.collector.crop_cells
         self.agent_cfg = AgentConfig(feature_dims=dict(spec.dims), feature_spec=spec.id, crop_size=crop, **agent_overrides)
@@ -134,6 +144,10 @@ class Trainer:
             if self.demonstrator is None:
                 raise ValueError("task.expert_labels needs a demonstrator to label the agent's frames: set task.demo_policy")
             self.collector.expert = self.demonstrator
+        self.label_fleets: list[LabelFleet] = []
+        self.labels: LabelBuffer | None = None
+        if cfg.task.label_fleets:
+            self._make_label_fleets(encoders, perception_settings)
         self.history: list[float] = []
         self.agreement: list[float] = []
         self.episodes: list[dict] = []
@@ -144,6 +158,75 @@ class Trainer:
         """The best-scoring evaluation's agent weights (CPU copies) and its row of `selections`."""
         self._last_select = 0
         cfg.save(self.out / "config.json")
+
+    def _collector(self, scenario, n_envs: int, encoders, perception_settings, shard_dir) -> Collector:
+        """The lane's collector for `scenario` (`task.lane`), with the runtime shield when `task.shield`."""
+        task = self.cfg.task
+        if task.lane == "real":
+            collector = Collector(
+                scenario, n_envs, encoders, perception_settings, shard_dir=shard_dir,
+                shard_records=task.shard_records, bundle_tag=f"training:{self.out.name}",
+            )
+        elif task.lane == "fast":
+            from services.mixer_trainer.fast_collector import FastCollector
+            from services.perception.error_model import load_error_model
+
+            collector = FastCollector(
+                scenario, n_envs, encoders, load_error_model(task.scenario, task.error_model or None),
+                shard_dir=shard_dir, shard_records=task.shard_records, bundle_tag=f"training:{self.out.name}",
+            )
+        else:
+            raise ValueError(f"task.lane={task.lane!r} must be 'real' (sensors + perception) or 'fast' (perception-error model)")
+        if task.shield:
+            from services.policy.shield import ShieldConfig
+
+            collector.shield = ShieldConfig.from_scenario(scenario)  # the scenario's, as `python -m services.policy` builds it
+        return collector
+
+    def _make_label_fleets(self, encoders, perception_settings) -> None:
+        from services.policy.baselines import make_policy
+        from services.sim.config import make_config, parse_overrides
+
+        task, alg = self.cfg.task, self.cfg.algorithm
+        if self.demonstrator is None:
+            raise ValueError("task.label_fleets needs a demonstrator to act and label in the other fleets: set task.demo_policy")
+        sizes = [int(n) for n in task.label_fleets]
+        if len(set(sizes)) != len(sizes) or min(sizes) < 1 or self.scenario.n_usv in sizes:
+            raise ValueError(f"task.label_fleets={task.label_fleets} must be distinct fleet sizes ≥ 1 other than the scenario's {self.scenario.n_usv}")
+        overrides = parse_overrides([f"{k}={v}" for k, v in task.overrides.items()])
+        for n in sizes:
+            scenario = make_config(task.scenario, **{**overrides, "n_usv": n})
+            collector = self._collector(scenario, task.label_envs, encoders, perception_settings, None)
+            collector.trim_tokens = self.collector.trim_tokens
+            demonstrator = make_policy(task.demo_policy, scenario, batch=task.label_envs, seed=self.cfg.experiment.seed)
+            collector.expert = demonstrator
+            self.label_fleets.append(LabelFleet(n, collector, demonstrator, self.cfg.experiment.seed))
+        self.labels = LabelBuffer(self.shape, alg.label_capacity)
+
+    def _step_label_fleets(self, eps: float) -> None:
+        """One collection step of every label fleet; their labelled frames into the label buffer."""
+        for fleet in self.label_fleets:
+            c = fleet.collector
+            if not fleet.in_round:
+                c.begin(fleet.round_seed())
+                fleet.demonstrator.reset()
+                fleet.in_round = True
+            if self.round_is_demo:
+                out = c.step(None, 0.0, fleet.rng, actions_EN=c.demo_actions(fleet.demonstrator))
+                labels = out.transitions["proposed"]  # what the planner chose, before the shield
+            else:
+                out = c.step(self.learner.act_q, eps, fleet.rng)
+                labels = out.transitions["expert"]
+            self.labels.add(out.transitions, out.live_E, labels)
+            fleet.env_steps += int(out.live_E.sum())
+            for ep in out.finished:
+                fleet.episodes.append({**ep, "env_steps": self.env_steps, "demo": self.round_is_demo})
+                if self.logger is not None:
+                    self.logger.scalar(f"label_fleets/n{fleet.n_usv}/coverage", ep["coverage_rate"], self.env_steps)
+                    self.logger.scalar(f"label_fleets/n{fleet.n_usv}/collisions", ep["collisions"], self.env_steps)
+            if out.all_done:
+                fleet.in_round = False
+                fleet.round += 1
 
     # ------------------------------------------------------------------ the loop
     def train(self, stop_after_rounds: int | None = None, progress=None, stop_when=None) -> None:
@@ -182,6 +265,8 @@ class Trainer:
             else:
                 eps = epsilon_at(self.env_steps - demo_steps, ex.budget_steps - demo_steps, alg)
                 out = self.collector.step(self.learner.act_q, eps, self.rng)
+            if self.label_fleets:
+                self._step_label_fleets(eps)
             n_new = int(out.live_E.sum())
             self.replay.add(self.nstep.push(out.transitions, out.live_E))
             self.env_steps += n_new
@@ -274,10 +359,13 @@ class Trainer:
         alg = self.cfg.algorithm
         beta = beta_at(self.env_steps, self.cfg.experiment.budget_steps, alg)
         idx, cols, weights = self.replay.sample(alg.batch_size, beta, self.rng)
+        labels = None
+        if self.labels is not None and len(self.labels):
+            labels = self.labels.sample(alg.label_batch, self.label_fleets[0].rng)
         if self.remote is None:
-            self._learned(idx, self.learner.update(cols, weights))
+            self._learned(idx, self.learner.update(cols, weights, labels))
             return
-        self.remote.submit(idx, cols, weights)
+        self.remote.submit(idx, cols, weights, labels)
         for done_idx, out in self.remote.results():
             self._learned(done_idx, out)
 
@@ -297,6 +385,8 @@ class Trainer:
             self.logger.scalar("losses/grad_norm", out["grad_norm"], self.env_steps)
             if self.cfg.task.expert_labels and "expert_loss" in out:
                 self.logger.scalar("losses/expert_loss", out["expert_loss"], self.env_steps)
+            if self.labels is not None and "label_loss" in out:
+                self.logger.scalar("losses/label_loss", out["label_loss"], self.env_steps)
             if self.cfg.task.shield and "veto_loss" in out:
                 self.logger.scalar("losses/veto_loss", out["veto_loss"], self.env_steps)
                 self.logger.scalar("charts/vetoed_share", out["vetoed_share"], self.env_steps)
@@ -437,6 +527,11 @@ class Trainer:
             "wall_s": round(self.wall_s, 1),
             "config": self.cfg.to_dict(),
             "selections": list(self.selections),
+            "label_fleets": [
+                {"n_usv": f.n_usv, "env_steps": f.env_steps, "episodes": len(f.episodes),
+                 "coverage_last5": float(np.mean([e["coverage_rate"] for e in f.episodes[-5:]])) if f.episodes else None}
+                for f in self.label_fleets
+            ],  # fmt: skip
             "published": "last network" if self.best_snapshot is None else {"best validation snapshot": self.best_snapshot["row"]},
         }
 
