@@ -60,7 +60,7 @@ def global_block_cells(rows: int, cols: int, size: int = GLOBAL_SIZE) -> int:
 
 
 ROW_SUM_MIN_GRIDS = 16
-"""`global_views` sums rows one call per row from this many grids on (the fast lane's B·N); below, NumPy's cumsum is cheaper."""
+"""`global_views` takes the corners' sums as matrix products from this many grids on (the fast lane's B·N); below, NumPy's cumsum is cheaper."""
 
 
 class RegionSums:
@@ -107,39 +107,34 @@ def global_views(
     edges = np.arange(size + 1) * k
     re = np.clip(r0[:, None] + edges[None], 0, H)  # (B, G+1)
     ce = np.clip(c0[:, None] + edges[None], 0, W)
-    # The summed-area table of the uncovered cells (.cumsum(1).cumsum(2) in float32), only where it is read: sum
-    # down the rows, take each grid's G+1 row edges, then sum along those rows alone (the same sequential float32
-    # sums, bit for bit). For many grids (the fast lane's B·N) one (B, W) add per row beats NumPy's cumsum along
-    # the middle axis, and one add per column beats it along the last (short rows); for one grid (a vessel's
-    # perception) the per-row calls cost more than they save.
-    rows = np.zeros((B, H + 1, W + 1), np.float32)
-    u = rows[:, 1:, 1:]
-    np.subtract(np.float32(1.0), np.clip(g, np.float32(0.0), np.float32(1.0)), out=u)
-    many = B >= ROW_SUM_MIN_GRIDS
-    if many:
-        for r in range(1, H):
-            np.add(u[:, r], u[:, r - 1], out=u[:, r])
-    else:
-        np.cumsum(u, axis=1, out=u)
-    b = np.arange(B)[:, None]
-    sat = rows[b, re]  # (B, G+1, W+1): the row edges' partial sums
-    if many:
-        for c in range(2, W + 1):
-            np.add(sat[:, :, c], sat[:, :, c - 1], out=sat[:, :, c])
-    else:
-        np.cumsum(sat, axis=2, out=sat)
-    at_ce = np.broadcast_to(ce[:, None, :], (B, size + 1, size + 1))
-    corner = np.take_along_axis(sat, at_ce, 2).astype(np.float64)  # (B, G+1, G+1)
     out = np.empty((B, GLOBAL_CHANNELS, size, size), np.float32)
-    out[:, 0] = corner[:, 1:, 1:] - corner[:, :-1, 1:] - corner[:, 1:, :-1] + corner[:, :-1, :-1]
-    out[:, 1] = (re[:, 1:] - re[:, :-1])[:, :, None] * (ce[:, 1:] - ce[:, :-1])[:, None, :]
+    out[:, 1] = (re[:, 1:] - re[:, :-1])[:, :, None] * (ce[:, 1:] - ce[:, :-1])[:, None, :]  # the block's cells in the harbour
+    if B >= ROW_SUM_MIN_GRIDS:
+        # Many grids (the fast lane's B·N): the covered cells' prefix sums at the block corners alone, as two batched
+        # products with 0/1 matrices ([r < re] · grid · [c < ce]), instead of summing every grid whole. Exact for a belief
+        # of 0 / 1 cells (integer sums in float32), as every belief here is; uncovered = the block's cells less the covered.
+        gc = g if g.size and 0.0 <= g.min() and g.max() <= 1.0 else np.clip(g, np.float32(0.0), np.float32(1.0))
+        rows_m = (np.arange(H)[None, None, :] < re[:, :, None]).astype(np.float32)  # (B, G+1, H)
+        cols_m = (np.arange(W)[None, :, None] < ce[:, None, :]).astype(np.float32)  # (B, W, G+1)
+        cov = np.matmul(np.matmul(rows_m, gc), cols_m)  # (B, G+1, G+1)
+        out[:, 0] = out[:, 1] - (cov[:, 1:, 1:] - cov[:, :-1, 1:] - cov[:, 1:, :-1] + cov[:, :-1, :-1])
+    else:
+        # One grid (a vessel's perception): the summed-area table of the uncovered cells, only where it is read.
+        rows = np.zeros((B, H + 1, W + 1), np.float32)
+        np.cumsum(np.float32(1.0) - np.clip(g, np.float32(0.0), np.float32(1.0)), axis=1, out=rows[:, 1:, 1:])
+        sat = rows[np.arange(B)[:, None], re]  # (B, G+1, W+1): the row edges' partial sums
+        np.cumsum(sat, axis=2, out=sat)
+        corner = np.take_along_axis(sat, np.broadcast_to(ce[:, None, :], (B, size + 1, size + 1)), 2).astype(np.float64)
+        out[:, 0] = corner[:, 1:, 1:] - corner[:, :-1, 1:] - corner[:, 1:, :-1] + corner[:, :-1, :-1]
     if region_BHW is None:
         out[:, 2] = 0.0
     else:
         sums = region_BHW if isinstance(region_BHW, RegionSums) else RegionSums(np.asarray(region_BHW, bool).reshape(B, H, W))
         if sums.shape != (H, W) or len(sums.index) != B:
             raise ValueError(f"regions of {len(sums.index)} grids of {sums.shape} for {B} grids of {(H, W)}")
-        rc = np.take_along_axis(sums.table[sums.index[:, None], re], at_ce, 2)  # (B, G+1, G+1) integer counts
+        flat = sums.table.reshape(-1)  # the corners' counts read straight from each grid's table
+        at = (sums.index[:, None, None] * (H + 1) + re[:, :, None]) * (W + 1) + ce[:, None, :]
+        rc = flat[at]  # (B, G+1, G+1) integer counts
         out[:, 2] = rc[:, 1:, 1:] - rc[:, :-1, 1:] - rc[:, 1:, :-1] + rc[:, :-1, :-1]
     out /= np.float32(k * k)
     out[~ok] = 0.0

@@ -150,7 +150,12 @@ def relative_position_encoding(pos_BT2: torch.Tensor, dim: int, scale_m: float) 
 
 
 class GatedBlock(nn.Module):
-    """Pre-norm Transformer block whose self-attention takes an additive (0 / -inf) mask."""
+    """Pre-norm Transformer block whose self-attention takes an additive (0 / -inf) mask.
+
+    The mask is (B, T, T), one per frame, shared by the heads. Without attention weights the block runs its
+    `nn.MultiheadAttention`'s own parameters through one fused QKV projection and `scaled_dot_product_attention`
+    with the mask broadcast over the heads (the module's own call wants it copied per head, (B·heads, T, T)); with
+    weights (`need_weights`, the explainer) it calls the module. Both compute the same attention."""
 
     def __init__(self, d: int, heads: int, ff: int) -> None:
         super().__init__()
@@ -159,19 +164,43 @@ class GatedBlock(nn.Module):
         self.norm2 = nn.LayerNorm(d)
         self.ff = nn.Sequential(nn.Linear(d, ff), nn.ReLU(), nn.Linear(ff, d))
 
-    def forward(self, x_BTD: torch.Tensor, mask_HBTT: torch.Tensor, need_weights: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def forward(self, x_BTD: torch.Tensor, mask_BTT: torch.Tensor, need_weights: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
         h = self.norm1(x_BTD)
-        a, w = self.attn(h, h, h, attn_mask=mask_HBTT, need_weights=need_weights, average_attn_weights=False)
+        if need_weights:
+            heads = self.attn.num_heads
+            a, w = self.attn(h, h, h, attn_mask=mask_BTT.repeat_interleave(heads, dim=0), need_weights=True, average_attn_weights=False)
+        else:
+            a, w = self._attend_masked(h, h, mask_BTT), None
         x = x_BTD + a
         return x + self.ff(self.norm2(x)), w
 
-    def self_only(self, x_BTD: torch.Tensor, mask_HBTT: torch.Tensor) -> torch.Tensor:
+    def self_only(self, x_BTD: torch.Tensor, mask_BTT: torch.Tensor) -> torch.Tensor:
         """The block's output for the Self token alone (B, 1, D): its row of `forward`, for a last block whose
         other tokens nobody reads (the Q-head reads Self), without their queries and feed-forward."""
         h = self.norm1(x_BTD)
-        a, _ = self.attn(h[:, :1], h, h, attn_mask=mask_HBTT[:, :1], need_weights=False)
-        x = x_BTD[:, :1] + a
+        x = x_BTD[:, :1] + self._attend_masked(h[:, :1], h, mask_BTT[:, :1])
         return x + self.ff(self.norm2(x))
+
+    def _attend_masked(self, q_BQD: torch.Tensor, kv_BTD: torch.Tensor, mask_BQT: torch.Tensor) -> torch.Tensor:
+        """Multi-head attention of the queries over the tokens with the module's weights; mask (B, Q, T) for every head."""
+        attn = self.attn
+        b, nq, d = q_BQD.shape
+        heads = attn.num_heads
+        if q_BQD is kv_BTD:
+            q, k, v = F.linear(kv_BTD, attn.in_proj_weight, attn.in_proj_bias).chunk(3, dim=-1)
+        else:
+            w_q, w_kv = attn.in_proj_weight.split([d, 2 * d])
+            b_q, b_kv = attn.in_proj_bias.split([d, 2 * d])
+            q = F.linear(q_BQD, w_q, b_q)
+            k, v = F.linear(kv_BTD, w_kv, b_kv).chunk(2, dim=-1)
+        o = F.scaled_dot_product_attention(_split_heads(q, heads), _split_heads(k, heads), _split_heads(v, heads), attn_mask=mask_BQT.unsqueeze(1))
+        return attn.out_proj(o.transpose(1, 2).reshape(b, nq, d))
+
+
+def _split_heads(x_BTD: torch.Tensor, heads: int) -> torch.Tensor:
+    """(B, T, D) → (B, heads, T, D / heads)."""
+    b, t, d = x_BTD.shape
+    return x_BTD.reshape(b, t, heads, d // heads).transpose(1, 2)
 
 
 class TokenEmbedding(nn.Module):
@@ -284,7 +313,7 @@ class AttentionAgent(nn.Module):
 
     def _run(self, batch: dict[str, torch.Tensor], need_weights: bool) -> tuple[torch.Tensor, list[torch.Tensor]]:
         x = self.embed(batch)
-        mask = self.mask(batch).repeat_interleave(self.cfg.n_heads, dim=0)
+        mask = self.mask(batch)  # (B, T, T): every head reads the same one
         weights = []
         for i, block in enumerate(self.blocks):
             if i == len(self.blocks) - 1 and not need_weights:
