@@ -168,6 +168,10 @@ def test_label_fleets_of_other_sizes_are_labelled_by_the_demonstrator_and_taught
     assert all(len(f.episodes) == 4 for f in t.label_fleets)
     rows = t.summary()["label_fleets"]
     assert [r["n_usv"] for r in rows] == [2, 3] and all(r["coverage_last5"] > 0 for r in rows)
+    remote = Trainer(tiny(model_file, *extra, "experiment.learner_process=true"), tmp_path / "remote", encoders=encoders)
+    remote.train(stop_after_rounds=2)  # the label frames cross the pipe prepared, as the replay's do
+    assert len(remote.labels) == len(t.labels) and remote.learner.updates == t.learner.updates
+    assert remote.history[0] == t.history[0] and np.isfinite(remote.history).all()
     for bad in ("task.label_fleets=[4]", "task.label_fleets=[2, 2]"):  # the scenario's own size; twice the same
         with pytest.raises(ValueError, match="distinct fleet sizes"):
             Trainer(tiny(model_file, 'task.demo_policy="frontier"', bad), tmp_path / "bad", encoders=encoders)

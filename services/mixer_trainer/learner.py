@@ -35,11 +35,13 @@ from torch.nn import functional as F
 
 from services.mixer_trainer.config import AlgorithmConfig
 from services.mixer_trainer.mixers import build_mixer
-from services.mixer_trainer.transitions import NEXT, NO_EXPERT, OPTIONAL_COLUMNS, expert_of, proposed_of
-from services.policy.model import AgentConfig, AttentionAgent, batch_from_arrays, build_agent
+from services.mixer_trainer.transitions import FRAME_COLUMNS, NEXT, NO_EXPERT, OPTIONAL_COLUMNS, expert_of, proposed_of
+from services.policy.model import ATTENTION_MASK, AgentConfig, AttentionAgent, batch_from_arrays, build_agent
 
 QFunction = Callable[[dict[str, torch.Tensor]], torch.Tensor]
 """Agent input dict of M frames → Q-values (M, 9)."""
+FRAME_KEYS = frozenset(name for name in FRAME_COLUMNS if name != "state") | {NEXT + name for name in FRAME_COLUMNS if name != "state"}
+"""A replay batch's columns the agent reads (`prepare` turns them into token groups); the rest go to the update itself."""
 TOKEN_BUCKETS: tuple[int, ...] = (4, 6, 8, 16)
 """Token counts a batch is cut to (a frame goes to the smallest that holds its last valid token): complex frames
 carry ~3 valid tokens of 16 and an attention layer's cost grows with the tokens, while each group is one more
@@ -72,6 +74,45 @@ class TokenGroups:
     def q(self, q_fn: QFunction) -> torch.Tensor:
         """Q (M, 9) of the M frames, in their order (differentiable)."""
         return torch.cat([q_fn(b) for b in self.batches]).index_select(0, self.order_M)
+
+    def to_arrays(self) -> tuple[list[dict[str, np.ndarray]], np.ndarray]:
+        """The groups as NumPy arrays, to cross a pipe as plain buffers (`from_arrays` on the other side)."""
+        return [{k: v.numpy() for k, v in b.items()} for b in self.batches], self.order_M.numpy()
+
+    @classmethod
+    def from_arrays(cls, packed: tuple[list[dict[str, np.ndarray]], np.ndarray]) -> TokenGroups:
+        batches, order = packed
+        return cls([{k: torch.from_numpy(v) for k, v in b.items()} for b in batches], torch.from_numpy(order))
+
+    def share_masks(self, agent: AttentionAgent) -> TokenGroups:
+        """Build each group's attention mask once (`model.ATTENTION_MASK`), for every network of `agent`'s variant that
+        reads these frames after (the TRG has no weights: the online and target networks build the same one)."""
+        with torch.no_grad():
+            for b in self.batches:
+                b[ATTENTION_MASK] = agent.mask(b)
+        return self
+
+
+@dataclass
+class PreparedFrames:
+    """One update's frames, ready for the networks (`Learner.prepare`): the sample's both sides and the label frames."""
+
+    obs: TokenGroups
+    nxt: TokenGroups
+    labels: TokenGroups | None = None
+    label_actions: torch.Tensor | None = None
+    """(L,) the demonstrator's action for each label frame."""
+
+    def to_arrays(self) -> tuple:
+        """For a pipe: plain NumPy buffers (`from_arrays`)."""
+        return (self.obs.to_arrays(), self.nxt.to_arrays(), None if self.labels is None else self.labels.to_arrays(),
+                None if self.label_actions is None else self.label_actions.numpy())  # fmt: skip
+
+    @classmethod
+    def from_arrays(cls, packed: tuple) -> PreparedFrames:
+        obs, nxt, labels, actions = packed
+        return cls(TokenGroups.from_arrays(obs), TokenGroups.from_arrays(nxt), None if labels is None else TokenGroups.from_arrays(labels),
+                   None if actions is None else torch.from_numpy(actions))  # fmt: skip
 
 
 def group_by_tokens(batch: dict[str, torch.Tensor], buckets: tuple[int, ...] = TOKEN_BUCKETS) -> TokenGroups:
@@ -112,7 +153,7 @@ class Learner:
         self.target_mixer = copy.deepcopy(self.mixer)
         for p in self._target_params():
             p.requires_grad_(False)
-        self.optimizer = torch.optim.Adam(self._online_params(), lr=cfg.lr, eps=cfg.adam_eps)
+        self.optimizer = torch.optim.Adam(self._online_params(), lr=cfg.lr, eps=cfg.adam_eps, fused=True)  # one kernel for all parameters
         self.updates = 0
         self.trim_tokens = isinstance(self.agent, AttentionAgent)
         """Run frames cut to their tokens (`group_by_tokens`): exact for the attention agents only."""
@@ -136,15 +177,33 @@ class Learner:
         self.agent.eval()
         return self.agent(batch)
 
-    def update(self, cols: dict[str, np.ndarray], weights_B: np.ndarray, labels: dict[str, np.ndarray] | None = None) -> dict[str, float | np.ndarray]:
+    def prepare(self, cols: dict[str, np.ndarray], labels: dict[str, np.ndarray] | None = None) -> PreparedFrames:
+        """The sample's frames as the networks read them: tensors, grouped by tokens, each group's attention mask built
+        once for every pass over it. Needs no weights, so a learner process gets it done by the trainer (`LearnerProcess`)."""
+        prep = PreparedFrames(self._frames(cols), self._frames(cols, NEXT))
+        if labels is not None:
+            prep.labels = self._frames(labels)
+            prep.label_actions = torch.as_tensor(labels["expert"].reshape(-1).astype(np.int64))
+        if self.trim_tokens:
+            for groups in (prep.obs, prep.nxt, prep.labels):
+                if groups is not None:
+                    groups.share_masks(self.agent)  # the next frames' masks serve the online and the target pass
+        return prep
+
+    def update(
+        self, cols: dict[str, np.ndarray], weights_B: np.ndarray, labels: dict[str, np.ndarray] | None = None,
+        prepared: PreparedFrames | None = None,
+    ) -> dict[str, float | np.ndarray]:
         """One gradient step on a replay sample; returns losses and |δ| (B,) for the priorities.
 
         `labels`: a `replay.LabelBuffer` sample (frames of other fleet sizes with the demonstrator's action); its
-        imitation term, weighted `label_weight`, joins the step."""
+        imitation term, weighted `label_weight`, joins the step. `prepared`: `prepare(cols, labels)` done already
+        (then `cols` needs only the columns beside the frames)."""
         cfg = self.cfg
         self.agent.train()
         b, n = cols["actions"].shape
-        obs, nxt = self._frames(cols), self._frames(cols, NEXT)
+        prep = prepared if prepared is not None else self.prepare(cols, labels)
+        obs, nxt = prep.obs, prep.nxt
         q_BNA = obs.q(self.agent).view(b, n, -1)
         actions_BN = torch.as_tensor(cols["actions"].astype(np.int64))
         q_taken_BN = q_BNA.gather(-1, actions_BN.unsqueeze(-1)).squeeze(-1)
@@ -183,9 +242,9 @@ class Learner:
                 expert_loss = imitation_loss(q_BNA[labelled_BN], expert_BN[labelled_BN], cfg)
                 loss = loss + cfg.expert_weight * expert_loss * labelled_BN.float().mean()
         label_loss = torch.zeros(())
-        if labels is not None and cfg.label_weight > 0:
-            q_LA = self._frames(labels).q(self.agent)
-            label_loss = imitation_loss(q_LA, torch.as_tensor(labels["expert"].reshape(-1).astype(np.int64)), cfg)
+        if prep.labels is not None and cfg.label_weight > 0:
+            q_LA = prep.labels.q(self.agent)
+            label_loss = imitation_loss(q_LA, prep.label_actions, cfg)
             loss = loss + cfg.label_weight * label_loss
         veto_loss = torch.zeros(())
         proposed_BN = torch.as_tensor(proposed_of(cols).astype(np.int64))
@@ -209,8 +268,9 @@ class Learner:
     @torch.no_grad()
     def _soft_update(self) -> None:
         tau = self.cfg.tau
-        for tp, p in zip(self._target_params(), self._online_params()):
-            tp.mul_(1.0 - tau).add_(p, alpha=tau)
+        target, online = self._target_params(), self._online_params()
+        torch._foreach_mul_(target, 1.0 - tau)  # one call for all parameters: the same per-element arithmetic
+        torch._foreach_add_(target, online, alpha=tau)
 
     def state_dict(self) -> dict:
         return {
@@ -258,7 +318,11 @@ class LearnerProcess:
         self.load_state_dict(acting.state_dict())
 
     def submit(self, idx: np.ndarray, cols: dict[str, np.ndarray], weights_B: np.ndarray, labels: dict[str, np.ndarray] | None = None) -> None:
-        self._send(("update", idx, cols, weights_B, labels))
+        """Queue one update. The frames are prepared here (`Learner.prepare`: tensors, token groups, attention masks),
+        on the trainer's core, so the learner's core only runs the networks; only the other columns go along."""
+        prep = self.acting.prepare(cols, labels)
+        rest = {k: v for k, v in cols.items() if k not in FRAME_KEYS}
+        self._send(("update", idx, rest, weights_B, prep.to_arrays()))
         self.in_flight += 1
 
     def results(self, wait_until: int = UPDATES_IN_FLIGHT) -> list[tuple[np.ndarray, dict]]:
@@ -323,8 +387,8 @@ def _learner_main(conn, cfg, agent_name, agent_cfg, n_agents, state_dim, torch_t
         msg = conn.recv()
         try:
             if msg[0] == "update":
-                _, idx, cols, weights, labels = msg
-                report = learner.update(cols, weights, labels)
+                _, idx, cols, weights, packed = msg
+                report = learner.update(cols, weights, prepared=PreparedFrames.from_arrays(packed))
                 ship = learner.state_dict()["agent"] if learner.updates % weights_every == 0 else None
                 conn.send(("report", idx, {**report, "updates": learner.updates}, ship))
             elif msg[0] == "get_state":

@@ -284,6 +284,11 @@ def _q_head(d_in: int, hidden: int) -> nn.Module:
 # ----------------------------------------------------------------------------- agents
 
 
+ATTENTION_MASK = "attention_mask"
+"""Optional key of an attention agent's input: the batch's `AttentionAgent.mask`, computed once by a caller that runs
+several networks of one variant on the same frames (the learner's online and target passes); absent, it is built."""
+
+
 class AttentionAgent(nn.Module):
     """Token embedding → L gated attention blocks → Q-head on the Self token (`ggt`, `transformer`)."""
 
@@ -313,7 +318,7 @@ class AttentionAgent(nn.Module):
 
     def _run(self, batch: dict[str, torch.Tensor], need_weights: bool) -> tuple[torch.Tensor, list[torch.Tensor]]:
         x = self.embed(batch)
-        mask = self.mask(batch)  # (B, T, T): every head reads the same one
+        mask = batch[ATTENTION_MASK] if ATTENTION_MASK in batch else self.mask(batch)  # (B, T, T): every head reads the same one
         weights = []
         for i, block in enumerate(self.blocks):
             if i == len(self.blocks) - 1 and not need_weights:
