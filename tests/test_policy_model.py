@@ -140,3 +140,27 @@ def test_gradients_are_finite_through_masked_attention(variant):
     q.gather(1, torch.zeros(len(frames), 1, dtype=torch.long)).sum().backward()
     grads = [p.grad for p in agent.parameters() if p.grad is not None]
     assert grads and all(torch.isfinite(g).all() for g in grads)
+
+
+def test_the_torch_batch_sanitises_exactly_as_the_numpy_batch_the_vessels_use():
+    """`batch_from_arrays` (training, evaluation) and `onnx_runtime.batch_arrays` (the ONNX Runtime policy): the same rules."""
+    from services.policy.model import batch_from_arrays
+    from services.policy.onnx_runtime import batch_arrays
+
+    rng = np.random.default_rng(1)
+    m = 15
+    feats, kin = rng.normal(size=(m, 224)).astype(np.float32), rng.normal(size=(m, 16, 7)).astype(np.float32)
+    mask = rng.random((m, 16)) < 0.5
+    crop = rng.choice([-1, 0, 1], (m, 16, 16)).astype(np.float16)  # the replay's dtype
+    glob = rng.random((m, 3, 24, 24)).astype(np.float16)
+    for x in (feats, kin):
+        x.flat[::37], x.flat[5::41], x.flat[7::43] = np.nan, np.inf, -np.inf
+    crop.flat[::13], glob.flat[::11], glob.flat[3::17] = np.nan, np.nan, np.inf
+    want = batch_arrays(feats, kin, mask, crop, glob)
+    got = batch_from_arrays(feats, kin, mask, crop, glob)
+    assert set(got) == set(want)
+    for k, v in want.items():
+        assert got[k].dtype == torch.from_numpy(v).dtype and np.array_equal(got[k].numpy(), v, equal_nan=False), k
+    with pytest.raises(ValueError, match="shapes do not fit"):
+        batch_from_arrays(feats, kin[:, :8], mask)
+

@@ -52,13 +52,14 @@ def agent_batch(cols: dict[str, np.ndarray], prefix: str = "") -> dict[str, torc
     """The agent's input dict for every agent of B transitions (or E worlds): leading dim B·N; `prefix=NEXT`: next frames."""
     feats = cols[prefix + "features"]
     b, n = feats.shape[:2]
+
+    def flat(x: np.ndarray) -> np.ndarray:
+        return x.reshape(b * n, *x.shape[2:])
+
     glob = cols.get(prefix + "global")
     return batch_from_arrays(
-        feats.reshape(b * n, -1),
-        cols[prefix + "kinematics"].reshape(b * n, *cols[prefix + "kinematics"].shape[2:]),
-        cols[prefix + "mask"].reshape(b * n, -1),
-        cols[prefix + "crop"].astype(np.float32).reshape(b * n, *cols[prefix + "crop"].shape[2:]),
-        None if glob is None else glob.astype(np.float32).reshape(b * n, *glob.shape[2:]),
+        flat(feats), flat(cols[prefix + "kinematics"]), flat(cols[prefix + "mask"]), flat(cols[prefix + "crop"]),
+        None if glob is None else flat(glob),
     )
 
 

@@ -23,7 +23,7 @@ from torch import nn
 from protocol.actions import N_ACTIONS
 from protocol.messages import ENTITY_RANGE_M, GLOBAL_CHANNELS, GLOBAL_SIZE, N_KIN, N_TOKENS, EntityFrame, TokenType
 from services.perception.encoders import FEATURE_MODALITIES
-from services.policy.onnx_runtime import batch_arrays, frames_to_arrays
+from services.policy.onnx_runtime import frames_to_arrays
 from services.policy.trg import COL, TRGConfig, attention_mask, build_trg, padding_adjacency
 
 MODALITIES: tuple[str, ...] = FEATURE_MODALITIES
@@ -115,17 +115,28 @@ def batch_from_arrays(
     crop_BCC: np.ndarray | torch.Tensor | None = None,
     global_BKGG: np.ndarray | torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
-    """The agent's input dict as tensors (e.g. from a `TransitionRecord`'s `obs_*`; B may be B·N): `onnx_runtime.batch_arrays`."""
-    return _tensors(
-        batch_arrays(
-            _array(features_BF), _array(kinematics_BTK), _array(mask_BT),
-            None if crop_BCC is None else _array(crop_BCC), None if global_BKGG is None else _array(global_BKGG),
-        )
-    )
+    """The agent's input dict as tensors (e.g. from a `TransitionRecord`'s `obs_*`; B may be B·N).
+
+    `onnx_runtime.batch_arrays`'s rules (float32 / bool, padded tokens zeroed, NaN in the crop read as outside, in
+    the global view as nothing seen), the same values (`tests/test_policy_model.py`), run in torch: the learner's
+    float16 replay columns convert, and the sanitising passes run, several times faster than in NumPy."""
+    feats, kin, mask = _tensor(features_BF).float(), _tensor(kinematics_BTK).float(), _tensor(mask_BT).bool()
+    if kin.ndim != 3 or kin.shape[1:] != (N_TOKENS, N_KIN) or mask.shape != kin.shape[:2] or feats.shape[0] != kin.shape[0]:
+        raise ValueError(f"batch shapes do not fit: features {tuple(feats.shape)}, kinematics {tuple(kin.shape)}, mask {tuple(mask.shape)}")
+    out = {
+        "features": torch.nan_to_num(feats),
+        "kinematics": torch.where(mask.unsqueeze(-1), torch.nan_to_num(kin), torch.zeros((), dtype=torch.float32)),
+        "mask": mask,
+    }
+    if crop_BCC is not None:
+        out["crop"] = torch.nan_to_num(_tensor(crop_BCC).float(), nan=-1.0)
+    if global_BKGG is not None:
+        out["global"] = torch.nan_to_num(_tensor(global_BKGG).float(), nan=0.0, posinf=0.0, neginf=0.0)
+    return out
 
 
-def _array(x: np.ndarray | torch.Tensor) -> np.ndarray:
-    return x.detach().cpu().numpy() if torch.is_tensor(x) else x
+def _tensor(x: np.ndarray | torch.Tensor) -> torch.Tensor:
+    return x.detach().cpu() if torch.is_tensor(x) else torch.from_numpy(np.require(x, requirements=["C", "W"]))  # decoded frames are read-only
 
 
 def _tensors(arrays: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
