@@ -178,6 +178,12 @@ def quay_margins(kin_BTK: np.ndarray, own_xy_B2: np.ndarray, cfg: ShieldConfig) 
     return np.where(worst < now - 1e-3, worst, np.inf)
 
 
+def _norm2(x: np.ndarray) -> np.ndarray:
+    """Length of (..., 2) vectors: `np.linalg.norm(x, axis=-1)` bit for bit (its sum of two squares), without a reduction
+    over an axis of two, which NumPy runs slowly."""
+    return np.sqrt(x[..., 0] * x[..., 0] + x[..., 1] * x[..., 1])
+
+
 def plan_slack(
     kin_BTK: np.ndarray, valid_BT: np.ndarray, own_xy_B2: np.ndarray, cfg: ShieldConfig
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -227,22 +233,25 @@ def plan_slack(
     vel = rel_v + v0[:, None]
     conf = np.clip(kin[:, 1:, CONFIDENCE], 0.0, 1.0)
     radii = kin[:, 1:, RADIUS] + cfg.uncertainty_m * (1.0 - conf) + kin[:, :1, RADIUS]  # (B, K)
-    c = pos[:, :, None] + vel[:, :, None] * t[None, None, :, None]  # (B, K, S, 2)
-    gap = (
-        np.linalg.norm(own[:, :, :, None] - c[:, None, None], axis=-1) - radii[:, None, None, :, None]
-    )  # (B, A, A, K, S)
     now = np.linalg.norm(pos, axis=-1) - radii  # (B, K)
-    worst = gap.min(-1)  # (B, A, A, K)
-    threat = valid[:, None, None, 1:] & (worst < now[:, None, None] - 1e-3)
-    contact_slack = np.where(threat, worst - cfg.safety_distance_m, np.inf).min(-1, initial=np.inf)  # (B, A, A)
+    # Only the P valid (frame, contact) pairs: a frame holds ~2 contacts of the slots some frame of the batch uses.
+    pb, pk = np.nonzero(valid[:, 1:])
+    c = pos[pb, pk][:, None] + vel[pb, pk][:, None] * t[None, :, None]  # (P, S, 2)
+    gap = _norm2(own[pb] - c[:, None, None]) - radii[pb, pk][:, None, None, None]  # (P, A, A, S)
+    worst = gap.min(-1)  # (P, A, A)
+    threat = worst < now[pb, pk][:, None, None] - 1e-3
+    contact_slack = np.full((B, A, A), np.inf)
+    np.minimum.at(contact_slack, pb, np.where(threat, worst - cfg.safety_distance_m, np.inf))  # (B, A, A)
     touch = threat[..., None] & (gap < 0.0)
-    first = np.where(touch.any(-1), touch.argmax(-1), S).min(-1, initial=S)  # (B, A, A) samples until first touch
+    first = np.full((B, A, A), S)  # samples until first touch
+    np.minimum.at(first, pb, np.where(touch.any(-1), touch.argmax(-1), S))
     # quays
     if cfg.harbour_w_m > 0 and cfg.harbour_h_m > 0:
         size = np.array([cfg.harbour_w_m, cfg.harbour_h_m])
         r0 = kin[:, 0, RADIUS][:, None, None, None]
         absp = own + own_xy_B2[:, None, None, None, :]
-        wall = np.minimum(absp, size - absp).min(-1) - r0  # (B, A, A, S)
+        near = np.minimum(absp, size - absp)
+        wall = np.minimum(near[..., 0], near[..., 1]) - r0  # (B, A, A, S)
         q_now = (np.minimum(own_xy_B2, size - own_xy_B2).min(-1) - kin[:, 0, RADIUS])[:, None, None]
         q_worst = wall.min(-1)
         quay_slack = np.where(q_worst < q_now - 1e-3, q_worst - cfg.quay_clearance_m, np.inf)
