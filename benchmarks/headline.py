@@ -19,10 +19,24 @@ RESULTS = ROOT / "benchmarks" / "results"
 README = ROOT / "README.md"
 BEGIN, END = "<!-- headline:begin -->", "<!-- headline:end -->"
 EVAL_ORDER = (
-    "ggt-qmix-complex", "ggt-qmix-complex-deployed", "ggt-qmix-complex-v3-deployed", "transformer-qmix-complex", "mlp-qmix-complex",
+    "ggt-qmix-complex", "ggt-qmix-complex-deployed", "ggt-qmix-complex-v4-deployed", "transformer-qmix-complex", "mlp-qmix-complex",
     "baseline-frontier", "baseline-frontier-deployed", "baseline-frontier-deployed-truth", "baseline-frontier-deployed-error",
-    "baseline-boustrophedon", "ggt-qmix-complex-n6-deployed", "baseline-frontier-n6-deployed",
+    "baseline-boustrophedon", "ggt-qmix-complex-n6-deployed", "ggt-qmix-complex-v4-n6-deployed", "baseline-frontier-n6-deployed",
 )
+
+
+def _default_bundle_run(name: str) -> dict | None:
+    """The provenance of the registry's latest `name` (env steps, wall time of its training run), read from the
+    safetensors header (8-byte length, then JSON) without loading the weights."""
+    try:
+        manifest = json.loads((ROOT / "models" / "manifest.json").read_text())
+        entry = max((b for b in manifest["bundles"] if b.get("name") == name), key=lambda b: b["version"])
+        with open(ROOT / "models" / entry["file"], "rb") as f:
+            header = json.loads(f.read(int.from_bytes(f.read(8), "little")))
+        prov = json.loads(header["__metadata__"]["usv_fleet_policy"])["provenance"]
+        return {"ref": f"{name}@{entry['version']}", "file": entry["file"], "env_steps": int(prov["env_steps"]), "wall_s": float(prov["wall_s"])}
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def _load(name: str) -> dict | None:
@@ -125,7 +139,7 @@ def rows() -> list[tuple[str, str, str, str, str]]:
         if ev.get("overrides"):
             mode += f", {' '.join(ev['overrides'])}"
         target, verdict = "", ""
-        if name == "ggt-qmix-complex-n6-deployed":
+        if name.startswith("ggt-qmix-complex") and name.endswith("n6-deployed"):
             ref = _load("eval/baseline-frontier-n6-deployed.json")
             target = "coverage within 5 points of the frontier planner deployed on the same seeds and fleet, collisions no higher"
             if ref is not None:
@@ -223,6 +237,25 @@ def rows() -> list[tuple[str, str, str, str, str]]:
         out.append((f"learner, {r['agent'].upper()} at batch {r['batch_size']}, against the code before (same run)",
                     f"{r['median']['new']['updates_per_s']:.2f} vs {r['median']['today']['updates_per_s']:.2f} updates/s: {r['speedup_wall']:.2f}× wall, {r['speedup_cpu']:.2f}× CPU",
                     "≥ 3×", _met(r["speedup_wall"] >= 3), "learner_speed.json"))  # fmt: skip
+    lanes = _get(_load("training.json"), "lanes")
+    if lanes and lanes.get("fast_lane"):
+        best = max((r for r in lanes["fast_lane"] if not r["shards"]), key=lambda r: r["env_steps_per_cpu_s"])
+        out.append((f"training fast lane, complex, GGT acting, E = {best['n_envs']} (sensors off, calibrated error model)",
+                    f"{best['env_steps_per_cpu_s']:,.0f} env-steps per CPU-second ({lanes['speedup_cpu']:.0f}× the real lane in the same run, load {lanes['load_average_1_5_15'][0]})",
+                    "≥ 1,000 env-steps per CPU-second", _met(best["env_steps_per_cpu_s"] >= 1000), "training.json"))  # fmt: skip
+    run = _default_bundle_run("ggt-qmix-complex")
+    if run:
+        per_2h = run["env_steps"] / run["wall_s"] * 7200
+        out.append((f"the shipped recipe's run ({run['ref']}: shield, the planner's labels, label fleets, validation)",
+                    f"{run['env_steps']:,} env steps in {run['wall_s'] / 60:.0f} min: {per_2h / 1e6:.2f} M env steps in 2 h",
+                    "a complex run of ≥ 1 M env steps in 2 h", _met(per_2h >= 1_000_000), f"models/{run['file']} provenance"))  # fmt: skip
+    loop = _get(ls, "loop", "runs")
+    if loop:
+        best = max(loop.values(), key=lambda r: r["two_hour_env_steps"])
+        out.append(("fast-lane training loop alone, complex, E = 32, 2 updates per collection step (no shield, labels or validation)",
+                    f"{best['env_steps_per_s']:.0f} env-steps/s, {best['updates_per_s']:.2f} updates/s in steady state: {best['two_hour_env_steps'] / 1e6:.2f} M env steps in 2 h",
+                    "what the loop alone would give in 2 h: ≥ 1 M env steps",
+                    _met(best["two_hour_env_steps"] >= 1_000_000), "learner_speed.json"))  # fmt: skip
     rt = _load("realtime_load.json")
     if rt:
         out.append((
