@@ -244,3 +244,25 @@ def test_a_runs_final_network_and_pretraining_alone_publish_as_bundles(tmp_path,
     assert any(not torch.equal(a[k], b[k]) for k in a), "two more updates changed nothing"
     with pytest.raises(ValueError, match="fewer than"):
         pretrain_scale(ref.out, 999, [1], reg.root, tmp_path / "pre2", encoders=encoders)
+
+
+def test_compare_plot_draws_agents_over_their_seeds_and_refuses_a_missing_run(tmp_path):
+    from services.mixer_trainer.plots import main as plots_main
+    from services.mixer_trainer.trainer import RunLogger
+
+    rng = np.random.default_rng(0)
+    for run, level in (("a0", 0.8), ("a1", 0.85), ("b0", 0.6)):
+        (tmp_path / run).mkdir()
+        log = RunLogger(tmp_path / run, tensorboard=False)
+        for step in range(100, 2100, 100):
+            for _ in range(4):  # four worlds end each round
+                log.scalar("charts/coverage", level + 0.05 * rng.random(), step)
+                log.scalar("charts/collisions", rng.integers(0, 5), step)
+            if step % 500 == 0:
+                log.scalar("select/coverage", level, step)
+        log.close()
+    png = tmp_path / "agents.png"
+    args = ["--group", f"ggt={tmp_path / 'a0'},{tmp_path / 'a1'}", "--group", f"mlp={tmp_path / 'b0'}", "--out", str(png), "--demo-steps", "500"]
+    assert plots_main(args) == 0 and png.stat().st_size > 10_000
+    with pytest.raises(SystemExit):
+        plots_main(["--group", f"ggt={tmp_path / 'nowhere'}", "--out", str(png)])
