@@ -76,6 +76,15 @@ def fast_lane_modalities(agent: str, agent_overrides: dict) -> tuple[str, ...]:
     return ("state",)
 
 
+def _git_commit() -> str:
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, cwd=Path(__file__).parent).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
 class LabelFleet:
     """One fleet size of `task.label_fleets`: its collector, its own demonstrator and rounds."""
 
@@ -102,6 +111,8 @@ class Trainer:
 
         self.cfg, self.out = cfg, Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
+        self.git_commit = _git_commit()
+        """The code the run starts with (the tree may move on while it trains); empty outside a git checkout."""
         ex, alg = cfg.experiment, cfg.algorithm
         torch.set_num_threads(ex.torch_threads)
         torch.manual_seed(ex.seed)
@@ -513,14 +524,8 @@ class Trainer:
 
     def summary(self) -> dict:
         """Counters for the bundle's provenance."""
-        import subprocess
-
-        try:
-            commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, cwd=Path(__file__).parent).stdout.strip()
-        except (OSError, subprocess.SubprocessError):
-            commit = ""
         return {
-            "git_commit": commit,
+            "git_commit": self.git_commit,
             "env_steps": self.env_steps,
             "updates": self.learner.updates,
             "episodes": len(self.episodes),
