@@ -149,14 +149,15 @@ def test_bad_parameters_are_refused_with_the_field_named(tmp_path):
     assert ErrorModelConfig.load(p).fp_per_frame == 0.25
 
 
-def test_the_shipped_complex_model_loads_and_records_its_calibration():
-    m = load_error_model("complex")
-    assert m.source["scenario"] == "complex" and m.source["frames"] > 0
-    assert json.loads((DEFAULT_MODEL_DIR / "complex.json").read_text())["source"]["calibrated_utc"]
+@pytest.mark.parametrize("scenario", ["simple", "complex"])
+def test_the_shipped_model_loads_and_records_its_calibration(scenario):
+    m = load_error_model(scenario)
+    assert m.source["scenario"] == scenario and m.source["frames"] > 0
+    assert json.loads((DEFAULT_MODEL_DIR / f"{scenario}.json").read_text())["source"]["calibrated_utc"]
 
 
-def _calibrated_vs_real(settings: CalibrationSettings, repeats: int) -> tuple[dict, dict]:
-    cfg = make_config("complex")
+def _calibrated_vs_real(settings: CalibrationSettings, repeats: int, scenario: str = "complex") -> tuple[dict, dict]:
+    cfg = make_config(scenario)
     rec = record_real(cfg, settings, steer=frontier_steer)
     model = fit(rec, settings, ErrorModelConfig().for_scenario(cfg))
     real = score([rec.frames], rec.truths)
@@ -165,9 +166,11 @@ def _calibrated_vs_real(settings: CalibrationSettings, repeats: int) -> tuple[di
 
 
 def _assert_close(real: dict, lane: dict, recall_tol: float, submerged_tol: float) -> None:
-    for name, r, l_, tol in (("surface", real["surface"]["recall"], lane["surface"]["recall"], recall_tol),
-                             ("submerged", real["submerged"]["recall"], lane["submerged"]["recall"], submerged_tol),
-                             ("teammate", real["teammate_recall"], lane["teammate_recall"], recall_tol)):
+    stats = [("surface", real["surface"]["recall"], lane["surface"]["recall"], recall_tol),
+             ("teammate", real["teammate_recall"], lane["teammate_recall"], recall_tol)]
+    if real["submerged"]["n_truth"]:  # the simple harbour has no submerged hazards
+        stats.append(("submerged", real["submerged"]["recall"], lane["submerged"]["recall"], submerged_tol))
+    for name, r, l_, tol in stats:
         assert np.isfinite(r) and abs(r - l_) <= tol, f"{name} recall: real {r:.3f}, lane {l_:.3f} (tolerance {tol})"
     assert abs(real["pos_rmse_m"] - lane["pos_rmse_m"]) <= 0.3, (real["pos_rmse_m"], lane["pos_rmse_m"])
 
@@ -177,6 +180,14 @@ def test_calibrated_lane_matches_the_real_pipeline_small():
     reports come in runs, so one run of it is noisy). Measured: submerged recall 0.712 vs 0.722 real here, 0.798 vs 0.799
     on seeds 7000-7003; at 4 × 60 steps (~300 submerged samples) the spread is too wide for ±0.03."""
     real, lane = _calibrated_vs_real(CalibrationSettings(episodes=4, steps=100, seed0=5_000), repeats=16)
+    _assert_close(real, lane, recall_tol=0.03, submerged_tol=0.03)
+
+
+def test_calibrated_lane_matches_the_real_pipeline_simple():
+    """The simple harbour (four vessels, no submerged hazards): four episodes of 100 steps on seeds the shipped
+    `simple.json` was not fitted on."""
+    real, lane = _calibrated_vs_real(CalibrationSettings(episodes=4, steps=100, seed0=7_000), repeats=16, scenario="simple")
+    assert real["submerged"]["n_truth"] == 0 and real["surface"]["n_truth"] > 0
     _assert_close(real, lane, recall_tol=0.03, submerged_tol=0.03)
 
 
