@@ -168,6 +168,25 @@ def rows() -> list[tuple[str, str, str, str, str]]:
             target, verdict, f"eval/{name}.json",
         ))
 
+    agents = _load("agents.json")
+    if agents:
+        ref = agents["reference"]
+        def spread(r: dict, key: str, fmt: str) -> str:  # no std from one seed
+            return f" ± {r[key]['seed_std']:{fmt}}" if len(r["seeds"]) > 1 else ""
+
+        each = "; ".join(
+            f"{a} {r['coverage_rate']['seed_mean']:.1%}{spread(r, 'coverage_rate', '.1%')} / {r['collisions']['seed_mean']:.2f}{spread(r, 'collisions', '.2f')}"
+            f" ({len(r['seeds'])} seed{'s' if len(r['seeds']) > 1 else ''})"
+            for a, r in agents["agents"].items()
+        )
+        vs = agents["versus"]
+        enough = all(v["enough_seeds"] for v in vs.values())
+        out.append((f"agents compared, one recipe and budget, {len(agents['held_out_seeds'])} held-out {agents['scenario']} episodes deployed: "
+                    "coverage / collisions, mean ± std over training seeds",
+                    each, f"{ref} ahead of {' and '.join(vs)} by more than the seed std on both, ≥ {agents['min_seeds']} seeds each",
+                    _met(all(v["beats"] for v in vs.values())) if enough else f"**not met**: fewer than {agents['min_seeds']} seeds each",
+                    "agents.json"))  # fmt: skip
+
     shore = _load("shore.json")
     if shore:
         out.append(("shore uplink per vessel: frames over the emulated radio (IPv4/UDP)", f"{_f(_get(shore, 'bytes', 'radio_bps_ipv4_udp'), ',.0f')} bit/s", "< 5,000 bit/s", _met((_get(shore, 'bytes', 'radio_bps_ipv4_udp') or 1e9) < 5000), "shore.json"))
