@@ -22,6 +22,7 @@ EVAL_ORDER = (
     "ggt-qmix-complex", "ggt-qmix-complex-deployed", "ggt-qmix-complex-v4-deployed", "transformer-qmix-complex", "mlp-qmix-complex",
     "baseline-frontier", "baseline-frontier-deployed", "baseline-frontier-deployed-truth", "baseline-frontier-deployed-error",
     "baseline-boustrophedon", "ggt-qmix-complex-n6-deployed", "ggt-qmix-complex-v4-n6-deployed", "baseline-frontier-n6-deployed",
+    "ggt-qmix-simple-deployed", "baseline-frontier-simple-deployed",
 )
 
 
@@ -145,6 +146,9 @@ def rows() -> list[tuple[str, str, str, str, str]]:
             if ref is not None:
                 r = ref["summary"]
                 verdict = _met(cov["mean"] >= r["coverage_rate"]["mean"] - 0.05 and col["mean"] <= r["collisions"]["mean"])
+        elif name.startswith("ggt-qmix-simple"):
+            target = "coverage ≥ 98 %, ≤ 0.5 collisions"
+            verdict = _met(cov["mean"] >= 0.98 and col["mean"] <= 0.5)
         elif name.startswith("ggt"):
             target = "coverage ≥ 95 %, ≤ 1.0 collisions, ahead of frontier (paper 95.3 %, 0.4)"
             verdict = _met(cov["mean"] >= 0.95 and col["mean"] <= 1.0)
