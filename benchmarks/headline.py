@@ -22,7 +22,7 @@ EVAL_ORDER = (
     "ggt-qmix-complex", "ggt-qmix-complex-deployed", "ggt-qmix-complex-v4-deployed", "transformer-qmix-complex", "mlp-qmix-complex",
     "baseline-frontier", "baseline-frontier-deployed", "baseline-frontier-deployed-truth", "baseline-frontier-deployed-error",
     "baseline-boustrophedon", "ggt-qmix-complex-n6-deployed", "ggt-qmix-complex-v4-n6-deployed", "baseline-frontier-n6-deployed",
-    "ggt-qmix-simple-deployed", "baseline-frontier-simple-deployed",
+    "ggt-qmix-simple-deployed", "ggt-qmix-simple-v2-deployed", "baseline-frontier-simple-deployed",
 )
 
 
