@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/agents.py [--evals benchmarks/results/eval/agents] [--reference ggt] [--out FILE]
 
 Reads one `./fleet eval --deployed --out` JSON per agent and training seed, named `AGENT-sSEED-deployed.json`
-(AGENT: `ggt`, `transformer`, `mlp`; every file must hold the same held-out episode seeds and scenario), and
+(AGENT: `ggt`, `transformer`, `mlp`; every file must hold the same held-out episode seeds, scenario and overrides), and
 prints, per agent: coverage and collisions as the mean over training seeds ± the std between the seeds' means
 (ddof 1), and the mean ± std over every episode of every seed. Then, for the reference agent against each other
 one: the difference of the seed means, the larger of the two seed-to-seed stds, and whether the reference is
@@ -35,7 +35,7 @@ MIN_SEEDS = 3
 def load_evals(folder: Path) -> dict[str, dict[int, dict]]:
     """{agent: {training seed: eval JSON}}; refuses files that do not share the held-out seeds and scenario."""
     out: dict[str, dict[int, dict]] = {}
-    ref_seeds, ref_scenario = None, None
+    ref_seeds, ref_scenario, ref_overrides = None, None, []
     for p in sorted(Path(folder).glob("*.json")):
         m = NAME.match(p.name)
         if m is None:
@@ -44,9 +44,9 @@ def load_evals(folder: Path) -> dict[str, dict[int, dict]]:
         if not str(ev.get("mode", "")).startswith("deployed"):
             raise SystemExit(f"{p}: not a deployed evaluation (mode {ev.get('mode')!r})")
         if ref_seeds is None:
-            ref_seeds, ref_scenario = ev["seeds"], ev.get("scenario")
-        elif ev["seeds"] != ref_seeds or ev.get("scenario") != ref_scenario:
-            raise SystemExit(f"{p}: other held-out seeds or scenario than the first file; compare like with like")
+            ref_seeds, ref_scenario, ref_overrides = ev["seeds"], ev.get("scenario"), ev.get("overrides", [])
+        elif ev["seeds"] != ref_seeds or ev.get("scenario") != ref_scenario or ev.get("overrides", []) != ref_overrides:
+            raise SystemExit(f"{p}: other held-out seeds, scenario or overrides than the first file; compare like with like")
         out.setdefault(m["agent"], {})[int(m["seed"])] = ev
     if not out:
         raise SystemExit(f"no AGENT-sSEED-deployed.json under {folder}")
@@ -116,7 +116,8 @@ def main(argv: list[str] | None = None) -> int:
     verdicts = {a: verdict(rows[args.reference], rows[a]) for a in rows if a != args.reference}
     first = next(iter(next(iter(runs.values())).values()))
     result = {
-        "scenario": first.get("scenario"), "held_out_seeds": first["seeds"], "mode": first.get("mode"), "reference": args.reference,
+        "scenario": first.get("scenario"), "overrides": first.get("overrides", []), "held_out_seeds": first["seeds"], "mode": first.get("mode"),
+        "reference": args.reference,
         "min_seeds": MIN_SEEDS, "agents": rows, "versus": verdicts,
         "files": sorted(str(p.resolve().relative_to(ROOT)) if p.resolve().is_relative_to(ROOT) else str(p) for p in Path(args.evals).glob("*.json")),
     }

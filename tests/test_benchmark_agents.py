@@ -12,9 +12,11 @@ ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "benchmarks" / "agents.py"
 
 
-def _write(folder: Path, name: str, coverage: list[float], collisions: list[int], seeds=(1000, 1001, 1002), mode="deployed (Decider: failsafe + shield)"):
+def _write(folder: Path, name: str, coverage: list[float], collisions: list[int], seeds=(1000, 1001, 1002), mode="deployed (Decider: failsafe + shield)",
+           overrides=()):  # fmt: skip
     eps = [{"seed": s, "coverage_rate": c, "collisions": k, "reached_90": c >= 0.9} for s, c, k in zip(seeds, coverage, collisions)]
-    (folder / name).write_text(json.dumps({"policy": "x@1", "mode": mode, "scenario": "complex", "seeds": list(seeds), "episodes": eps}))
+    ev = {"policy": "x@1", "mode": mode, "scenario": "complex", "overrides": list(overrides), "seeds": list(seeds), "episodes": eps}
+    (folder / name).write_text(json.dumps(ev))
 
 
 def _run(folder: Path, out: Path) -> subprocess.CompletedProcess:
@@ -55,17 +57,19 @@ def test_inside_the_noise_is_no_win(tmp_path):
     assert v["beats"] is False
 
 
-@pytest.mark.parametrize("bad", ["seeds", "mode", "name"])
+@pytest.mark.parametrize("bad", ["seeds", "overrides", "mode", "name"])
 def test_unlike_evaluations_are_refused(tmp_path, bad):
     ev = tmp_path / "evals"
     ev.mkdir()
     _write(ev, "ggt-s0-deployed.json", [0.9] * 3, [0] * 3)
     if bad == "seeds":
         _write(ev, "mlp-s0-deployed.json", [0.9] * 3, [0] * 3, seeds=(2000, 2001, 2002))
+    elif bad == "overrides":
+        _write(ev, "mlp-s0-deployed.json", [0.9] * 3, [0] * 3, overrides=("n_usv=6",))
     elif bad == "mode":
         _write(ev, "mlp-s0-deployed.json", [0.9] * 3, [0] * 3, mode="greedy")
     else:
         _write(ev, "mlp-seed0.json", [0.9] * 3, [0] * 3)
     r = _run(ev, tmp_path / "agents.json")
     assert r.returncode != 0 and not (tmp_path / "agents.json").exists()
-    assert {"seeds": "other held-out seeds", "mode": "not a deployed", "name": "expected a name"}[bad] in r.stderr
+    assert {"seeds": "other held-out seeds", "overrides": "overrides than the first", "mode": "not a deployed", "name": "expected a name"}[bad] in r.stderr
