@@ -184,3 +184,30 @@ def test_a_two_channel_bundle_reads_three_channel_frames_and_a_three_channel_one
     sess3 = onnx_runtime.session(onnx_runtime.export_onnx(new))
     with pytest.raises(ValueError, match=r"global view is \(2, 24, 24\), this agent needs \(3, 24, 24\)"):
         onnx_runtime.run(sess3, {**arrays, "global": arrays["global"][:, :2]})
+
+
+def test_the_convolutional_map_encoder_reads_both_maps_exports_and_old_configs_stay_linear():
+    """`map_encoder="cnn"`: the crop and the view each change the decision, ONNX Runtime gives the eager Q-values, a
+    config saved before the option loads as "linear" with today's weight names, and an unknown encoder is refused."""
+    from services.policy import onnx_runtime
+
+    rng = np.random.default_rng(7)
+    frames = [dataclasses.replace(make_frame(seed=k), coverage_global=rng.random((GLOBAL_CHANNELS, GLOBAL_SIZE, GLOBAL_SIZE)).astype(np.float32)) for k in range(4)]
+    torch.manual_seed(0)
+    agent = build_agent("ggt", AgentConfig(feature_dims=dict(DIMS), d_model=32, n_layers=1, map_encoder="cnn")).eval()
+    assert any(isinstance(m, torch.nn.Conv2d) for m in agent.modules())
+    batch = frames_to_batch(frames)
+    with torch.no_grad():
+        q = agent(batch)
+        no_view = agent({**batch, "global": torch.zeros_like(batch["global"])})
+        flipped = agent({**batch, "crop": 1.0 - batch["crop"]})
+    assert not torch.allclose(q, no_view) and not torch.allclose(q, flipped)
+    sess = onnx_runtime.session(onnx_runtime.export_onnx(agent))
+    np.testing.assert_allclose(onnx_runtime.run(sess, onnx_runtime.frames_to_arrays(frames)), q.numpy(), atol=1e-5)
+    cfg = AgentConfig(d_model=32, n_layers=1)
+    old = {k: v for k, v in cfg.to_dict().items() if k != "map_encoder"}
+    linear = build_agent("ggt", AgentConfig.from_dict(old))
+    assert AgentConfig.from_dict(old).map_encoder == "linear"
+    assert {"embed.crop_proj.weight", "embed.global_mlp.0.weight"} <= set(linear.state_dict())
+    with pytest.raises(ValueError, match="unknown map_encoder 'resnet'"):
+        AgentConfig.from_dict({**cfg.to_dict(), "map_encoder": "resnet"})

@@ -65,6 +65,10 @@ class AgentConfig:
     use_global: bool = True
     """Add an MLP embedding of the frame's global view (`EntityFrame.coverage_global`, v2) to the Self token;
     a bundle saved before the field existed loads with False (it never read the view)."""
+    map_encoder: str = "linear"
+    """How the attention agents read the coverage crop and the global view: "linear" (a projection of the flattened
+    crop, two layers over the flattened view) or "cnn" (three small convolutions each, as in Theile, Bayerlein et
+    al.'s global-local maps, then a projection): the maps' neighbourhoods are shared weights, not per-cell ones."""
     global_channels: int = GLOBAL_CHANNELS
     global_size: int = GLOBAL_SIZE
     """Shape of the global view the network reads (channels, side in blocks)."""
@@ -99,6 +103,9 @@ class AgentConfig:
             raise ValueError(f"TRG config has unknown fields {sorted(set(trg) - trg_known)}")
         d.setdefault("use_global", False)  # saved before the global view: the network has no weights for it
         d.setdefault("global_channels", 2)  # saved before the home-region channel
+        d.setdefault("map_encoder", "linear")  # saved before the convolutional map encoder
+        if d["map_encoder"] not in MAP_ENCODERS:
+            raise ValueError(f"unknown map_encoder {d['map_encoder']!r}; expected one of {MAP_ENCODERS}")
         missing = [m for m in MODALITIES if m not in d.get("feature_dims", {m: 0 for m in MODALITIES})]
         if missing:
             raise ValueError(f"feature_dims lacks {missing}; need {list(MODALITIES)}")
@@ -224,7 +231,7 @@ class TokenEmbedding(nn.Module):
         keep = [i for k, m in enumerate(MODALITIES) if m in cfg.modalities for i in range(offsets[k], offsets[k + 1])]
         self.register_buffer("keep_idx", torch.tensor(keep, dtype=torch.long), persistent=False)
         self.self_proj = nn.Sequential(nn.Linear(len(keep), cfg.d_model), nn.ReLU())
-        self.crop_proj = nn.Linear(cfg.crop_size * cfg.crop_size, cfg.d_model) if cfg.use_crop else None
+        self.crop_proj = crop_embedding(cfg, cfg.d_model) if cfg.use_crop else None
         self.global_mlp = global_embedding(cfg, cfg.d_model) if cfg.use_global else None
         self.kin_mlp = nn.Sequential(nn.Linear(N_KIN, cfg.kin_hidden), nn.ReLU(), nn.Linear(cfg.kin_hidden, cfg.d_model))
         self.type_emb = nn.Embedding(N_TYPES, cfg.d_model)
@@ -241,9 +248,10 @@ class TokenEmbedding(nn.Module):
                 crop = torch.full((feats.shape[0], cfg.crop_size, cfg.crop_size), -1.0)
             if crop.shape[-2:] != (cfg.crop_size, cfg.crop_size):
                 raise ValueError(f"coverage crop is {tuple(crop.shape[-2:])}, this agent needs {cfg.crop_size}×{cfg.crop_size}")
-            self_tok = self_tok + self.crop_proj(crop.flatten(-2))
+            self_tok = self_tok + self.crop_proj(crop.unsqueeze(1) if cfg.map_encoder == "cnn" else crop.flatten(-2))
         if self.global_mlp is not None:
-            self_tok = self_tok + self.global_mlp(global_input(batch, cfg).flatten(1))
+            g = global_input(batch, cfg)
+            self_tok = self_tok + self.global_mlp(g if cfg.map_encoder == "cnn" else g.flatten(1))
         pos = kin[..., 0:2]
         # the type column goes through the type embedding; its slot carries the range instead
         scaled = torch.cat(
@@ -261,9 +269,38 @@ class TokenEmbedding(nn.Module):
         return tokens + self.type_emb(token_types(batch)) + relative_position_encoding(pos, cfg.d_model, cfg.pos_scale_m)
 
 
+MAP_ENCODERS: tuple[str, ...] = ("linear", "cnn")
+"""`AgentConfig.map_encoder` values."""
+
+
+def _conv_stack(c_in: int, side: int) -> tuple[nn.Module, int]:
+    """Two 3×3 convolutions of 16 channels, stride 2, and a flatten: (module, flat width). Cheap on this CPU (a full-
+    resolution first layer made a learner update 1.7× the linear encoder's; this one, see docs/training.md)."""
+    net = nn.Sequential(
+        nn.Conv2d(c_in, 16, 3, stride=2, padding=1), nn.ReLU(),
+        nn.Conv2d(16, 16, 3, stride=2, padding=1), nn.ReLU(),
+        nn.Flatten(1),
+    )  # fmt: skip
+    out = math.ceil(math.ceil(side / 2) / 2)  # two stride-2 halvings, rounded up
+    return net, 16 * out * out
+
+
 def global_embedding(cfg: AgentConfig, d_out: int) -> nn.Module:
-    """Two layers over the flattened global view: where the work left lies, relative to the vessel."""
+    """Where the work left lies, relative to the vessel: "linear", two layers over the flattened view (B, K·G·G);
+    "cnn", `_conv_stack` over the view (B, K, G, G), then the same two layers over its output."""
+    if cfg.map_encoder == "cnn":
+        conv, width = _conv_stack(cfg.global_channels, cfg.global_size)
+        return nn.Sequential(conv, nn.Linear(width, cfg.kin_hidden * 2), nn.ReLU(), nn.Linear(cfg.kin_hidden * 2, d_out))
     return nn.Sequential(nn.Linear(cfg.global_channels * cfg.global_size**2, cfg.kin_hidden * 2), nn.ReLU(), nn.Linear(cfg.kin_hidden * 2, d_out))
+
+
+def crop_embedding(cfg: AgentConfig, d_out: int) -> nn.Module:
+    """The coverage crop: "linear", a projection of the flattened crop (B, C·C); "cnn", `_conv_stack` over it as one
+    channel (B, 1, C, C), then a projection."""
+    if cfg.map_encoder == "cnn":
+        conv, width = _conv_stack(1, cfg.crop_size)
+        return nn.Sequential(conv, nn.Linear(width, d_out))
+    return nn.Linear(cfg.crop_size * cfg.crop_size, d_out)
 
 
 def global_input(batch: dict[str, torch.Tensor], cfg: AgentConfig) -> torch.Tensor:
