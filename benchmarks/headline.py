@@ -272,6 +272,21 @@ def rows() -> list[tuple[str, str, str, str, str]]:
         out.append((f"the shipped recipe's run ({run['ref']}: shield, the planner's labels, label fleets, validation)",
                     f"{run['env_steps']:,} env steps in {run['wall_s'] / 60:.0f} min: {per_2h / 1e6:.2f} M env steps in 2 h",
                     "a complex run of ≥ 1 M env steps in 2 h", _met(per_2h >= 1_000_000), f"models/{run['file']} provenance"))  # fmt: skip
+    budget = _load("budget.json")
+    if budget:
+        snaps = {(t["budget"], t["steps"]): t for t in budget["snapshots"]}
+        opt = snaps[(budget["compute_optimal_budget"], budget["compute_optimal_steps"])]
+        most = max(budget["snapshots"], key=lambda t: t["steps"])
+        g = budget["most_vs_optimal_coverage"]
+        at = budget.get("compute_optimal_wall_s")
+        took = f"; {opt['steps'] / 1e3:.1f} k reached after {at / 60:.0f} min of its run" if at else ""
+        shown = not budget["more_steps_pay"] and budget["measured_to_multiple"] >= 2 and at is not None and at <= 7200
+        out.append((f"the recipe's compute-optimal budget, complex (GGT-QMIX, recipe L1, training seed 0; {len(budget['held_out_seeds'])} held-out episodes deployed per snapshot)",
+                    f"{opt['steps'] / 1e3:.1f} k env steps: {opt['coverage_mean']:.1%} / {opt['collisions_mean']:.2f}; "
+                    f"{most['steps'] / 1e3:.0f} k ({budget['measured_to_multiple']:.1f}×): {most['coverage_mean']:.1%} / {most['collisions_mean']:.2f}, "
+                    f"{100 * g['mean']:+.1f} ± {100 * g['se']:.1f} points (paired, se): more steps {'pay' if budget['more_steps_pay'] else 'do not pay'}{took}",
+                    "or else (the issue's alternative to 1 M env steps in 2 h): the compute-optimal budget measured, to ≥ 2× it, within 2 h",
+                    _met(shown), "budget.json"))  # fmt: skip
     loop = _get(ls, "loop", "runs")
     if loop:
         best = max(loop.values(), key=lambda r: r["two_hour_env_steps"])
