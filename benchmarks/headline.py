@@ -172,24 +172,38 @@ def rows() -> list[tuple[str, str, str, str, str]]:
             target, verdict, f"eval/{name}.json",
         ))
 
-    agents = _load("agents.json")
-    if agents:
-        ref = agents["reference"]
+    def compared(res: dict) -> tuple[str, dict, bool]:
+        """Each agent's seed mean ± std, the verdicts against the reference, whether every agent has enough seeds."""
         def spread(r: dict, key: str, fmt: str) -> str:  # no std from one seed
             return f" ± {r[key]['seed_std']:{fmt}}" if len(r["seeds"]) > 1 else ""
 
         each = "; ".join(
             f"{a} {r['coverage_rate']['seed_mean']:.1%}{spread(r, 'coverage_rate', '.1%')} / {r['collisions']['seed_mean']:.2f}{spread(r, 'collisions', '.2f')}"
             f" ({len(r['seeds'])} seed{'s' if len(r['seeds']) > 1 else ''})"
-            for a, r in agents["agents"].items()
+            for a, r in res["agents"].items()
         )
-        vs = agents["versus"]
-        enough = all(v["enough_seeds"] for v in vs.values())
+        return each, res["versus"], all(v["enough_seeds"] for v in res["versus"].values())
+
+    agents = _load("agents.json")
+    if agents:
+        ref = agents["reference"]
+        each, vs, enough = compared(agents)
         out.append((f"agents compared, one recipe and budget, {len(agents['held_out_seeds'])} held-out {agents['scenario']} episodes deployed: "
                     "coverage / collisions, mean ± std over training seeds",
                     each, f"{ref} ahead of {' and '.join(vs)} by more than the seed std on both, ≥ {agents['min_seeds']} seeds each",
                     _met(all(v["beats"] for v in vs.values())) if enough else f"**not met**: fewer than {agents['min_seeds']} seeds each",
                     "agents.json"))  # fmt: skip
+    enc = _load("map-encoder.json")
+    if enc:
+        each, vs, enough = compared(enc)
+        ahead = "; ".join(
+            f"{enc['reference']} − {o}: {100 * v['coverage_rate']['difference']:+.1f} points (seed std {100 * v['coverage_rate']['larger_seed_std']:.1f}), "
+            f"{v['collisions']['difference']:+.2f} collisions (seed std {v['collisions']['larger_seed_std']:.2f})"
+            for o, v in vs.items()
+        )
+        out.append((f"map encoder: GGT-QMIX with convolutions over the crop and global view (ggt_cnn) against the linear one (ggt), recipe L1, "
+                    f"{len(enc['held_out_seeds'])} held-out {enc['scenario']} episodes deployed, mean ± std over training seeds",
+                    f"{each}. {ahead}", "", "", "map-encoder.json"))  # fmt: skip
 
     shore = _load("shore.json")
     if shore:
