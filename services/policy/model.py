@@ -274,8 +274,7 @@ MAP_ENCODERS: tuple[str, ...] = ("linear", "cnn")
 
 
 def _conv_stack(c_in: int, side: int) -> tuple[nn.Module, int]:
-    """Two 3×3 convolutions of 16 channels, stride 2, and a flatten: (module, flat width). Cheap on this CPU (a full-
-    resolution first layer made a learner update 1.7× the linear encoder's; this one, see docs/training.md)."""
+    """Two 3×3 convolutions of 16 channels, stride 2, and a flatten: (module, flat width)."""
     net = nn.Sequential(
         nn.Conv2d(c_in, 16, 3, stride=2, padding=1), nn.ReLU(),
         nn.Conv2d(16, 16, 3, stride=2, padding=1), nn.ReLU(),
