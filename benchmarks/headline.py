@@ -285,7 +285,7 @@ def rows() -> list[tuple[str, str, str, str, str]]:
         per_2h = run["env_steps"] / run["wall_s"] * 7200
         out.append((f"the shipped recipe's run ({run['ref']}: shield, the planner's labels, label fleets, validation)",
                     f"{run['env_steps']:,} env steps in {run['wall_s'] / 60:.0f} min: {per_2h / 1e6:.2f} M env steps in 2 h",
-                    "a complex run of ≥ 1 M env steps in 2 h", _met(per_2h >= 1_000_000), f"models/{run['file']} provenance"))  # fmt: skip
+                    "a complex run of ≥ 1 M env steps in 2 h (or, the issue's alternative, the compute-optimal budget: next row)", _met(per_2h >= 1_000_000), f"models/{run['file']} provenance"))  # fmt: skip
     budget = _load("budget.json")
     if budget:
         snaps = {(t["budget"], t["steps"]): t for t in budget["snapshots"]}
