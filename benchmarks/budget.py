@@ -90,10 +90,13 @@ def read_curve(path: Path) -> dict:
             if name in ("select/coverage", "select/collisions"):
                 sel.setdefault(step, {"wall_s": float(r["wall_s"])})[name.split("/")[1]] = value
             elif name == "charts/demo_agreement":
-                agree.setdefault(step // WINDOW, []).append(value)
+                agree.setdefault(step // WINDOW, []).append((step, value))
     return {
         "validation": [{"env_steps": s, **v} for s, v in sorted(sel.items())],
-        "demo_agreement": [{"env_steps_from": k * WINDOW, "env_steps_to": (k + 1) * WINDOW, "mean": float(np.mean(v))} for k, v in sorted(agree.items())],
+        "demo_agreement": [
+            {"env_steps_from": k * WINDOW, "env_steps_to": (k + 1) * WINDOW, "mean": float(np.mean([a for _, a in v])), "at_env_steps": float(np.mean([t for t, _ in v]))}
+            for k, v in sorted(agree.items())
+        ],
         "wall_s": wall,
     }
 
@@ -135,7 +138,7 @@ def plot(result: dict, path: Path) -> None:
         v = c["validation"]
         ax.plot([r["env_steps"] / 1e3 for r in v], [100 * r["coverage"] for r in v], "o-", alpha=0.6, label=f"validation, {int(name) // 1000} k run (2 episodes)")
         a = c["demo_agreement"]
-        ag.plot([(r["env_steps_from"] + r["env_steps_to"]) / 2e3 for r in a], [r["mean"] for r in a], "o-", label=f"{int(name) // 1000} k run")
+        ag.plot([r["at_env_steps"] / 1e3 for r in a], [r["mean"] for r in a], "o-", label=f"{int(name) // 1000} k run (mean of each {WINDOW // 100 / 10:g} k window)")
     s = result["snapshots"]
     ax.errorbar([t["steps"] / 1e3 for t in s], [100 * t["coverage_mean"] for t in s], yerr=[100 * t["coverage_std"] / math.sqrt(len(result["held_out_seeds"])) for t in s],
                 fmt="ks", capsize=3, label=f"held out, deployed ({len(result['held_out_seeds'])} episodes, ± se)")  # fmt: skip
