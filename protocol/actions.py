@@ -14,6 +14,8 @@ N_ACTIONS = 9
 ACTION_NAMES: tuple[str, ...] = ("hold", "E", "NE", "N", "NW", "W", "SW", "S", "SE")
 HOLD = 0
 """Hold station: the waypoint is the vessel's own position."""
+NO_ACTION = N_ACTIONS
+"""A vessel's previous action before its first decision of an episode (an agent with `last_action` reads it)."""
 HEADINGS_RAD = np.arange(N_ACTIONS - 1) * (np.pi / 4)
 """(8,) heading of move action k at index k - 1, radians counter-clockwise from east."""
 ACTION_DIRS = np.concatenate([np.zeros((1, 2)), np.stack([np.cos(HEADINGS_RAD), np.sin(HEADINGS_RAD)], axis=1)])

@@ -226,7 +226,7 @@ class ShoreCommand:
     command: int = wire("u8")
 
 
-@message(type_id=13, version=2, name="transition")
+@message(type_id=13, version=3, name="transition")
 class TransitionRecord:
     """One multi-agent transition for the centralised trainer (N agents, stacked entity frames).
 
@@ -256,6 +256,8 @@ class TransitionRecord:
     next_state: np.ndarray = wire(Array("float32", (None,)))
     obs_global: np.ndarray = wire(Array("float32", (None, None, None, None)))
     next_global: np.ndarray = wire(Array("float32", (None, None, None, None)))
+    obs_last: np.ndarray = wire(Array("uint8", (None,)))
+    next_last: np.ndarray = wire(Array("uint8", (None,)))
 
 
 ALL_MESSAGES: tuple[type, ...] = (Nav, Camera, Sonar, Radar, Truth, Clock, Action, EntityFrame, ShoreCommand, TransitionRecord)

@@ -25,7 +25,7 @@ import torch
 from protocol.actions import N_ACTIONS
 from services.mixer_trainer.learner import QFunction, agent_batch
 from services.mixer_trainer.shards import ShardWriter
-from services.mixer_trainer.transitions import frames_to_arrays, is_demo_bundle, stacked_record, step_columns
+from services.mixer_trainer.transitions import FRAME, first_last, frames_to_arrays, is_demo_bundle, stacked_record, step_columns
 from services.perception.pipeline import BatchedPerception
 
 
@@ -79,6 +79,8 @@ class Collector:
         self.episode_id = 0
         """Id of the next episode to begin; a checkpoint saves it, resume restores it."""
         self.obs: dict[str, np.ndarray] = {}
+        self.last_EN = first_last(n_envs, self.n_agents)
+        """(E, N) the actions the vessels applied on the last step (`NO_ACTION` at an episode's start): the frames' `last`."""
         self.frames: list = []
         self.shield = None
         self.expert = None
@@ -96,6 +98,7 @@ class Collector:
         self._reset_perception(seed)
         self.live_E = np.ones(self.n_envs, dtype=bool)
         self.returns_E = np.zeros(self.n_envs)
+        self.last_EN = first_last(self.n_envs, self.n_agents)
         self.obs = self._observe()
         self.episode_ids = self.episode_id + np.arange(self.n_envs)
         self.episode_id += self.n_envs
@@ -107,7 +110,7 @@ class Collector:
         msgs = [m for b in range(self.n_envs) for m in self.sim.sensor_messages_batch(b)]
         # The E·N entity frames of this step (world-major), as the agent stores them and the demonstrator reads them.
         self.frames = self.perception.step(float(self.sim.time_s), msgs)
-        return frames_to_arrays(self.frames, self.sim.global_state(), self.n_envs, self.n_agents)
+        return frames_to_arrays(self.frames, self.sim.global_state(), self.n_envs, self.n_agents, self.last_EN)
 
     def step(self, q_fn: QFunction, epsilon: float, rng: np.random.Generator, actions_EN: np.ndarray | None = None) -> StepOut:
         """Act in every world, step, observe; transitions of the worlds that were live.
@@ -124,6 +127,7 @@ class Collector:
         if self.shield is not None:
             actions_EN = self.shielded(actions_EN, q)
         res = self.sim.step(actions_EN.astype(np.int64))
+        self.last_EN = np.asarray(actions_EN).astype(FRAME["last"].dtype)  # the next frames' previous action: what was applied
         nxt = self._observe()
         live = self.live_E.copy()
         demo_E = np.full(self.n_envs, is_demo_bundle(self.bundle_tag))

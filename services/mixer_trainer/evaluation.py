@@ -12,6 +12,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import torch
 
+from protocol.actions import NO_ACTION
 from protocol.messages import EntityFrame
 from services.policy.model import frames_to_batch
 from services.sim.metrics import EPISODE_METRICS, MILESTONE_METRICS
@@ -22,14 +23,23 @@ METRICS = (*EPISODE_METRICS, *MILESTONE_METRICS, "return", "steps")
 ActFn = Callable[[list[EntityFrame]], np.ndarray]
 
 
-def greedy_actions(agent: torch.nn.Module) -> ActFn:
-    """argmax-Q actions of a learned agent (no exploration, no shield)."""
+class greedy_actions:  # noqa: N801 - an ActFn factory by use, a class for its per-episode state
+    """argmax-Q actions of a learned agent (no exploration, no shield); it keeps each vessel's last action (the
+    agent's `last` input, as `decide.Decider` does), which `reset` (called by `run_episodes` per episode) clears."""
 
-    def act(frames: list[EntityFrame]) -> np.ndarray:
+    def __init__(self, agent: torch.nn.Module) -> None:
+        self.agent = agent
+        self.last: dict[int, int] = {}
+
+    def reset(self) -> None:
+        self.last = {}
+
+    def __call__(self, frames: list[EntityFrame]) -> np.ndarray:
+        last = np.array([self.last.get(int(f.usv), NO_ACTION) for f in frames], np.int64)
         with torch.inference_mode():
-            return agent(frames_to_batch(frames)).argmax(-1).numpy()
-
-    return act
+            actions = self.agent(frames_to_batch(frames, last)).argmax(-1).numpy()
+        self.last.update({int(f.usv): int(a) for f, a in zip(frames, actions, strict=True)})
+        return actions
 
 
 def baseline_actions(name: str, scenario_cfg, seed: int = 0) -> tuple[ActFn, Callable[[], None]]:
@@ -123,6 +133,8 @@ def run_episodes(
         frames_of.reset(int(seed)) if perception == "error" else frames_of.reset()
         if reset_hook is not None:
             reset_hook()
+        if hasattr(act, "reset"):  # an actor with per-episode state (`greedy_actions`)
+            act.reset()
         if observer is not None:
             observer.episode_start(int(seed), sim)
         ret = 0.0

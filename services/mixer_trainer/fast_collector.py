@@ -22,6 +22,7 @@ import torch
 from protocol.messages import TokenType
 from services.mixer_trainer.collector import Collector
 from services.mixer_trainer.learner import QFunction, agent_batch, trimmed_q
+from services.mixer_trainer.transitions import first_last
 from services.perception.error_model import ErrorModelConfig, ErrorPerception
 
 
@@ -61,6 +62,7 @@ class FastCollector(Collector):
         self.shard_index = 0
         self.episode_id = 0
         self.obs: dict[str, np.ndarray] = {}
+        self.last_EN = first_last(n_envs, self.n_agents)
         self._frame: dict[str, np.ndarray] = {}
         self.shield = None
         self.expert = None
@@ -77,7 +79,7 @@ class FastCollector(Collector):
         return {
             "features": f["features"], "kinematics": f["kinematics"], "mask": f["mask"], "crop": f["crop"], "flags": f["flags"],
             "global": f["global"],
-            "state": self.sim.global_state(),
+            "state": self.sim.global_state(), "last": self.last_EN,
         }
 
     def _q_values(self, q_fn: QFunction, obs: dict[str, np.ndarray]) -> np.ndarray:

@@ -167,10 +167,12 @@ def transitions_from_recording(
         if len(now) < n or len(nxt) < n or state is None or next_state is None:
             incomplete += 1
             continue
+        before = applied.get((ep, step - 1))  # what the vessels applied on the step before (none: the episode's first)
         yield record_from_frames(
             [now[i] for i in range(n)], [nxt[i] for i in range(n)], state, next_state,
             np.asarray(app["actions"], np.int64), float(app["reward"]), bool(app["done"]), bool(app["truncated"]),
             episode=ep, step=step, bundle=bundles.get((ep, step), "live"),
+            last_N=None if before is None or len(before["actions"]) != n else np.asarray(before["actions"], np.int64),
         )
         report.records += 1
     if incomplete:

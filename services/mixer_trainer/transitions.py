@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from protocol.actions import NO_ACTION
 from protocol.messages import GLOBAL_CHANNELS, GLOBAL_SIZE, EntityFrame, TransitionRecord
 
 log = logging.getLogger("services.mixer_trainer.shards")  # the record readers' warnings keep the logger they had
@@ -41,7 +42,8 @@ class FrameColumn:
     replay_dtype: type | None
     """As the replay stores it; None: only the record keeps it (steps and the replay leave it out)."""
     entity_attr: str | None = None
-    """The `EntityFrame` attribute a per-vessel column is stacked from; None: the mixer's global state."""
+    """The `EntityFrame` attribute a per-vessel column is stacked from; None: the collector gives it (the mixer's global
+    state, each vessel's last applied action)."""
 
 
 FRAME: dict[str, FrameColumn] = {
@@ -54,6 +56,8 @@ FRAME: dict[str, FrameColumn] = {
     "global": FrameColumn("obs_global", ("n_agents", "global_channels", "global_size", "global_size"), np.float32, np.float16, "coverage_global"),
     "flags": FrameColumn("obs_flags", ("n_agents",), np.uint16, None, "flags"),
     "state": FrameColumn("state", ("state_dim",), np.float32, np.float32),
+    # the action each vessel applied on the step before the frame (after the shield), NO_ACTION before its first
+    "last": FrameColumn("obs_last", ("n_agents",), np.uint8, np.uint8),
 }
 """Every frame column, in record order."""
 FRAME_COLUMNS: tuple[str, ...] = tuple(name for name, col in FRAME.items() if col.replay_dtype is not None)
@@ -138,15 +142,24 @@ def next_side(cols: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return {name: cols[NEXT + name] for name in FRAME_COLUMNS}
 
 
-def frames_to_arrays(frames: list[EntityFrame], state_ES: np.ndarray, n_envs: int, n_agents: int) -> dict[str, np.ndarray]:
-    """E·N entity frames (k = e·N + i) and the worlds' (E, S) global state as (E, N, ...) frame columns."""
+def frames_to_arrays(
+    frames: list[EntityFrame], state_ES: np.ndarray, n_envs: int, n_agents: int, last_EN: np.ndarray | None = None,
+) -> dict[str, np.ndarray]:
+    """E·N entity frames (k = e·N + i), the worlds' (E, S) global state and (E, N) the actions the vessels applied on
+    the step before (None: the episode's first frames, `NO_ACTION`) as (E, N, ...) frame columns."""
     out = {}
     for name, col in FRAME.items():
         if col.entity_attr is not None:
             a = np.stack([getattr(f, col.entity_attr) for f in frames]).astype(col.dtype)
             out[name] = a.reshape(n_envs, n_agents, *a.shape[1:])
     out["state"] = state_ES
+    out["last"] = first_last(n_envs, n_agents) if last_EN is None else np.asarray(last_EN).astype(FRAME["last"].dtype).reshape(n_envs, n_agents)
     return out
+
+
+def first_last(n_envs: int, n_agents: int) -> np.ndarray:
+    """(E, N) the `last` column of an episode's first frames: no vessel has applied an action yet."""
+    return np.full((n_envs, n_agents), NO_ACTION, FRAME["last"].dtype)
 
 
 def step_columns(
@@ -181,12 +194,13 @@ def stacked_record(
 
 def record_from_frames(
     frames: list[EntityFrame], next_frames: list[EntityFrame], state_S: np.ndarray, next_state_S: np.ndarray, actions_N: np.ndarray,
-    reward: float, done: bool, truncated: bool, episode: int, step: int, bundle: str,
+    reward: float, done: bool, truncated: bool, episode: int, step: int, bundle: str, last_N: np.ndarray | None = None,
 ) -> TransitionRecord:
-    """A live recorder's transition (`./fleet up --record`): the N vessels' frames of one step and the next."""
+    """A live recorder's transition (`./fleet up --record`): the N vessels' frames of one step and the next; `last_N`
+    the actions applied on the step before (None: the episode's first step). The next frames' last actions are `actions_N`."""
     n, state_dtype = len(frames), FRAME["state"].dtype
-    obs = frames_to_arrays(frames, np.asarray(state_S, state_dtype)[None], 1, n)
-    nxt = frames_to_arrays(next_frames, np.asarray(next_state_S, state_dtype)[None], 1, n)
+    obs = frames_to_arrays(frames, np.asarray(state_S, state_dtype)[None], 1, n, None if last_N is None else np.asarray(last_N)[None])
+    nxt = frames_to_arrays(next_frames, np.asarray(next_state_S, state_dtype)[None], 1, n, np.asarray(actions_N)[None])
     return stacked_record(
         obs, nxt, 0, episode=episode, step=step, bundle=bundle, feature_spec=frames[0].feature_spec, actions_N=actions_N,
         reward=reward, done=done, truncated=truncated,

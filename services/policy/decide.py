@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from protocol.actions import HEADINGS_RAD, N_ACTIONS
+from protocol.actions import HEADINGS_RAD, N_ACTIONS, NO_ACTION
 from protocol.messages import Action, ActionFlag, Command, EntityFrame, StreamFlag
 from services.perception.encoders import FEATURE_MODALITIES, frame_provides
 from services.policy.onnx_runtime import frames_to_arrays
@@ -155,6 +155,8 @@ def failsafe_reason(
 class _VesselState:
     mode: Command = Command.RESUME
     start_xy: tuple[float, float] | None = None
+    last_action: int = NO_ACTION
+    """The action this Decider sent the vessel last (after the shield and failsafe), the agent's `last` input."""
 
 
 class Decider:
@@ -254,7 +256,8 @@ class Decider:
                 learned.append(i)
                 steer[i] = True
         if learned:
-            batch = frames_to_arrays([frames[i] for i in learned])
+            last = np.array([self._vessel(frames[i].usv).last_action for i in learned], np.int64)
+            batch = frames_to_arrays([frames[i] for i in learned], last)
             try:
                 s, q = policy.evaluate([frames[i] for i in learned], batch)
             except Exception as exc:  # noqa: BLE001 - a failing policy must not stop the vessel deciding: hold
@@ -288,6 +291,8 @@ class Decider:
         if self._swapped:
             flags |= ActionFlag.SWAPPED
             self._swapped = False
+        for i, f in enumerate(frames):
+            self._vessel(f.usv).last_action = int(actions[i])
         self.counters["decisions"] += n
         latency_ms = (time.perf_counter() - t0) * 1e3
         return [

@@ -21,20 +21,22 @@ from pathlib import Path
 
 import numpy as np
 
+from protocol.actions import NO_ACTION
 from protocol.messages import N_KIN, N_TOKENS, EntityFrame
 from services.perception.encoders import FEATURE_MODALITIES
 
-INPUTS: tuple[str, ...] = ("features", "kinematics", "mask", "crop", "global")
-"""The agent's named inputs; a graph exported before the global view (entity frame v2) has the first four."""
+INPUTS: tuple[str, ...] = ("features", "kinematics", "mask", "crop", "global", "last")
+"""The agent's named inputs; a graph takes the first four and those its network reads (`global` since entity frame v2,
+`last`, int64, with `AgentConfig.last_action`)."""
 _EXPORTING = threading.Lock()
 """torch.onnx.export keeps global state: two threads exporting at once fail."""
 
 
 def batch_arrays(
     features_BF: np.ndarray, kinematics_BTK: np.ndarray, mask_BT: np.ndarray, crop_BCC: np.ndarray | None = None,
-    global_BKGG: np.ndarray | None = None,
+    global_BKGG: np.ndarray | None = None, last_B: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
-    """The agent's input dict from stacked arrays (B may be B·N); float32 / bool, padded tokens zeroed.
+    """The agent's input dict from stacked arrays (B may be B·N); float32 / bool / int64 (`last_B`), padded tokens zeroed.
 
     Padded tokens are zeroed so nothing non-finite in them can leak through attention; NaN
     in the crop reads as outside the harbour (-1), in the global view as nothing seen (0).
@@ -48,11 +50,17 @@ def batch_arrays(
         out["crop"] = np.nan_to_num(np.asarray(crop_BCC, np.float32), nan=-1.0)
     if global_BKGG is not None:
         out["global"] = np.nan_to_num(np.asarray(global_BKGG, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    if last_B is not None:
+        last = np.asarray(last_B, np.int64)
+        if last.shape != (len(feats),):
+            raise ValueError(f"last actions are {last.shape}, expected ({len(feats)},): one per frame")
+        out["last"] = last
     return out
 
 
-def frames_to_arrays(frames: Sequence[EntityFrame]) -> dict[str, np.ndarray]:
-    """Stack entity frames into the agent's input dict (leading dim B = len(frames)); no crop (global view) when any frame lacks one."""
+def frames_to_arrays(frames: Sequence[EntityFrame], last_B: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Stack entity frames into the agent's input dict (leading dim B = len(frames)); no crop (global view) when any frame
+    lacks one; `last_B` the vessels' last applied actions (`decide.Decider` keeps them), None: not given."""
     if not frames:
         raise ValueError("frames_to_batch needs at least one entity frame")
 
@@ -61,7 +69,7 @@ def frames_to_arrays(frames: Sequence[EntityFrame]) -> dict[str, np.ndarray]:
 
     return batch_arrays(
         np.stack([f.features for f in frames]), np.stack([f.kinematics for f in frames]), np.stack([f.mask for f in frames]),
-        stacked([f.coverage_crop for f in frames]), stacked([f.coverage_global for f in frames]),
+        stacked([f.coverage_crop for f in frames]), stacked([f.coverage_global for f in frames]), last_B,
     )
 
 
@@ -79,9 +87,9 @@ def export_onnx(agent, opset: int = 17) -> bytes:
             super().__init__()
             self.agent = agent
 
-        def forward(self, features, kinematics, mask, crop, *glob):
+        def forward(self, features, kinematics, mask, crop, *extra):
             batch = {"features": features, "kinematics": kinematics, "mask": mask, "crop": crop}
-            return self.agent({**batch, "global": glob[0]} if glob else batch)
+            return self.agent({**batch, **dict(zip(names[4:], extra, strict=True))})
 
     cfg = agent.cfg
     example = (
@@ -90,9 +98,11 @@ def export_onnx(agent, opset: int = 17) -> bytes:
         torch.ones(2, N_TOKENS, dtype=torch.bool),
         torch.zeros(2, cfg.crop_size, cfg.crop_size),
     )
+    names = list(INPUTS[:4])
     if getattr(cfg, "use_global", False):  # a graph only takes the inputs its network reads
-        example = (*example, torch.zeros(2, cfg.global_channels, cfg.global_size, cfg.global_size))
-    names = list(INPUTS[: len(example)])
+        example, names = (*example, torch.zeros(2, cfg.global_channels, cfg.global_size, cfg.global_size)), [*names, "global"]
+    if getattr(cfg, "last_action", False):
+        example, names = (*example, torch.tensor([0, 1], dtype=torch.long)), [*names, "last"]
     buf = io.BytesIO()
     with _EXPORTING, warnings.catch_warnings():
         warnings.simplefilter("ignore")  # tracer warnings about shape checks that are constant per config
@@ -180,6 +190,10 @@ def run(sess, batch: dict) -> np.ndarray:
             feed["global"] = np.ascontiguousarray(feed["global"][:, :k])  # a graph from before the home-region channel
         elif isinstance(k, int) and feed["global"].ndim == 4 and feed["global"].shape[1] < k:
             raise ValueError(f"global view is {tuple(feed['global'].shape[1:])}, this agent needs {tuple(wanted['global'].shape[1:])}")
+    if "last" in wanted:
+        if "last" not in feed:
+            raise ValueError("this agent reads each vessel's last applied action (AgentConfig.last_action); the batch has no 'last'")
+        feed["last"] = np.clip(feed["last"].astype(np.int64), 0, NO_ACTION)
     return sess.run(["q"], feed)[0]
 
 
