@@ -25,7 +25,14 @@ import torch
 from protocol.actions import N_ACTIONS
 from services.mixer_trainer.learner import QFunction, agent_batch
 from services.mixer_trainer.shards import ShardWriter
-from services.mixer_trainer.transitions import FRAME, first_last, frames_to_arrays, is_demo_bundle, stacked_record, step_columns
+from services.mixer_trainer.transitions import (
+    FRAME,
+    first_last,
+    frames_to_arrays,
+    is_demo_bundle,
+    stacked_record,
+    step_columns,
+)
 from services.perception.pipeline import BatchedPerception
 
 
