@@ -193,17 +193,22 @@ def rows() -> list[tuple[str, str, str, str, str]]:
                     each, f"{ref} ahead of {' and '.join(vs)} by more than the seed std on both, ≥ {agents['min_seeds']} seeds each",
                     _met(all(v["beats"] for v in vs.values())) if enough else f"**not met**: fewer than {agents['min_seeds']} seeds each",
                     "agents.json"))  # fmt: skip
-    enc = _load("map-encoder.json")
-    if enc:
+    ablations = (
+        ("map-encoder.json", "map encoder: GGT-QMIX with convolutions over the crop and global view (ggt_cnn) against the linear one (ggt)"),
+        ("last-action.json", "last action: GGT-QMIX reading each vessel's last applied action (ggt_last) against the one without (ggt)"),
+    )
+    for file, what in ablations:
+        enc = _load(file)
+        if not enc:
+            continue
         each, vs, enough = compared(enc)
         ahead = "; ".join(
             f"{enc['reference']} − {o}: {100 * v['coverage_rate']['difference']:+.1f} points (seed std {100 * v['coverage_rate']['larger_seed_std']:.1f}), "
             f"{v['collisions']['difference']:+.2f} collisions (seed std {v['collisions']['larger_seed_std']:.2f})"
             for o, v in vs.items()
         )
-        out.append((f"map encoder: GGT-QMIX with convolutions over the crop and global view (ggt_cnn) against the linear one (ggt), recipe L1, "
-                    f"{len(enc['held_out_seeds'])} held-out {enc['scenario']} episodes deployed, mean ± std over training seeds",
-                    f"{each}. {ahead}", "", "", "map-encoder.json"))  # fmt: skip
+        out.append((f"{what}, recipe L1, {len(enc['held_out_seeds'])} held-out {enc['scenario']} episodes deployed, mean ± std over training seeds",
+                    f"{each}. {ahead}", "", "", file))  # fmt: skip
 
     shore = _load("shore.json")
     if shore:

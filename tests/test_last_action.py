@@ -81,6 +81,8 @@ def test_the_decider_feeds_each_vessel_the_action_it_applied_last():
     assert spy.seen[-1] == [EAST]  # only vessel 0 reached the policy
     decider.decide_batch([make_frame(usv=1, seq=2), make_frame(usv=0, seq=2)])
     assert spy.seen[-1] == [HOLD, EAST]  # vessel 1 applied the hold, vessel 0 east; in the frames' order
+    decider.decide(make_frame(usv=0, seq=0))  # an earlier stamp: the sim began a new episode
+    assert spy.seen[-1] == [NO_ACTION]
     fresh = Decider(spy, DeciderConfig(shield=ShieldConfig(enabled=False)))
     fresh.decide(make_frame(usv=0, seq=3))
     assert spy.seen[-1] == [NO_ACTION]  # a new Decider (an episode, a restarted process) starts without one

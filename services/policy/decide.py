@@ -157,6 +157,8 @@ class _VesselState:
     start_xy: tuple[float, float] | None = None
     last_action: int = NO_ACTION
     """The action this Decider sent the vessel last (after the shield and failsafe), the agent's `last` input."""
+    last_stamp_s: float = -math.inf
+    """Stamp of the frame it answered; an earlier stamp is a new episode (the sim restarted): no last action then."""
 
 
 class Decider:
@@ -239,6 +241,8 @@ class Decider:
         learned: list[int] = []
         for i, f in enumerate(frames):
             st = self._vessel(f.usv)
+            if float(f.stamp_s) < st.last_stamp_s:
+                st.last_action = NO_ACTION
             if st.start_xy is None and not f.flags & StreamFlag.NAV_MISSING and np.isfinite(f.nav[:2]).all():
                 st.start_xy = (float(f.nav[0]), float(f.nav[1]))
             reason = failsafe_reason(f, policy.feature_spec, getattr(policy, "feature_width", None), getattr(policy, "modalities", FEATURE_MODALITIES))
@@ -292,7 +296,8 @@ class Decider:
             flags |= ActionFlag.SWAPPED
             self._swapped = False
         for i, f in enumerate(frames):
-            self._vessel(f.usv).last_action = int(actions[i])
+            st = self._vessel(f.usv)
+            st.last_action, st.last_stamp_s = int(actions[i]), float(f.stamp_s)
         self.counters["decisions"] += n
         latency_ms = (time.perf_counter() - t0) * 1e3
         return [

@@ -199,8 +199,11 @@ class _Capture:
         self.feature_spec = policy.feature_spec
         self.feature_width = getattr(policy, "feature_width", None)
         self.scores: np.ndarray | None = None
+        self.last: np.ndarray | None = None
+        """The vessel's last applied action the Decider fed with the frame (an agent with `AgentConfig.last_action` reads it)."""
 
     def evaluate(self, frames, batch):
+        self.last = None if "last" not in batch else np.asarray(batch["last"]).copy()
         s, q = self.inner.evaluate(frames, batch)
         self.scores = np.asarray(s, np.float32)[0].copy()  # the Decider evaluates one frame at a time here
         return s, q
@@ -334,7 +337,7 @@ def explain_vessel(log: VesselLog, wanted: Sequence[tuple[int, int]], scenario, 
             elif not a.flags & ActionFlag.FAILSAFE:
                 decider.command(Command.RESUME, log.usv)
         active = decider.pending or decider.policy
-        active.scores = None
+        active.scores, active.last = None, None
         recomputed = decider.decide(d.frame)
         if (d.episode, int(d.frame.seq)) in want:
             out.append(_explain_one(d, recomputed, decider.policy, cfg))
@@ -352,7 +355,7 @@ def _explain_one(d: Decision, recomputed, capture: _Capture, cfg) -> Explanation
     from services.policy.trg import COL, TRGConfig, build_trg, cpa, ground_velocity
 
     frame, policy = d.frame, capture.inner
-    batch = frames_to_batch([frame])
+    batch = frames_to_batch([frame], capture.last)
     learned = isinstance(policy, LearnedPolicy)
     agent = policy.bundle.agent if learned else None
     variant = getattr(agent, "variant", "baseline")

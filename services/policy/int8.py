@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from protocol.actions import NO_ACTION
 from services.policy import onnx_runtime
 from services.policy.bundle import BundleError, LoadedBundle, Registry
 from services.policy.model import batch_from_arrays
@@ -65,6 +66,8 @@ class Frames:
     source: dict = field(default_factory=dict)
     global_BKGG: np.ndarray | None = None
     """The global views, for a network that reads them (`AgentConfig.use_global`); None: a graph without that input."""
+    last_B: np.ndarray | None = None
+    """Each frame's last applied action, for a network that reads it (`AgentConfig.last_action`); None: a graph without it."""
 
     def __len__(self) -> int:
         return len(self.features_BF)
@@ -72,12 +75,15 @@ class Frames:
     def feed(self, sl: slice = slice(None)) -> dict[str, np.ndarray]:
         """ONNX Runtime inputs for frames `sl`."""
         out = {"features": self.features_BF[sl], "kinematics": self.kinematics_BTK[sl], "mask": self.mask_BT[sl], "crop": self.crop_BCC[sl]}
-        return out if self.global_BKGG is None else {**out, "global": self.global_BKGG[sl]}
+        if self.global_BKGG is not None:
+            out["global"] = self.global_BKGG[sl]
+        return out if self.last_B is None else {**out, "last": self.last_B[sl]}
 
     def batch(self, sl: slice = slice(None)) -> dict[str, torch.Tensor]:
         """The agent's input dict for frames `sl`."""
         glob = None if self.global_BKGG is None else self.global_BKGG[sl]
-        return batch_from_arrays(self.features_BF[sl], self.kinematics_BTK[sl], self.mask_BT[sl], self.crop_BCC[sl], glob)
+        last = None if self.last_B is None else self.last_B[sl]
+        return batch_from_arrays(self.features_BF[sl], self.kinematics_BTK[sl], self.mask_BT[sl], self.crop_BCC[sl], glob, last)
 
     def chunks(self, size: int = 64) -> Iterator[dict[str, np.ndarray]]:
         for i in range(0, len(self), size):
@@ -95,18 +101,21 @@ def collect_frames(agent: nn.Module, source: FrameSource, encoders=None) -> Fram
     per = BatchedPerception(n_usv=sim.n_usv, batch=source.worlds, cfg=cfg, encoders=encoders)
     rng = np.random.default_rng(source.seed)
     parts: list[dict[str, torch.Tensor]] = []
+    last = np.full(source.worlds * sim.n_usv, NO_ACTION, np.int64)
     for _ in range(source.steps):
         msgs = [m for b in range(source.worlds) for m in sim.sensor_messages_batch(b)]
-        batch = batch_from_arrays(*_stack(per.step(sim.time_s, msgs)))
+        batch = batch_from_arrays(*_stack(per.step(sim.time_s, msgs)), last)
         with torch.inference_mode():
             act = agent(batch).argmax(-1).numpy()
         explore = rng.random(act.shape) < source.epsilon
         act = np.where(explore, rng.integers(0, 9, act.shape), act)
         sim.step(act.reshape(source.worlds, sim.n_usv))
         parts.append(batch)
-    cat = {k: torch.cat([p[k] for p in parts]).numpy() for k in ("features", "kinematics", "mask", "crop", "global")}
+        last = act
+    cat = {k: torch.cat([p[k] for p in parts]).numpy() for k in ("features", "kinematics", "mask", "crop", "global", "last")}
     glob = cat["global"][:, : agent.cfg.global_channels] if getattr(agent.cfg, "use_global", False) else None  # the channels its graph takes
-    return Frames(cat["features"], cat["kinematics"], cat["mask"], cat["crop"], source=asdict(source), global_BKGG=glob)
+    last_B = cat["last"] if getattr(agent.cfg, "last_action", False) else None
+    return Frames(cat["features"], cat["kinematics"], cat["mask"], cat["crop"], source=asdict(source), global_BKGG=glob, last_B=last_B)
 
 
 def _stack(frames) -> tuple[np.ndarray, ...]:
