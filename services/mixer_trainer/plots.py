@@ -65,6 +65,7 @@ COMPARE_PANELS = (
     ("charts/coverage", "training episodes: coverage"),
     ("charts/collisions", "training episodes: collisions"),
     ("select/coverage", "validation (greedy, real pipeline): coverage"),
+    ("charts/demo_agreement", "agreement with the demonstrator's labels"),
 )
 
 
@@ -94,7 +95,7 @@ def compare_curves(groups: dict[str, list[str | Path]], png: str | Path, title: 
     data = {name: [read_metrics(Path(p) / "metrics.csv" if Path(p).is_dir() else p) for p in paths] for name, paths in groups.items()}
     end = max((rows[-1, 0] for runs in data.values() for m in runs for rows in m.values() if len(rows)), default=1.0)
     grid = np.linspace(0, end, 200)
-    fig, axes = plt.subplots(1, len(COMPARE_PANELS), figsize=(15, 4.2))
+    fig, axes = plt.subplots(1, len(COMPARE_PANELS), figsize=(5 * len(COMPARE_PANELS), 4.2))
     for ax, (key, label) in zip(axes, COMPARE_PANELS):
         for i, (name, runs) in enumerate(data.items()):
             colour = f"C{i}"
