@@ -70,6 +70,7 @@ def typical_messages() -> dict[str, object]:
             next_flags=_z(n, dtype=np.uint16), next_crop=_z(n, TYPICAL_CROP, TYPICAL_CROP), next_state=_z(200),
             obs_global=_z(n, GLOBAL_CHANNELS, GLOBAL_SIZE, GLOBAL_SIZE), next_global=_z(n, GLOBAL_CHANNELS, GLOBAL_SIZE, GLOBAL_SIZE),
             obs_last=_z(n, dtype=np.uint8), next_last=_z(n, dtype=np.uint8),
+            obs_advice=_z(n, dtype=np.uint8), next_advice=_z(n, dtype=np.uint8),
         ),
     }
 

@@ -258,6 +258,8 @@ class TransitionRecord:
     next_global: np.ndarray = wire(Array("float32", (None, None, None, None)))
     obs_last: np.ndarray = wire(Array("uint8", (None,)))
     next_last: np.ndarray = wire(Array("uint8", (None,)))
+    obs_advice: np.ndarray = wire(Array("uint8", (None,)))
+    next_advice: np.ndarray = wire(Array("uint8", (None,)))
 
 
 ALL_MESSAGES: tuple[type, ...] = (Nav, Camera, Sonar, Radar, Truth, Clock, Action, EntityFrame, ShoreCommand, TransitionRecord)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from protocol.actions import NO_ACTION
 from services.mixer_trainer.config import AlgorithmConfig, TrainConfig
 from services.mixer_trainer.learner import Learner, agent_batch, beta_at, epsilon_at
 from services.mixer_trainer.transitions import TransitionShape
@@ -19,7 +20,11 @@ def sample_cols(b: int = 5, seed: int = 0) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(seed)
     shape = TransitionShape(n_agents=N, feature_dim=8, state_dim=S, crop_size=4)
     cols = {}
+    inputs = ("last", "advice", "next_last", "next_advice")  # per-frame action inputs: none here (draws as before they existed)
     for name, (s, dtype) in shape.columns().items():
+        if name in inputs:
+            cols[name] = np.full((b, *s), NO_ACTION, dtype)
+            continue
         cols[name] = rng.random((b, *s)) > 0.3 if dtype == np.bool_ else rng.normal(size=(b, *s)).astype(dtype)
     cols["actions"] = rng.integers(0, 9, (b, N)).astype(np.uint8)
     cols["proposed"] = cols["actions"].copy()  # nothing vetoed

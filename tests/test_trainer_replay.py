@@ -82,7 +82,7 @@ def test_replay_over_the_ram_budget_goes_to_memmap(tmp_path):
 
 def test_bytes_per_transition_counts_every_column():
     shape = TransitionShape(n_agents=8, feature_dim=288, state_dim=100)
-    per_frame = 8 * (288 * 4 + 16 * 7 * 4 + 16 + 16 * 16 * 2 + 3 * 24 * 24 * 2 + 1) + 100 * 4  # ... crop f16, global view (3 channels) f16, last action
+    per_frame = 8 * (288 * 4 + 16 * 7 * 4 + 16 + 16 * 16 * 2 + 3 * 24 * 24 * 2 + 1 + 1) + 100 * 4  # ... crop f16, global view (3 channels) f16, last action, advice
     assert shape.bytes_per_transition == 2 * per_frame + 8 + 8 + 8 + 4 + 4 + 1  # actions, proposed, expert, reward, discount, demo
 
 

@@ -43,6 +43,7 @@ def make_record(i: int, n: int = 3, f: int = 8, s: int = 5) -> TransitionRecord:
         next_crop=rng.random((n, 4, 4)).astype(np.float32), next_state=rng.normal(size=s).astype(np.float32),
         obs_global=rng.random((n, GLOBAL_CHANNELS, 3, 3)).astype(np.float32), next_global=rng.random((n, GLOBAL_CHANNELS, 3, 3)).astype(np.float32),
             obs_last=rng.integers(0, 10, n).astype(np.uint8), next_last=rng.integers(0, 9, n).astype(np.uint8),
+            obs_advice=rng.integers(0, 10, n).astype(np.uint8), next_advice=rng.integers(0, 10, n).astype(np.uint8),
     )
 
 

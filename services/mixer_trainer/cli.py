@@ -132,7 +132,7 @@ def evaluation_card(trainer) -> dict:
     seeds = list(range(ex.eval_seed, ex.eval_seed + ex.eval_episodes))
     agent = trainer.published_agent().eval()  # the card describes what is published
     t0 = time.perf_counter()
-    rows = run_episodes(greedy_actions(agent), trainer.scenario, seeds, trainer.collector.perception.encoders) if seeds else []
+    rows = run_episodes(greedy_actions(agent, trainer.scenario), trainer.scenario, seeds, trainer.collector.perception.encoders) if seeds else []
     return {
         "scenario": trainer.cfg.task.scenario,
         "seeds": seeds,

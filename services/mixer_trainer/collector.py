@@ -88,6 +88,8 @@ class Collector:
         self.obs: dict[str, np.ndarray] = {}
         self.last_EN = first_last(n_envs, self.n_agents)
         """(E, N) the actions the vessels applied on the last step (`NO_ACTION` at an episode's start): the frames' `last`."""
+        self.advisor = None
+        """A classical planner whose action on every frame the agent reads (`AgentConfig.advice`, the `advice` column); None: none."""
         self.frames: list = []
         self.shield = None
         self.expert = None
@@ -106,6 +108,8 @@ class Collector:
         self.live_E = np.ones(self.n_envs, dtype=bool)
         self.returns_E = np.zeros(self.n_envs)
         self.last_EN = first_last(self.n_envs, self.n_agents)
+        if self.advisor is not None:
+            self.advisor.reset()
         self.obs = self._observe()
         self.episode_ids = self.episode_id + np.arange(self.n_envs)
         self.episode_id += self.n_envs
@@ -117,7 +121,19 @@ class Collector:
         msgs = [m for b in range(self.n_envs) for m in self.sim.sensor_messages_batch(b)]
         # The E·N entity frames of this step (world-major), as the agent stores them and the demonstrator reads them.
         self.frames = self.perception.step(float(self.sim.time_s), msgs)
-        return frames_to_arrays(self.frames, self.sim.global_state(), self.n_envs, self.n_agents, self.last_EN)
+        return frames_to_arrays(self.frames, self.sim.global_state(), self.n_envs, self.n_agents, self.last_EN, self._advice())
+
+    def _expert_labels(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """(E, N) the demonstrator's labels of the frames; where the advisor is the same planner, its advice on them
+        (the same planner on the same frames decides the same: `tests/test_action_inputs.py`), not a second run of it."""
+        if self.advisor is not None and self.advisor.name == self.expert.name:
+            return np.asarray(obs["advice"], np.int64)
+        return self.demo_actions(self.expert)
+
+    def _advice(self) -> np.ndarray | None:
+        """(E, N) the advising planner's actions on this step's frames (`AgentConfig.advice`), once per frame so its state
+        follows the episode as a deployed vessel's does; None without one."""
+        return None if self.advisor is None else self.demo_actions(self.advisor).astype(FRAME["advice"].dtype)
 
     def step(self, q_fn: QFunction, epsilon: float, rng: np.random.Generator, actions_EN: np.ndarray | None = None) -> StepOut:
         """Act in every world, step, observe; transitions of the worlds that were live.
@@ -129,7 +145,7 @@ class Collector:
             q = self._q_values(q_fn, obs)
             actions_EN = epsilon_greedy(q, epsilon, rng).reshape(self.n_envs, self.n_agents)
             if self.expert is not None:  # what the demonstrator would do in the frames the agent acts in (DAgger)
-                expert_EN = self.demo_actions(self.expert)
+                expert_EN = self._expert_labels(obs)
         proposed_EN = actions_EN
         if self.shield is not None:
             actions_EN = self.shielded(actions_EN, q)

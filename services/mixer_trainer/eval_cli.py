@@ -85,9 +85,9 @@ def run(args: argparse.Namespace) -> int:
         if args.deployed:
             from services.policy.decide import LearnedPolicy
 
-            act, reset = deployed_actions(LearnedPolicy(bundle), cfg)
+            act, reset = deployed_actions(LearnedPolicy(bundle, cfg), cfg)
         else:
-            act = greedy_actions(bundle.agent)
+            act = greedy_actions(bundle.agent, cfg)
     t0 = time.perf_counter()
 
     def show(row: dict) -> None:

@@ -25,19 +25,29 @@ ActFn = Callable[[list[EntityFrame]], np.ndarray]
 
 class greedy_actions:  # noqa: N801 - an ActFn factory by use, a class for its per-episode state
     """argmax-Q actions of a learned agent (no exploration, no shield); it keeps each vessel's last action (the
-    agent's `last` input, as `decide.Decider` does), which `reset` (called by `run_episodes` per episode) clears."""
+    agent's `last` input, as `decide.Decider` does) and, for an agent with `AgentConfig.advice`, the advising planner
+    (built for `scenario_cfg`, which such an agent needs); `reset` (called by `run_episodes` per episode) clears both."""
 
-    def __init__(self, agent: torch.nn.Module) -> None:
+    def __init__(self, agent: torch.nn.Module, scenario_cfg=None) -> None:
+        from services.policy.baselines import make_advisor
+
         self.agent = agent
         self.last: dict[int, int] = {}
+        advice = getattr(agent.cfg, "advice", "")
+        if advice and scenario_cfg is None:
+            raise ValueError(f"this agent reads the {advice!r} planner's advice: give the scenario it plans on")
+        self.advisor = make_advisor(advice, scenario_cfg) if advice else None
 
     def reset(self) -> None:
         self.last = {}
+        if self.advisor is not None:
+            self.advisor.reset()
 
     def __call__(self, frames: list[EntityFrame]) -> np.ndarray:
         last = np.array([self.last.get(int(f.usv), NO_ACTION) for f in frames], np.int64)
+        advice = None if self.advisor is None else np.asarray(self.advisor.decide(list(frames)), np.int64)
         with torch.inference_mode():
-            actions = self.agent(frames_to_batch(frames, last)).argmax(-1).numpy()
+            actions = self.agent(frames_to_batch(frames, last, advice)).argmax(-1).numpy()
         self.last.update({int(f.usv): int(a) for f, a in zip(frames, actions, strict=True)})
         return actions
 
@@ -67,6 +77,8 @@ def deployed_actions(policy, scenario_cfg, **shield_changes) -> tuple[ActFn, Cal
 
     def reset() -> None:
         holder["decider"] = Decider(policy, cfg)
+        if getattr(policy, "advisor", None) is not None:  # the advising planner's belief starts each episode empty
+            policy.advisor.reset()
 
     return act, reset
 

@@ -63,6 +63,7 @@ class FastCollector(Collector):
         self.episode_id = 0
         self.obs: dict[str, np.ndarray] = {}
         self.last_EN = first_last(n_envs, self.n_agents)
+        self.advisor = None
         self._frame: dict[str, np.ndarray] = {}
         self.shield = None
         self.expert = None
@@ -79,7 +80,7 @@ class FastCollector(Collector):
         return {
             "features": f["features"], "kinematics": f["kinematics"], "mask": f["mask"], "crop": f["crop"], "flags": f["flags"],
             "global": f["global"],
-            "state": self.sim.global_state(), "last": self.last_EN,
+            "state": self.sim.global_state(), "last": self.last_EN, "advice": first_last(self.n_envs, self.n_agents) if self.advisor is None else self._advice(),
         }
 
     def _q_values(self, q_fn: QFunction, obs: dict[str, np.ndarray]) -> np.ndarray:

@@ -56,10 +56,10 @@ def agent_batch(cols: dict[str, np.ndarray], prefix: str = "") -> dict[str, torc
     def flat(x: np.ndarray) -> np.ndarray:
         return x.reshape(b * n, *x.shape[2:])
 
-    glob, last = cols.get(prefix + "global"), cols.get(prefix + "last")
+    glob, last, advice = (cols.get(prefix + k) for k in ("global", "last", "advice"))
     return batch_from_arrays(
         flat(feats), flat(cols[prefix + "kinematics"]), flat(cols[prefix + "mask"]), flat(cols[prefix + "crop"]),
-        None if glob is None else flat(glob), None if last is None else flat(last),
+        None if glob is None else flat(glob), None if last is None else flat(last), None if advice is None else flat(advice),
     )
 
 

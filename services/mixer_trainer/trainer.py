@@ -146,6 +146,10 @@ class Trainer:
         self.in_round = False
         self.round_is_demo = False
         self.pretrained = False
+        if self.agent_cfg.advice:  # the planner the agent reads beside its frames, in every collector (label fleets: below)
+            from services.policy.baselines import make_advisor
+
+            self.collector.advisor = make_advisor(self.agent_cfg.advice, self.scenario, batch=cfg.task.n_envs, seed=ex.seed)
         self.demonstrator = None
         if cfg.task.demo_policy:
             from services.policy.baselines import make_policy
@@ -211,6 +215,10 @@ class Trainer:
             collector.trim_tokens = self.collector.trim_tokens
             demonstrator = make_policy(task.demo_policy, scenario, batch=task.label_envs, seed=self.cfg.experiment.seed)
             collector.expert = demonstrator
+            if self.agent_cfg.advice:
+                from services.policy.baselines import make_advisor
+
+                collector.advisor = make_advisor(self.agent_cfg.advice, scenario, batch=task.label_envs, seed=self.cfg.experiment.seed)
             self.label_fleets.append(LabelFleet(n, collector, demonstrator, self.cfg.experiment.seed))
         self.labels = LabelBuffer(self.shape, alg.label_capacity)
 
@@ -331,7 +339,7 @@ class Trainer:
             self._drain(self.remote)
         seeds = list(range(ex.select_seed, ex.select_seed + ex.select_episodes))
         agent = self.learner.agent.eval()
-        rows = run_episodes(greedy_actions(agent), self.scenario, seeds, self.collector.perception.encoders)
+        rows = run_episodes(greedy_actions(agent, self.scenario), self.scenario, seeds, self.collector.perception.encoders)
         cov = float(np.mean([r["coverage_rate"] for r in rows]))
         col = float(np.mean([r["collisions"] for r in rows]))
         row = {"env_steps": self.env_steps, "updates": self.learner.updates, "coverage": cov, "collisions": col,

@@ -58,6 +58,8 @@ FRAME: dict[str, FrameColumn] = {
     "state": FrameColumn("state", ("state_dim",), np.float32, np.float32),
     # the action each vessel applied on the step before the frame (after the shield), NO_ACTION before its first
     "last": FrameColumn("obs_last", ("n_agents",), np.uint8, np.uint8),
+    # the action a planner running beside the network took on the frame (`AgentConfig.advice`), NO_ACTION where none ran
+    "advice": FrameColumn("obs_advice", ("n_agents",), np.uint8, np.uint8),
 }
 """Every frame column, in record order."""
 FRAME_COLUMNS: tuple[str, ...] = tuple(name for name, col in FRAME.items() if col.replay_dtype is not None)
@@ -144,9 +146,11 @@ def next_side(cols: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 def frames_to_arrays(
     frames: list[EntityFrame], state_ES: np.ndarray, n_envs: int, n_agents: int, last_EN: np.ndarray | None = None,
+    advice_EN: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
-    """E·N entity frames (k = e·N + i), the worlds' (E, S) global state and (E, N) the actions the vessels applied on
-    the step before (None: the episode's first frames, `NO_ACTION`) as (E, N, ...) frame columns."""
+    """E·N entity frames (k = e·N + i), the worlds' (E, S) global state, (E, N) the actions the vessels applied on
+    the step before (None: the episode's first frames, `NO_ACTION`) and (E, N) the advising planner's actions on
+    the frames (None: no planner ran, `NO_ACTION`) as (E, N, ...) frame columns."""
     out = {}
     for name, col in FRAME.items():
         if col.entity_attr is not None:
@@ -154,11 +158,13 @@ def frames_to_arrays(
             out[name] = a.reshape(n_envs, n_agents, *a.shape[1:])
     out["state"] = state_ES
     out["last"] = first_last(n_envs, n_agents) if last_EN is None else np.asarray(last_EN).astype(FRAME["last"].dtype).reshape(n_envs, n_agents)
+    out["advice"] = first_last(n_envs, n_agents) if advice_EN is None else np.asarray(advice_EN).astype(FRAME["advice"].dtype).reshape(n_envs, n_agents)
     return out
 
 
 def first_last(n_envs: int, n_agents: int) -> np.ndarray:
-    """(E, N) the `last` column of an episode's first frames: no vessel has applied an action yet."""
+    """(E, N) `NO_ACTION`: the `last` column of an episode's first frames (no vessel has applied an action yet), the
+    `advice` column where no planner advises."""
     return np.full((n_envs, n_agents), NO_ACTION, FRAME["last"].dtype)
 
 

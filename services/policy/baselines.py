@@ -525,3 +525,8 @@ def make_policy(name: str, cfg: ScenarioConfig, batch: int = 1, seed: int = 0):
         raise ValueError(f"unknown baseline {name!r}; expected one of {sorted(POLICIES)}")
     cls = POLICIES[name]
     return cls(cfg, batch, seed) if name in ("random", "hold") else cls(cfg, batch)
+
+
+def make_advisor(advice: str, cfg: ScenarioConfig, batch: int = 1, seed: int = 0):
+    """The planner an agent with `AgentConfig.advice` reads beside its frames (`make_policy(advice, ...)`); None for ""."""
+    return make_policy(advice, cfg, batch=batch, seed=seed) if advice else None

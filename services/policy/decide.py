@@ -84,14 +84,18 @@ class Policy(Protocol):
 
 
 class LearnedPolicy:
-    """A loaded policy bundle in eager PyTorch (`--runtime torch`); scores are its Q-values."""
+    """A loaded policy bundle in eager PyTorch (`--runtime torch`); scores are its Q-values.
 
-    def __init__(self, bundle: LoadedBundle) -> None:
+    A bundle whose agent reads a planner's advice (`AgentConfig.advice`) gets that planner as `advisor`, built for
+    `scenario_cfg` (the harbour and fleet it plans on; default: the complex harbour); the `Decider` runs it."""
+
+    def __init__(self, bundle: LoadedBundle, scenario_cfg=None) -> None:
         self.bundle = bundle
         self.name = bundle.ref
         self.feature_spec: str | None = bundle.feature_spec
         self.feature_width = bundle.agent.cfg.feature_width
         self.modalities = tuple(bundle.agent.cfg.modalities)
+        self.advisor = advisor_for(getattr(bundle.agent.cfg, "advice", ""), scenario_cfg)
 
     def evaluate(self, frames: Sequence[EntityFrame], batch: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray | None]:
         import torch
@@ -118,6 +122,17 @@ class BaselinePolicy:
     def evaluate(self, frames: Sequence[EntityFrame], batch: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray | None]:
         actions = np.clip(np.asarray(self.baseline.decide(list(frames)), dtype=np.int64).reshape(len(frames)), 0, N_ACTIONS - 1)
         return baseline_scores(actions), None
+
+
+def advisor_for(advice: str, scenario_cfg=None):
+    """The planner a learned policy reads beside its frames (`AgentConfig.advice`), one slot per vessel of the
+    scenario's fleet; None for "" (no advice)."""
+    if not advice:
+        return None
+    from services.policy.baselines import make_advisor
+    from services.sim.config import make_config
+
+    return make_advisor(advice, scenario_cfg if scenario_cfg is not None else make_config("complex"))
 
 
 def baseline_scores(actions_B: np.ndarray) -> np.ndarray:
@@ -239,10 +254,12 @@ class Decider:
         scores = np.zeros((n, N_ACTIONS), np.float32)
         steer = np.zeros(n, bool)  # frames whose action passes the shield
         learned: list[int] = []
+        advisor = getattr(policy, "advisor", None)
+        restarted = False
         for i, f in enumerate(frames):
             st = self._vessel(f.usv)
             if float(f.stamp_s) < st.last_stamp_s:
-                st.last_action = NO_ACTION
+                st.last_action, restarted = NO_ACTION, True
             if st.start_xy is None and not f.flags & StreamFlag.NAV_MISSING and np.isfinite(f.nav[:2]).all():
                 st.start_xy = (float(f.nav[0]), float(f.nav[1]))
             reason = failsafe_reason(f, policy.feature_spec, getattr(policy, "feature_width", None), getattr(policy, "modalities", FEATURE_MODALITIES))
@@ -259,9 +276,17 @@ class Decider:
             else:
                 learned.append(i)
                 steer[i] = True
+        advice = None
+        if advisor is not None:  # on every frame, as in training: the planner's belief follows the whole episode
+            if restarted:
+                advisor.reset()
+            try:
+                advice = np.asarray(advisor.decide(list(frames)), np.int64)
+            except ValueError:  # a frame the planner cannot place (a vessel outside its fleet): no advice
+                advice = np.full(n, NO_ACTION, np.int64)
         if learned:
             last = np.array([self._vessel(frames[i].usv).last_action for i in learned], np.int64)
-            batch = frames_to_arrays([frames[i] for i in learned], last)
+            batch = frames_to_arrays([frames[i] for i in learned], last, None if advice is None else advice[learned])
             try:
                 s, q = policy.evaluate([frames[i] for i in learned], batch)
             except Exception as exc:  # noqa: BLE001 - a failing policy must not stop the vessel deciding: hold

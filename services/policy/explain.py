@@ -199,11 +199,15 @@ class _Capture:
         self.feature_spec = policy.feature_spec
         self.feature_width = getattr(policy, "feature_width", None)
         self.scores: np.ndarray | None = None
+        self.advisor = getattr(policy, "advisor", None)
         self.last: np.ndarray | None = None
         """The vessel's last applied action the Decider fed with the frame (an agent with `AgentConfig.last_action` reads it)."""
+        self.advice: np.ndarray | None = None
+        """The advising planner's action the Decider fed with the frame (`AgentConfig.advice`)."""
 
     def evaluate(self, frames, batch):
         self.last = None if "last" not in batch else np.asarray(batch["last"]).copy()
+        self.advice = None if "advice" not in batch else np.asarray(batch["advice"]).copy()
         s, q = self.inner.evaluate(frames, batch)
         self.scores = np.asarray(s, np.float32)[0].copy()  # the Decider evaluates one frame at a time here
         return s, q
@@ -305,7 +309,7 @@ def explain_vessel(log: VesselLog, wanted: Sequence[tuple[int, int]], scenario, 
                 raise BundleError(f"the recording's policy {name!r}: {exc}") from exc
         if name not in loaded:
             try:
-                loaded[name] = LearnedPolicy(registry.load(name))
+                loaded[name] = LearnedPolicy(registry.load(name), scenario)
             except BundleError as exc:
                 raise BundleError(
                     f"the recording's vessel ran {name!r}, which cannot be loaded from {registry.root} ({exc}); "
@@ -337,7 +341,7 @@ def explain_vessel(log: VesselLog, wanted: Sequence[tuple[int, int]], scenario, 
             elif not a.flags & ActionFlag.FAILSAFE:
                 decider.command(Command.RESUME, log.usv)
         active = decider.pending or decider.policy
-        active.scores, active.last = None, None
+        active.scores, active.last, active.advice = None, None, None
         recomputed = decider.decide(d.frame)
         if (d.episode, int(d.frame.seq)) in want:
             out.append(_explain_one(d, recomputed, decider.policy, cfg))
@@ -355,7 +359,7 @@ def _explain_one(d: Decision, recomputed, capture: _Capture, cfg) -> Explanation
     from services.policy.trg import COL, TRGConfig, build_trg, cpa, ground_velocity
 
     frame, policy = d.frame, capture.inner
-    batch = frames_to_batch([frame], capture.last)
+    batch = frames_to_batch([frame], capture.last, capture.advice)
     learned = isinstance(policy, LearnedPolicy)
     agent = policy.bundle.agent if learned else None
     variant = getattr(agent, "variant", "baseline")

@@ -27,6 +27,7 @@ from torch import nn
 
 from protocol.actions import NO_ACTION
 from services.policy import onnx_runtime
+from services.policy.baselines import make_advisor
 from services.policy.bundle import BundleError, LoadedBundle, Registry
 from services.policy.model import batch_from_arrays
 
@@ -68,6 +69,8 @@ class Frames:
     """The global views, for a network that reads them (`AgentConfig.use_global`); None: a graph without that input."""
     last_B: np.ndarray | None = None
     """Each frame's last applied action, for a network that reads it (`AgentConfig.last_action`); None: a graph without it."""
+    advice_B: np.ndarray | None = None
+    """The advising planner's action on each frame (`AgentConfig.advice`); None: a graph without that input."""
 
     def __len__(self) -> int:
         return len(self.features_BF)
@@ -77,13 +80,16 @@ class Frames:
         out = {"features": self.features_BF[sl], "kinematics": self.kinematics_BTK[sl], "mask": self.mask_BT[sl], "crop": self.crop_BCC[sl]}
         if self.global_BKGG is not None:
             out["global"] = self.global_BKGG[sl]
-        return out if self.last_B is None else {**out, "last": self.last_B[sl]}
+        if self.last_B is not None:
+            out["last"] = self.last_B[sl]
+        return out if self.advice_B is None else {**out, "advice": self.advice_B[sl]}
 
     def batch(self, sl: slice = slice(None)) -> dict[str, torch.Tensor]:
         """The agent's input dict for frames `sl`."""
         glob = None if self.global_BKGG is None else self.global_BKGG[sl]
         last = None if self.last_B is None else self.last_B[sl]
-        return batch_from_arrays(self.features_BF[sl], self.kinematics_BTK[sl], self.mask_BT[sl], self.crop_BCC[sl], glob, last)
+        advice = None if self.advice_B is None else self.advice_B[sl]
+        return batch_from_arrays(self.features_BF[sl], self.kinematics_BTK[sl], self.mask_BT[sl], self.crop_BCC[sl], glob, last, advice)
 
     def chunks(self, size: int = 64) -> Iterator[dict[str, np.ndarray]]:
         for i in range(0, len(self), size):
@@ -102,9 +108,13 @@ def collect_frames(agent: nn.Module, source: FrameSource, encoders=None) -> Fram
     rng = np.random.default_rng(source.seed)
     parts: list[dict[str, torch.Tensor]] = []
     last = np.full(source.worlds * sim.n_usv, NO_ACTION, np.int64)
+    advisor = make_advisor(getattr(agent.cfg, "advice", ""), cfg, batch=source.worlds)
+    slots = np.arange(source.worlds * sim.n_usv)
     for _ in range(source.steps):
         msgs = [m for b in range(source.worlds) for m in sim.sensor_messages_batch(b)]
-        batch = batch_from_arrays(*_stack(per.step(sim.time_s, msgs)), last)
+        frames = per.step(sim.time_s, msgs)
+        advice = None if advisor is None else np.asarray(advisor.decide(frames, slots=slots), np.int64)
+        batch = batch_from_arrays(*_stack(frames), last, advice if advice is not None else np.full(len(slots), NO_ACTION))
         with torch.inference_mode():
             act = agent(batch).argmax(-1).numpy()
         explore = rng.random(act.shape) < source.epsilon
@@ -112,10 +122,12 @@ def collect_frames(agent: nn.Module, source: FrameSource, encoders=None) -> Fram
         sim.step(act.reshape(source.worlds, sim.n_usv))
         parts.append(batch)
         last = act
-    cat = {k: torch.cat([p[k] for p in parts]).numpy() for k in ("features", "kinematics", "mask", "crop", "global", "last")}
+    cat = {k: torch.cat([p[k] for p in parts]).numpy() for k in ("features", "kinematics", "mask", "crop", "global", "last", "advice")}
     glob = cat["global"][:, : agent.cfg.global_channels] if getattr(agent.cfg, "use_global", False) else None  # the channels its graph takes
     last_B = cat["last"] if getattr(agent.cfg, "last_action", False) else None
-    return Frames(cat["features"], cat["kinematics"], cat["mask"], cat["crop"], source=asdict(source), global_BKGG=glob, last_B=last_B)
+    advice_B = cat["advice"] if getattr(agent.cfg, "advice", "") else None
+    return Frames(cat["features"], cat["kinematics"], cat["mask"], cat["crop"], source=asdict(source), global_BKGG=glob, last_B=last_B,
+                  advice_B=advice_B)
 
 
 def _stack(frames) -> tuple[np.ndarray, ...]:

@@ -23,7 +23,7 @@ from torch import nn
 from protocol.actions import N_ACTIONS, NO_ACTION
 from protocol.messages import ENTITY_RANGE_M, GLOBAL_CHANNELS, GLOBAL_SIZE, N_KIN, N_TOKENS, EntityFrame, TokenType
 from services.perception.encoders import FEATURE_MODALITIES
-from services.policy.onnx_runtime import frames_to_arrays
+from services.policy.onnx_runtime import ACTION_INPUTS, frames_to_arrays
 from services.policy.trg import COL, TRGConfig, attention_mask, build_trg, padding_adjacency
 
 MODALITIES: tuple[str, ...] = FEATURE_MODALITIES
@@ -76,6 +76,12 @@ class AgentConfig:
     """Read the action the vessel applied on the step before (pymarl's `obs_last_action`; `protocol.actions.NO_ACTION`
     before its first decision): an embedding added to the Self token (the `mlp` agent: a one-hot input). The policy
     process keeps it per vessel (`decide.Decider`); a bundle saved before the field loads with False."""
+    advice: str = ""
+    """Read the action a classical planner (`services.policy.baselines`, e.g. "frontier") would take on the same frame
+    (the network's `advice` input, `NO_ACTION` where the planner gives none): an embedding added to the Self token (`mlp`:
+    one-hot), as in residual policy learning. The planner runs beside the network on what the vessel knows (its own
+    entity frames and the harbour chart): the collectors, the evaluator and the `Decider` build it from the scenario.
+    "" (default, and every bundle saved before the field): no advice."""
     pos_scale_m: float = ENTITY_RANGE_M
     """Relative positions are divided by this before embedding."""
     vel_scale_m_s: float = 3.0
@@ -109,6 +115,7 @@ class AgentConfig:
         d.setdefault("global_channels", 2)  # saved before the home-region channel
         d.setdefault("map_encoder", "linear")  # saved before the convolutional map encoder
         d.setdefault("last_action", False)  # saved before the last-action input
+        d.setdefault("advice", "")  # saved before the planner's advice input
         if d["map_encoder"] not in MAP_ENCODERS:
             raise ValueError(f"unknown map_encoder {d['map_encoder']!r}; expected one of {MAP_ENCODERS}")
         missing = [m for m in MODALITIES if m not in d.get("feature_dims", {m: 0 for m in MODALITIES})]
@@ -127,9 +134,10 @@ def batch_from_arrays(
     crop_BCC: np.ndarray | torch.Tensor | None = None,
     global_BKGG: np.ndarray | torch.Tensor | None = None,
     last_B: np.ndarray | torch.Tensor | None = None,
+    advice_B: np.ndarray | torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """The agent's input dict as tensors (e.g. from a `TransitionRecord`'s `obs_*`; B may be B·N); `last_B` each
-    vessel's last applied action (`AgentConfig.last_action`).
+    vessel's last applied action (`AgentConfig.last_action`), `advice_B` the planner's action (`AgentConfig.advice`).
 
     `onnx_runtime.batch_arrays`'s rules (float32 / bool, padded tokens zeroed, NaN in the crop read as outside, in
     the global view as nothing seen), the same values (`tests/test_policy_model.py`), run in torch: the learner's
@@ -148,6 +156,8 @@ def batch_from_arrays(
         out["global"] = torch.nan_to_num(_tensor(global_BKGG).float(), nan=0.0, posinf=0.0, neginf=0.0)
     if last_B is not None:
         out["last"] = _tensor(last_B).long()
+    if advice_B is not None:
+        out["advice"] = _tensor(advice_B).long()
     return out
 
 
@@ -159,9 +169,9 @@ def _tensors(arrays: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
     return {k: torch.from_numpy(np.require(v, requirements=["C", "W"])) for k, v in arrays.items()}  # decoded frames are read-only
 
 
-def frames_to_batch(frames: Sequence[EntityFrame], last_B: np.ndarray | None = None) -> dict[str, torch.Tensor]:
+def frames_to_batch(frames: Sequence[EntityFrame], last_B: np.ndarray | None = None, advice_B: np.ndarray | None = None) -> dict[str, torch.Tensor]:
     """Stack entity frames into the agent's input dict (leading dim B = len(frames)): `onnx_runtime.frames_to_arrays` as tensors."""
-    return _tensors(frames_to_arrays(frames, last_B))
+    return _tensors(frames_to_arrays(frames, last_B, advice_B))
 
 
 # ----------------------------------------------------------------------------- building blocks
@@ -245,6 +255,7 @@ class TokenEmbedding(nn.Module):
         self.kin_mlp = nn.Sequential(nn.Linear(N_KIN, cfg.kin_hidden), nn.ReLU(), nn.Linear(cfg.kin_hidden, cfg.d_model))
         self.type_emb = nn.Embedding(N_TYPES, cfg.d_model)
         self.last_emb = nn.Embedding(N_ACTIONS + 1, cfg.d_model) if cfg.last_action else None
+        self.advice_emb = nn.Embedding(N_ACTIONS + 1, cfg.d_model) if cfg.advice else None
 
     def forward(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         cfg = self.cfg
@@ -264,6 +275,8 @@ class TokenEmbedding(nn.Module):
             self_tok = self_tok + self.global_mlp(g if cfg.map_encoder == "cnn" else g.flatten(1))
         if self.last_emb is not None:
             self_tok = self_tok + self.last_emb(last_input(batch, feats.shape[0]))
+        if self.advice_emb is not None:
+            self_tok = self_tok + self.advice_emb(action_input(batch, "advice", feats.shape[0]))
         pos = kin[..., 0:2]
         # the type column goes through the type embedding; its slot carries the range instead
         scaled = torch.cat(
@@ -330,15 +343,20 @@ def global_input(batch: dict[str, torch.Tensor], cfg: AgentConfig) -> torch.Tens
     return g
 
 
+def action_input(batch: dict[str, torch.Tensor], key: str, n: int) -> torch.Tensor:
+    """(B,) an action input (`ACTION_INPUTS`) as embedding indices; refuses a batch without it (no silent default: a
+    policy process that forgot it would decide on "no action" every step). Out of range reads as `NO_ACTION`."""
+    x = batch.get(key)
+    if x is None:
+        raise ValueError(f"this agent reads {ACTION_INPUTS[key]}; the batch has no {key!r}")
+    if tuple(x.shape) != (n,):
+        raise ValueError(f"{key!r} is {tuple(x.shape)}, expected ({n},): one action per frame")
+    return x.long().clamp(0, NO_ACTION)
+
+
 def last_input(batch: dict[str, torch.Tensor], n: int) -> torch.Tensor:
-    """(B,) each vessel's last applied action as embedding indices; refuses a batch without it (no silent default:
-    a policy process that forgot it would decide on "no action yet" every step). Out of range reads as `NO_ACTION`."""
-    last = batch.get("last")
-    if last is None:
-        raise ValueError("this agent reads each vessel's last applied action (AgentConfig.last_action); the batch has no 'last'")
-    if tuple(last.shape) != (n,):
-        raise ValueError(f"'last' is {tuple(last.shape)}, expected ({n},): one action per frame")
-    return last.long().clamp(0, NO_ACTION)
+    """(B,) each vessel's last applied action (`action_input`)."""
+    return action_input(batch, "last", n)
 
 
 def token_types(batch: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -427,6 +445,7 @@ class MLPAgent(nn.Module):
         d_in = cfg.feature_width + N_TOKENS * N_KIN + cfg.crop_size * cfg.crop_size
         d_in += cfg.global_channels * cfg.global_size**2 if cfg.use_global else 0
         d_in += N_ACTIONS + 1 if cfg.last_action else 0
+        d_in += N_ACTIONS + 1 if cfg.advice else 0
         h = cfg.mlp_hidden
         self.net = nn.Sequential(nn.Linear(d_in, h), nn.ReLU(), nn.Linear(h, h), nn.ReLU(), nn.Linear(h, N_ACTIONS))
 
@@ -442,6 +461,8 @@ class MLPAgent(nn.Module):
             parts.append(global_input(batch, cfg).flatten(1))
         if cfg.last_action:
             parts.append(F.one_hot(last_input(batch, kin.shape[0]), N_ACTIONS + 1).float())
+        if cfg.advice:
+            parts.append(F.one_hot(action_input(batch, "advice", kin.shape[0]), N_ACTIONS + 1).float())
         return self.net(torch.cat(parts, -1))
 
 

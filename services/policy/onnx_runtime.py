@@ -25,16 +25,21 @@ from protocol.actions import NO_ACTION
 from protocol.messages import N_KIN, N_TOKENS, EntityFrame
 from services.perception.encoders import FEATURE_MODALITIES
 
-INPUTS: tuple[str, ...] = ("features", "kinematics", "mask", "crop", "global", "last")
+INPUTS: tuple[str, ...] = ("features", "kinematics", "mask", "crop", "global", "last", "advice")
 """The agent's named inputs; a graph takes the first four and those its network reads (`global` since entity frame v2,
-`last`, int64, with `AgentConfig.last_action`)."""
+`last` and `advice`, int64, with `AgentConfig.last_action` / `AgentConfig.advice`)."""
+ACTION_INPUTS: dict[str, str] = {
+    "last": "each vessel's last applied action (AgentConfig.last_action)",
+    "advice": "the planner's action on each frame (AgentConfig.advice)",
+}
+"""The per-frame action inputs (int64, one per frame; `NO_ACTION` where there is none) and what each is (for refusals)."""
 _EXPORTING = threading.Lock()
 """torch.onnx.export keeps global state: two threads exporting at once fail."""
 
 
 def batch_arrays(
     features_BF: np.ndarray, kinematics_BTK: np.ndarray, mask_BT: np.ndarray, crop_BCC: np.ndarray | None = None,
-    global_BKGG: np.ndarray | None = None, last_B: np.ndarray | None = None,
+    global_BKGG: np.ndarray | None = None, last_B: np.ndarray | None = None, advice_B: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """The agent's input dict from stacked arrays (B may be B·N); float32 / bool / int64 (`last_B`), padded tokens zeroed.
 
@@ -50,17 +55,19 @@ def batch_arrays(
         out["crop"] = np.nan_to_num(np.asarray(crop_BCC, np.float32), nan=-1.0)
     if global_BKGG is not None:
         out["global"] = np.nan_to_num(np.asarray(global_BKGG, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
-    if last_B is not None:
-        last = np.asarray(last_B, np.int64)
-        if last.shape != (len(feats),):
-            raise ValueError(f"last actions are {last.shape}, expected ({len(feats)},): one per frame")
-        out["last"] = last
+    for key, given in (("last", last_B), ("advice", advice_B)):
+        if given is not None:
+            a = np.asarray(given, np.int64)
+            if a.shape != (len(feats),):
+                raise ValueError(f"{key!r} actions are {a.shape}, expected ({len(feats)},): one per frame")
+            out[key] = a
     return out
 
 
-def frames_to_arrays(frames: Sequence[EntityFrame], last_B: np.ndarray | None = None) -> dict[str, np.ndarray]:
+def frames_to_arrays(frames: Sequence[EntityFrame], last_B: np.ndarray | None = None, advice_B: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Stack entity frames into the agent's input dict (leading dim B = len(frames)); no crop (global view) when any frame
-    lacks one; `last_B` the vessels' last applied actions (`decide.Decider` keeps them), None: not given."""
+    lacks one; `last_B` the vessels' last applied actions (`decide.Decider` keeps them), `advice_B` the planner's actions
+    on the frames (`AgentConfig.advice`); None: not given."""
     if not frames:
         raise ValueError("frames_to_batch needs at least one entity frame")
 
@@ -69,7 +76,7 @@ def frames_to_arrays(frames: Sequence[EntityFrame], last_B: np.ndarray | None = 
 
     return batch_arrays(
         np.stack([f.features for f in frames]), np.stack([f.kinematics for f in frames]), np.stack([f.mask for f in frames]),
-        stacked([f.coverage_crop for f in frames]), stacked([f.coverage_global for f in frames]), last_B,
+        stacked([f.coverage_crop for f in frames]), stacked([f.coverage_global for f in frames]), last_B, advice_B,
     )
 
 
@@ -103,6 +110,8 @@ def export_onnx(agent, opset: int = 17) -> bytes:
         example, names = (*example, torch.zeros(2, cfg.global_channels, cfg.global_size, cfg.global_size)), [*names, "global"]
     if getattr(cfg, "last_action", False):
         example, names = (*example, torch.tensor([0, 1], dtype=torch.long)), [*names, "last"]
+    if getattr(cfg, "advice", ""):
+        example, names = (*example, torch.tensor([1, 0], dtype=torch.long)), [*names, "advice"]
     buf = io.BytesIO()
     with _EXPORTING, warnings.catch_warnings():
         warnings.simplefilter("ignore")  # tracer warnings about shape checks that are constant per config
@@ -190,10 +199,11 @@ def run(sess, batch: dict) -> np.ndarray:
             feed["global"] = np.ascontiguousarray(feed["global"][:, :k])  # a graph from before the home-region channel
         elif isinstance(k, int) and feed["global"].ndim == 4 and feed["global"].shape[1] < k:
             raise ValueError(f"global view is {tuple(feed['global'].shape[1:])}, this agent needs {tuple(wanted['global'].shape[1:])}")
-    if "last" in wanted:
-        if "last" not in feed:
-            raise ValueError("this agent reads each vessel's last applied action (AgentConfig.last_action); the batch has no 'last'")
-        feed["last"] = np.clip(feed["last"].astype(np.int64), 0, NO_ACTION)
+    for key, what in ACTION_INPUTS.items():
+        if key in wanted:
+            if key not in feed:
+                raise ValueError(f"this agent reads {what}; the batch has no {key!r}")
+            feed[key] = np.clip(feed[key].astype(np.int64), 0, NO_ACTION)
     return sess.run(["q"], feed)[0]
 
 
@@ -209,6 +219,8 @@ class OnnxPolicy:
         `one_frame` (ONNX bytes only): decide one frame at a time on a session with the batch fixed to 1 (a vessel's
         policy process); a batch of several frames then gets a general session, built the first time one comes."""
         self.name, self.feature_spec, self.feature_width, self.modalities = name, feature_spec, feature_width, tuple(modalities)
+        self.advisor = None
+        """The planner whose action the graph reads (`advice` input), set by whoever loads a bundle with `AgentConfig.advice`."""
         self._model, self._threads = (bytes(model), threads) if isinstance(model, bytes | bytearray) else (None, threads)
         self._one = session(self._model, threads, batch=1) if one_frame and self._model is not None else None
         self._any = model if self._model is None else (None if self._one is not None else session(self._model, threads))

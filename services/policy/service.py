@@ -32,7 +32,7 @@ from protocol.keys import Keys
 from protocol.messages import ActionFlag, EntityFrame, ShoreCommand
 from services.perception.encoders import FEATURE_MODALITIES, SPEC_MODALITY_SEP, frame_provides
 from services.policy.bundle import DEFAULT_ROOT, BundleError, Registry
-from services.policy.decide import BaselinePolicy, Decider, DeciderConfig, LearnedPolicy, Policy
+from services.policy.decide import BaselinePolicy, Decider, DeciderConfig, LearnedPolicy, Policy, advisor_for
 from services.policy.onboard import OnboardReporter, mode_from_action_flags
 from services.transport import DECISION_QOS, ZenohSettings, heartbeat, open_session
 
@@ -66,7 +66,7 @@ def load_policy(
         import torch
 
         torch.set_num_threads(1)  # one vessel, one core's share: intra-op threads only contend
-        return LearnedPolicy(registry.load(ref, expect_feature_spec, allow_files=allow_files))
+        return LearnedPolicy(registry.load(ref, expect_feature_spec, allow_files=allow_files), scenario)
     if runtime == "onnx":
         from services.policy import onnx_runtime
 
@@ -74,6 +74,7 @@ def load_policy(
         modalities = export.header.get("config", {}).get("modalities", FEATURE_MODALITIES)
         policy = onnx_runtime.OnnxPolicy(export.ref, export.feature_spec, 0, export.model, modalities=modalities, one_frame=True)
         policy.feature_width = onnx_runtime.feature_width(policy._one)
+        policy.advisor = advisor_for(export.header.get("config", {}).get("advice", ""), scenario)
         return policy
     raise BundleError(f"unknown runtime {runtime!r}; expected torch or onnx")
 
