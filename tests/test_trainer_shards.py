@@ -266,7 +266,7 @@ def _live_recording(path, named: bool):
     from tests.policy_frames import make_frame
 
     keys = Keys("rec")
-    real = {(i, k): make_frame(usv=i, seq=k, seed=10 * k + i) for i in range(LIVE_N) for k in range(LIVE_STEPS + 1)}
+    real = {(i, k): make_frame(usv=i, seq=k, seed=10 * k + i, xy=(60.0 + 25.0 * k, 100.0 + 60.0 * i)) for i in range(LIVE_N) for k in range(LIVE_STEPS + 1)}
     messages = []  # (topic, source, JSON)
     for k in range(LIVE_STEPS + 1):
         messages.append((STATE_TOPIC, "sim", {"step": k, "episode": 0, "state": [float(k)] * 3}))
@@ -324,3 +324,22 @@ def test_a_recording_without_publisher_names_is_refused_unless_asked_for(tmp_pat
     trusting = ShardReport()
     assert len(list(transitions_from_recording(tmp_path / "old.mcap", trusting, allow_unattributed=True))) == LIVE_STEPS
     assert trusting.foreign_source == 0
+
+
+def test_a_live_recording_gets_the_advice_its_vessels_read_computed_again(tmp_path):
+    """A recording does not carry a planner's advice: read with an advisor, each record's two sides hold what that
+    planner says on the frames fed in step order; without one, `NO_ACTION`."""
+    from protocol.actions import NO_ACTION
+    from services.mixer_trainer.live import transitions_from_recording
+    from services.policy.baselines import make_advisor
+    from services.sim.config import make_config
+
+    real = _live_recording(tmp_path / "run.mcap", named=True)
+    cfg = make_config("complex", n_usv=LIVE_N)
+    reference = make_advisor("frontier", cfg)
+    want = [reference.decide([real[(i, k)] for i in range(LIVE_N)]).tolist() for k in range(LIVE_STEPS + 1)]
+    got = list(transitions_from_recording(tmp_path / "run.mcap", ShardReport(), advisor=make_advisor("frontier", cfg)))
+    assert [r.obs_advice.tolist() for r in got] == want[:LIVE_STEPS]
+    assert [r.next_advice.tolist() for r in got] == want[1:]
+    plain = list(transitions_from_recording(tmp_path / "run.mcap", ShardReport()))
+    assert all((r.obs_advice == NO_ACTION).all() and (r.next_advice == NO_ACTION).all() for r in plain)

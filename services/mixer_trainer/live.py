@@ -127,11 +127,15 @@ def _trusted(ch, path: Path, report: ShardReport, allow_unattributed: bool) -> b
 
 
 def transitions_from_recording(
-    path: str | Path, report: ShardReport | None = None, allow_unattributed: bool = False
+    path: str | Path, report: ShardReport | None = None, allow_unattributed: bool = False, advisor=None
 ) -> Iterator[TransitionRecord]:
     """Yield one `TransitionRecord` per complete step of a live recording, in order.
 
     `allow_unattributed`: also use channels recorded without their publisher's name (old recordings).
+    `advisor`: the planner of an agent that reads one's advice (`AgentConfig.advice`; `baselines.make_advisor`). The
+    recording does not carry the advice, so it is computed again here as the vessels' policy processes did: the planner
+    reads every step's frames in order and starts afresh with each episode (a step where some vessel's frame is missing
+    is not fed to it). None: the advice columns read `NO_ACTION`.
     """
     report = ShardReport() if report is None else report
     path = Path(path)
@@ -156,6 +160,7 @@ def transitions_from_recording(
             frames[(episode, int(ef.seq))][int(m.group(1))] = ef
         elif _ACTION.match(topic) is not None and "bundle" in msg:
             bundles.setdefault((episode, int(msg["seq"])), str(msg["bundle"]))
+    advice = _advice(frames, advisor) if advisor is not None else {}
     incomplete = 0
     for (ep, step), app in sorted(applied.items()):
         n = len(app["actions"])
@@ -173,8 +178,24 @@ def transitions_from_recording(
             np.asarray(app["actions"], np.int64), float(app["reward"]), bool(app["done"]), bool(app["truncated"]),
             episode=ep, step=step, bundle=bundles.get((ep, step), "live"),
             last_N=None if before is None or len(before["actions"]) != n else np.asarray(before["actions"], np.int64),
+            advice_N=advice.get((ep, step)), next_advice_N=advice.get((ep, step + 1), advice.get((ep, step))),
         )
         report.records += 1
     if incomplete:
         report.incomplete += incomplete
         log.warning("live recording %s: %d step(s) lacked a vessel's entity frame or the state; skipped", path, incomplete)
+
+
+def _advice(frames: dict[tuple[int, int], dict[int, EntityFrame]], advisor) -> dict[tuple[int, int], np.ndarray]:
+    """(episode, step) -> (N,) the advisor's actions on that step's frames, fed in order, reset at every episode."""
+    out: dict[tuple[int, int], np.ndarray] = {}
+    episode = None
+    for (ep, step), by_usv in sorted(frames.items()):
+        if ep != episode:
+            advisor.reset()
+            episode = ep
+        usvs = sorted(by_usv)
+        if usvs != list(range(len(usvs))) or len(usvs) != advisor.cfg.n_usv:
+            continue  # a vessel's frame is missing: the planner does not see this step
+        out[(ep, step)] = np.asarray(advisor.decide([by_usv[i] for i in usvs]), np.int64)
+    return out

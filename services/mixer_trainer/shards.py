@@ -218,12 +218,13 @@ def _next_message_record(path: Path, start: int, channels: dict[int, _ChannelInf
             pos += 1
 
 
-def read_shards(paths: Iterable[str | Path], report: ShardReport | None = None) -> Iterator[TransitionRecord]:
-    """Yield the good records of several shards (files, or folders searched for `*.mcap`) in order."""
+def read_shards(paths: Iterable[str | Path], report: ShardReport | None = None, advisor=None) -> Iterator[TransitionRecord]:
+    """Yield the good records of several shards (files, or folders searched for `*.mcap`) in order. `advisor`: the
+    planner whose advice a live recording's records get (`live.transitions_from_recording`); a shard carries its own."""
     report = ShardReport() if report is None else report
     for p in shard_paths(paths):
         # A live `fleet up --record` recording is a valid training input too.
-        yield from (transitions_from_recording(p, report) if is_live_recording(p) else read_shard(p, report))
+        yield from (transitions_from_recording(p, report, advisor=advisor) if is_live_recording(p) else read_shard(p, report))
 
 
 def shard_paths(paths: Iterable[str | Path]) -> list[Path]:

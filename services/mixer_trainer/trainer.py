@@ -518,7 +518,12 @@ class Trainer:
         alg = self.cfg.algorithm
         pending: dict[int, NStepAccumulator] = {}
         spec = self.collector.feature_spec.id
-        for rec in read_shards(paths, report):
+        advisor = None
+        if self.agent_cfg.advice:  # a live recording's records get the advice the vessels' processes read (its own planner)
+            from services.policy.baselines import make_advisor
+
+            advisor = make_advisor(self.agent_cfg.advice, self.scenario)
+        for rec in read_shards(paths, report, advisor=advisor):
             if rec.feature_spec != spec or rec.obs_features.shape != (self.shape.n_agents, self.shape.feature_dim) or rec.state.shape != (self.shape.state_dim,):
                 report.records -= 1
                 report.foreign += 1

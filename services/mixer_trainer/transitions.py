@@ -201,12 +201,18 @@ def stacked_record(
 def record_from_frames(
     frames: list[EntityFrame], next_frames: list[EntityFrame], state_S: np.ndarray, next_state_S: np.ndarray, actions_N: np.ndarray,
     reward: float, done: bool, truncated: bool, episode: int, step: int, bundle: str, last_N: np.ndarray | None = None,
+    advice_N: np.ndarray | None = None, next_advice_N: np.ndarray | None = None,
 ) -> TransitionRecord:
     """A live recorder's transition (`./fleet up --record`): the N vessels' frames of one step and the next; `last_N`
-    the actions applied on the step before (None: the episode's first step). The next frames' last actions are `actions_N`."""
+    the actions applied on the step before (None: the episode's first step). The next frames' last actions are `actions_N`.
+    `advice_N` / `next_advice_N`: an advising planner's actions on the two sides' frames (None: `NO_ACTION`)."""
     n, state_dtype = len(frames), FRAME["state"].dtype
-    obs = frames_to_arrays(frames, np.asarray(state_S, state_dtype)[None], 1, n, None if last_N is None else np.asarray(last_N)[None])
-    nxt = frames_to_arrays(next_frames, np.asarray(next_state_S, state_dtype)[None], 1, n, np.asarray(actions_N)[None])
+
+    def row(a):
+        return None if a is None else np.asarray(a)[None]
+
+    obs = frames_to_arrays(frames, np.asarray(state_S, state_dtype)[None], 1, n, row(last_N), row(advice_N))
+    nxt = frames_to_arrays(next_frames, np.asarray(next_state_S, state_dtype)[None], 1, n, np.asarray(actions_N)[None], row(next_advice_N))
     return stacked_record(
         obs, nxt, 0, episode=episode, step=step, bundle=bundle, feature_spec=frames[0].feature_spec, actions_N=actions_N,
         reward=reward, done=done, truncated=truncated,
