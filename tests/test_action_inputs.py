@@ -206,3 +206,24 @@ def test_the_advice_stands_in_for_the_same_planners_labels():
         np.testing.assert_array_equal(out.transitions["advice"], want)
         np.testing.assert_array_equal(out.transitions["expert"], want)
     col.close()
+
+
+def test_a_swap_mid_episode_keeps_the_advising_planners_belief():
+    scenario = make_config("complex")
+    first, second, reference = SpyAdvised(scenario), SpyAdvised(scenario), make_advisor("frontier", scenario)
+    decider = Decider(first, DeciderConfig(shield=ShieldConfig(enabled=False)))
+    path = [make_frame(usv=0, seq=k, xy=(40.0 + 12.0 * k, 40.0 + 3.0 * k)) for k in range(8)]
+    for f in path[:5]:
+        reference.decide([f])
+        decider.decide_batch([f])
+    decider.stage(second)
+    for f in path[5:]:
+        want = int(reference.decide([f])[0])
+        decider.decide_batch([f])
+        assert second.advice[-1] == [want]
+    assert second.advisor is first.advisor
+    other = SpyAdvised(make_config("complex", n_usv=2))  # another fleet: a planner of its own
+    own = other.advisor
+    decider.stage(other)
+    decider.decide_batch([path[-1]])
+    assert other.advisor is own

@@ -135,6 +135,15 @@ def advisor_for(advice: str, scenario_cfg=None):
     return make_advisor(advice, scenario_cfg if scenario_cfg is not None else make_config("complex"))
 
 
+def _hand_over_advisor(old, new) -> None:
+    """A swap mid-episode keeps the planner that advises: where the outgoing and incoming policies read the same
+    planner on the same harbour, the incoming one takes over the outgoing one's (its belief holds the water covered so
+    far; a fresh one would advise as if the episode had just begun)."""
+    a, b = getattr(old, "advisor", None), getattr(new, "advisor", None)
+    if a is not None and b is not None and a is not b and type(a) is type(b) and a.cfg == b.cfg:
+        new.advisor = a
+
+
 def baseline_scores(actions_B: np.ndarray) -> np.ndarray:
     """(B, 9) scores ranking every action by closeness to the chosen one (chosen = 2)."""
     ang = HEADINGS_RAD
@@ -219,9 +228,11 @@ class Decider:
     def _apply_pending(self) -> None:
         with self._lock:
             if self._pending is not None:
-                self._previous, self._active, self._pending = self._active, self._pending, None
+                old, new = self._active, self._pending
+                self._previous, self._active, self._pending = old, new, None
                 self._swapped = True
                 self.counters["swaps"] += 1
+                _hand_over_advisor(old, new)
 
     # --- shore commands ----------------------------------------------------------------
     def command(self, command: int, usv: int = 0) -> None:
