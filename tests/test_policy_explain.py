@@ -244,3 +244,29 @@ def test_explain_a_recorded_complex_fleet_run(tmp_path, run_name):
         z = np.load(out / f"ep0-step{step:03d}.npz")
         assert (z["attention_LHTT"][..., ~z["allowed_TT"]] == 0).all()
         assert all((out / f"ep0-step{step:03d}-{p}.png").exists() for p in ("map", "attention", "q"))
+
+
+@pytest.mark.parametrize("option", [{"advice": "frontier"}, {"last_action": True}], ids=["advice", "last_action"])
+def test_a_bundle_that_reads_an_action_input_replays_exactly(recorded, option):
+    """A bundle reading the planner's advice or its last action: explain feeds the network what the vessel's Decider
+    fed it (the planner re-run over the vessel's frames in order, the action applied before), so every recomputed
+    decision, Q-values included, is the recorded one."""
+    import torch
+
+    from services.policy.model import build_agent
+    from services.sim.config import make_config
+
+    shipped = Registry().load(BUNDLE)
+    torch.manual_seed(3)
+    agent = build_agent(shipped.header["variant"], dataclasses.replace(shipped.agent.cfg, **option))
+    reg = Registry(recorded["tmp"] / f"models-{next(iter(option))}")
+    ref = reg.publish(agent, "ggt-qmix-complex")
+    decider = Decider(LearnedPolicy(reg.load(ref), make_config("complex", n_usv=N_USV)), DeciderConfig(shield=ShieldConfig.from_scenario(make_config("complex", n_usv=N_USV))))
+    steps = [(frames, [decider.decide(f) for f in frames], truth, t) for frames, _, truth, t in recorded["steps"]]
+    assert len({a.action for _, acts, _, _ in steps for a in acts}) > 1
+    path = _write(recorded["tmp"] / f"input-{next(iter(option))}.mcap", steps)
+    args = _args(path, usv=1, steps=f"{STEPS - 2}-{STEPS - 1}", out=recorded["tmp"] / f"out-input-{next(iter(option))}")
+    args.models = reg.root
+    assert explain.run(args, FAST) == 0
+    data = json.loads((args.out / f"ep0-step{STEPS - 1:03d}.json").read_text())
+    assert data["match"] and data["q_values"] == pytest.approx(list(steps[-1][1][1].q_values), abs=1e-6)

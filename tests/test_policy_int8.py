@@ -110,3 +110,30 @@ def test_written_model_drives_the_decider_only_for_its_own_bundle(bundle, frames
     with pytest.raises(BundleError, match="no usv_fleet_int8 metadata"):
         int8.load_int8_policy(bare, bundle)
     assert Decider(policy).decide(make_frame(spec="other")).flags == ActionFlag.FAILSAFE
+
+
+def test_an_advised_bundle_calibrates_on_the_planners_advice_and_its_int8_policy_reads_it(bundle, tmp_path):
+    """A bundle reading the frontier planner's advice: calibration frames carry the planner's actions, and the INT8
+    policy carries the planner too, so through the Decider it acts as its fp32 bundle does on the same frames."""
+    import dataclasses
+
+    from protocol.actions import NO_ACTION
+    from services.policy.decide import Decider, DeciderConfig, LearnedPolicy
+    from services.policy.model import build_agent
+    from services.policy.shield import ShieldConfig
+
+    torch.manual_seed(1)
+    reg = Registry(tmp_path / "models")
+    ref = reg.publish(build_agent(bundle.header["variant"], dataclasses.replace(bundle.agent.cfg, advice="frontier")), "ggt-qmix-complex")
+    advised = reg.load(ref)
+    cal = int8.collect_frames(advised.agent, int8.FrameSource(seed=100, worlds=1, steps=4))
+    assert cal.advice_B is not None and (cal.advice_B < NO_ACTION).all() and len(set(cal.advice_B.tolist())) > 1
+    int8.write_int8_model(advised, tmp_path / "advised.int8.onnx", calibration=cal)
+    policy = int8.load_int8_policy(tmp_path / "advised.int8.onnx", advised)
+    assert policy.advisor is not None and policy.advisor.name == "frontier"
+    no_shield = DeciderConfig(shield=ShieldConfig(enabled=False))
+    fp32, quantised = Decider(LearnedPolicy(advised), no_shield), Decider(policy, no_shield)
+    frames = [make_frame(usv=i, seed=i, spec=advised.feature_spec, width=advised.agent.cfg.feature_width, xy=(40.0 + 30 * i, 50.0)) for i in range(8)]
+    a, b = fp32.decide_batch(frames), quantised.decide_batch(frames)
+    assert [x.action for x in a] == [x.action for x in b]
+    assert max(np.abs(np.asarray(x.q_values) - np.asarray(y.q_values)).max() for x, y in zip(a, b)) < 0.5

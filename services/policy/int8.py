@@ -29,6 +29,7 @@ from protocol.actions import NO_ACTION
 from services.policy import onnx_runtime
 from services.policy.baselines import make_advisor
 from services.policy.bundle import BundleError, LoadedBundle, Registry
+from services.policy.decide import advisor_for
 from services.policy.model import batch_from_arrays
 
 META_KEY = "usv_fleet_int8"
@@ -395,12 +396,15 @@ def read_int8_meta(path: str | Path) -> dict:
     return json.loads(props[META_KEY])
 
 
-def load_int8_policy(path: str | Path, bundle: LoadedBundle, threads: int = 1) -> onnx_runtime.OnnxPolicy:
-    """A Decider policy on the INT8 file at `path`, refused unless it was made from `bundle`'s weights."""
+def load_int8_policy(path: str | Path, bundle: LoadedBundle, threads: int = 1, scenario_cfg=None) -> onnx_runtime.OnnxPolicy:
+    """A Decider policy on the INT8 file at `path`, refused unless it was made from `bundle`'s weights. A bundle that
+    reads a planner's advice gets that planner as `advisor`, for `scenario_cfg` (default: the complex harbour)."""
     meta = read_int8_meta(path)
     if meta.get("weights_sha256") != bundle.header["weights_sha256"]:
         raise BundleError(f"INT8 model {path} was made from {meta.get('bundle')} (other weights), not {bundle.ref}; rewrite it for this bundle")
-    return onnx_runtime.OnnxPolicy(bundle.ref, bundle.feature_spec, bundle.agent.cfg.feature_width, Path(path).read_bytes(), threads, bundle.agent.cfg.modalities)
+    policy = onnx_runtime.OnnxPolicy(bundle.ref, bundle.feature_spec, bundle.agent.cfg.feature_width, Path(path).read_bytes(), threads, bundle.agent.cfg.modalities)
+    policy.advisor = advisor_for(getattr(bundle.agent.cfg, "advice", ""), scenario_cfg)
+    return policy
 
 
 def main(argv: list[str] | None = None) -> int:
