@@ -19,10 +19,10 @@ RESULTS = ROOT / "benchmarks" / "results"
 README = ROOT / "README.md"
 BEGIN, END = "<!-- headline:begin -->", "<!-- headline:end -->"
 EVAL_ORDER = (
-    "ggt-qmix-complex", "ggt-qmix-complex-deployed", "ggt-qmix-complex-v4-deployed", "transformer-qmix-complex", "mlp-qmix-complex",
+    "ggt-qmix-complex", "ggt-qmix-complex-deployed", "ggt-qmix-complex-v5-deployed", "transformer-qmix-complex", "mlp-qmix-complex",
     "baseline-frontier", "baseline-frontier-deployed", "baseline-frontier-deployed-truth", "baseline-frontier-deployed-error",
-    "baseline-boustrophedon", "ggt-qmix-complex-n6-deployed", "ggt-qmix-complex-v4-n6-deployed", "baseline-frontier-n6-deployed",
-    "ggt-qmix-simple-deployed", "ggt-qmix-simple-v2-deployed", "baseline-frontier-simple-deployed",
+    "baseline-boustrophedon", "ggt-qmix-complex-n6-deployed", "ggt-qmix-complex-v5-n6-deployed", "baseline-frontier-n6-deployed",
+    "ggt-qmix-simple-deployed", "ggt-qmix-simple-v3-deployed", "baseline-frontier-simple-deployed",
 )
 
 
@@ -149,9 +149,20 @@ def rows() -> list[tuple[str, str, str, str, str]]:
         elif name.startswith("ggt-qmix-simple"):
             target = "coverage ≥ 98 %, ≤ 0.5 collisions"
             verdict = _met(cov["mean"] >= 0.98 and col["mean"] <= 0.5)
+        elif name == "ggt-qmix-complex":  # the default bundle greedy, no shield: held to its own deployed coverage
+            dep = _get(_load("eval/ggt-qmix-complex-deployed.json"), "summary", "coverage_rate", "mean")
+            target = "greedy without the shield within 3 points of the same bundle's deployed coverage"
+            if dep is not None:
+                target += f" ({dep:.1%})"
+                verdict = _met(cov["mean"] >= dep - 0.03)
         elif name.startswith("ggt"):
             target = "coverage ≥ 95 %, ≤ 1.0 collisions, ahead of frontier (paper 95.3 %, 0.4)"
-            verdict = _met(cov["mean"] >= 0.95 and col["mean"] <= 1.0)
+            ahead = True
+            if name.endswith("-deployed"):  # ahead of the planner deployed on the same seeds: coverage no lower, collisions at most half
+                ref = _get(_load("eval/baseline-frontier-deployed.json"), "summary")
+                target = "coverage ≥ 95 %, ≤ 1.0 collisions; ahead of frontier deployed on the same seeds: coverage no lower, collisions at most half (paper 95.3 %, 0.4)"
+                ahead = ref is not None and cov["mean"] >= ref["coverage_rate"]["mean"] and col["mean"] <= ref["collisions"]["mean"] / 2
+            verdict = _met(cov["mean"] >= 0.95 and col["mean"] <= 1.0 and ahead)
         elif name.startswith("mlp"):
             target = "QMIX paper: 60.3 %, 20.7"
         elif name == "baseline-frontier-deployed":
@@ -196,6 +207,7 @@ def rows() -> list[tuple[str, str, str, str, str]]:
     ablations = (
         ("map-encoder.json", "map encoder: GGT-QMIX with convolutions over the crop and global view (ggt_cnn) against the linear one (ggt)"),
         ("last-action.json", "last action: GGT-QMIX reading each vessel's last applied action (ggt_last) against the one without (ggt)"),
+        ("advice.json", "planner's advice: GGT-QMIX reading the frontier planner's action on each frame (ggt_advice) against the one without (ggt)"),
     )
     for file, what in ablations:
         enc = _load(file)

@@ -11,8 +11,7 @@ from onnx import numpy_helper
 from protocol.messages import ActionFlag
 from services.policy import int8, onnx_runtime
 from services.policy.bundle import BundleError, Registry
-from services.policy.decide import Decider
-from services.policy.model import frames_to_batch
+from services.policy.decide import Decider, LearnedPolicy
 from tests.policy_frames import make_frame
 
 AGREE_MIN = 0.95
@@ -99,9 +98,8 @@ def test_written_model_drives_the_decider_only_for_its_own_bundle(bundle, frames
     policy = int8.load_int8_policy(path, bundle)
     f = make_frame(seed=3, spec=bundle.feature_spec, width=bundle.agent.cfg.feature_width)
     a = Decider(policy).decide(f)
-    with torch.inference_mode():
-        q = bundle.agent(frames_to_batch([f]))[0].numpy()
-    assert a.bundle == bundle.ref and np.abs(np.asarray(a.q_values) - q).max() < 0.5
+    q = Decider(LearnedPolicy(bundle)).decide(f).q_values  # fp32 on the same frame, fed what the bundle reads
+    assert a.bundle == bundle.ref and np.abs(np.asarray(a.q_values) - np.asarray(q)).max() < 0.5
     other = Registry().load("ggt-qmix-simple@latest")
     with pytest.raises(BundleError, match="other weights"):
         int8.load_int8_policy(path, other)
@@ -118,7 +116,7 @@ def test_an_advised_bundle_calibrates_on_the_planners_advice_and_its_int8_policy
     import dataclasses
 
     from protocol.actions import NO_ACTION
-    from services.policy.decide import Decider, DeciderConfig, LearnedPolicy
+    from services.policy.decide import DeciderConfig
     from services.policy.model import build_agent
     from services.policy.shield import ShieldConfig
 

@@ -225,8 +225,8 @@ def test_the_published_network_is_the_best_validation_snapshot(tmp_path, encoder
 def test_a_runs_final_network_and_pretraining_alone_publish_as_bundles(tmp_path, encoders):
     """`snapshots final` publishes exactly the checkpoint's online agent; `snapshots pretrain` makes only
     pretraining updates on a run's demonstration shards and publishes a bundle at each count."""
-    from services.mixer_trainer.snapshots import pretrain_scale, publish_final
-    from services.policy.bundle import Registry
+    from services.mixer_trainer.snapshots import pretrain_scale, promote, publish_final
+    from services.policy.bundle import BundleError, Registry
 
     ref = Trainer(tiny_config(*DEMO), tmp_path / "ref", encoders=encoders)
     ref.train()
@@ -244,6 +244,17 @@ def test_a_runs_final_network_and_pretraining_alone_publish_as_bundles(tmp_path,
     assert any(not torch.equal(a[k], b[k]) for k in a), "two more updates changed nothing"
     with pytest.raises(ValueError, match="fewer than"):
         pretrain_scale(ref.out, 999, [1], reg.root, tmp_path / "pre2", encoders=encoders)
+
+    shipped = Registry(tmp_path / "models")  # `snapshots promote`: the same weights, card and spec, its export cached
+    promoted = promote(final, reg.root, shipped.root)
+    assert promoted == "ggt-qmix-simple@1" and shipped.onnx(promoted).cached
+    p = shipped.load(promoted)
+    assert all(torch.equal(p.agent.state_dict()[k], want[k]) for k in want) and p.feature_spec == reg.load(final).feature_spec
+    assert p.header["provenance"]["promoted from"].endswith(final)
+    (reg.root / "ggt-qmix-simple@1.safetensors").write_bytes(b"tampered")
+    with pytest.raises(BundleError):
+        promote(final, reg.root, shipped.root)
+    assert [b["version"] for b in shipped.list()] == [1]
 
 
 def test_compare_plot_draws_agents_over_their_seeds_and_refuses_a_missing_run(tmp_path):

@@ -9,7 +9,12 @@
         N shards (its demonstration rounds) and publishes a bundle at each count: does more
         imitation make a better fleet? Evaluate each with `./fleet eval --registry R --deployed`.
 
-Both publish `<bundle name>@<next version>` with the provenance saying what it is.
+    python -m services.mixer_trainer.snapshots promote REF --from R [--to models]
+        publish the verified bundle REF of registry R (a run's) as the next version of its name in
+        --to (default: the repository's models/), weights, feature spec and evaluation card as they
+        are, the provenance saying where it came from, and its ONNX export cached beside it.
+
+Each publishes `<bundle name>@<next version>` with the provenance saying what it is.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ import torch
 
 from services.mixer_trainer.config import TrainConfig
 from services.mixer_trainer.trainer import CHECKPOINT, Trainer
-from services.policy.bundle import Registry
+from services.policy.bundle import BundleError, Registry
 
 
 def bundle_name(cfg: TrainConfig) -> str:
@@ -82,6 +87,17 @@ def pretrain_scale(run: str | Path, n_shards: int, counts: list[int], registry: 
     return rows
 
 
+def promote(ref: str, source: str | Path, target: str | Path | None = None) -> str:
+    """Publish `source`'s bundle `ref` (verified against its manifest) into `target` (default models/); returns name@version."""
+    src = Registry(source)
+    bundle = src.load(ref)
+    provenance = {**bundle.header["provenance"], "promoted from": f"{Path(source)} {bundle.ref}"}
+    dst = Registry(target) if target is not None else Registry()
+    out = dst.publish(bundle.agent, bundle.header["name"], feature_spec=bundle.feature_spec, provenance=provenance, eval_card=bundle.header["eval_card"])
+    dst.onnx(out)  # what a vessel's policy process runs, cached now rather than at the fleet's first start
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m services.mixer_trainer.snapshots", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -95,14 +111,20 @@ def main(argv: list[str] | None = None) -> int:
     q.add_argument("--registry", required=True)
     q.add_argument("--out", required=True, help="folder for the learner's config")
     q.add_argument("--set", action="append", default=[], metavar="AXIS.FIELD=VALUE")
+    m = sub.add_parser("promote", help="publish a run registry's bundle into models/ (or --to)")
+    m.add_argument("ref", help="NAME@VERSION in --from")
+    m.add_argument("--from", dest="source", type=Path, required=True, help="the registry holding it (a run's)")
+    m.add_argument("--to", dest="target", type=Path, default=None, help="default: the repository's models/")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     try:
         if args.cmd == "final":
             print(publish_final(args.run, args.registry))
+        elif args.cmd == "promote":
+            print(promote(args.ref, args.source, args.target))
         else:
             pretrain_scale(args.run, args.shards, [int(x) for x in args.updates.split(",")], args.registry, args.out, args.set)
-    except (FileNotFoundError, ValueError) as exc:
+    except (FileNotFoundError, ValueError, BundleError) as exc:
         print(f"snapshots: {exc}", file=sys.stderr)
         return 2
     return 0
