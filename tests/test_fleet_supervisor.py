@@ -110,8 +110,13 @@ def test_each_child_gets_only_its_own_credentials_file(tmp_path):
     try:
         seen = {}
         for name, child in sup.children.items():
-            raw = Path(f"/proc/{child.proc.pid}/environ").read_bytes().split(b"\0")
-            seen[name] = dict(v.decode().split("=", 1) for v in raw if b"=" in v)
+            deadline = time.monotonic() + 10.0
+            while True:  # a read of /proc/PID/environ on a loaded machine has come back without the child's own variables
+                raw = Path(f"/proc/{child.proc.pid}/environ").read_bytes().split(b"\0")
+                seen[name] = dict(v.decode().split("=", 1) for v in raw if b"=" in v)
+                if ("FLEET_PROCESS" in seen[name] and "FLEET_ZENOH_CREDENTIALS" in seen[name]) or time.monotonic() > deadline:
+                    break
+                time.sleep(0.02)
     finally:
         sup.stop_all()
     assert seen["policy-1"]["FLEET_ZENOH_CREDENTIALS"] == "/secrets/policy1.cred"
