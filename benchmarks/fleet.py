@@ -286,8 +286,8 @@ def realtime_row(n_usv: int, seconds: float, bundle: str, out: Path, probe: Spee
     all_on_time = (src == "policy").all(axis=1) if src.size else np.zeros(0, bool)
     on_time = float((src == "policy").mean()) if src.size else float("nan")
     p99 = float(np.nanpercentile(last, 99)) if np.isfinite(last).any() else float("nan")
-    wall = np.array([a["wall_s"] for a in applied])
-    steps_per_s = float((len(wall) - 1) / (wall[-1] - wall[0])) if len(wall) > 1 and wall[-1] > wall[0] else float("nan")
+    clock = np.array([a["wall_s"] for a in applied])  # the sim's wall clock per tick (`wall`: this run's seconds)
+    steps_per_s = float((len(clock) - 1) / (clock[-1] - clock[0])) if len(clock) > 1 and clock[-1] > clock[0] else float("nan")
     return {
         "n_usv": n_usv,
         "mode": "realtime",

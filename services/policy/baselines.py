@@ -392,6 +392,8 @@ class Frontier(_Planner):
         self.target = np.full(self.slots, -1, dtype=np.int64)
         self.age = np.zeros(self.slots, dtype=np.int64)  # steps since the target last came closer
         self.best = np.full(self.slots, np.inf)  # closest we have been to the target
+        # SciPy's import and the grid graph (~0.3 s) are paid here, at load, not on a vessel's first decision
+        route_field(np.ones((1, *cfg.grid_shape)), np.zeros((1, 2), np.int64), cfg.cell_m)
 
     def reset(self) -> None:
         super().reset()
