@@ -228,20 +228,37 @@ def rows() -> list[tuple[str, str, str, str, str]]:
         out.append(("shore uplink per vessel: over Zenoh/TCP incl. headers, 1 s lease", f"{_f(_get(shore, 'bytes', 'zenoh', '1000', 'tcp_ip_bps'), ',.0f')} bit/s", "< 5,000 bit/s", _met((_get(shore, 'bytes', 'zenoh', '1000', 'tcp_ip_bps') or 1e9) < 5000), "shore.json"))
         out.append(("beacon → shore picture latency, p50 / p99", f"{_f(_get(shore, 'latency', 'picture_p50_ms'), '.0f')} / {_f(_get(shore, 'latency', 'picture_p99_ms'), '.0f')} ms", "", "", "shore.json"))
 
-    fleet = _load("fleet.json")
-    scale = _get(fleet, "scale", default=[])
-    for r in scale:
-        measured = f"{r['lockstep_steps_per_s']:.1f} steps/s, tick p99 {r['tick_p99_ms']:.0f} ms"
-        if r["n_usv"] >= 32:  # the target at 32 vessels is lockstep throughput only
-            out.append((f"whole fleet, {r['n_usv']} vessels ({r['processes']} processes), lockstep", measured, "lockstep ≥ 2 steps/s", _met(r["lockstep_steps_per_s"] >= 2), "fleet.json"))
-        else:
-            out.append((f"whole fleet, {r['n_usv']} vessels ({r['processes']} processes), lockstep", measured, "lockstep proxy of real time: ≥ 5 steps/s, tick p99 ≤ 200 ms", _met(r['lockstep_steps_per_s'] >= 5 and r['tick_p99_ms'] <= 200), "fleet.json"))
-    kinds = [r["peak_rss_by_kind"] for r in scale if r.get("peak_rss_by_kind")]
-    if kinds:
-        perc = max(k["perception"]["peak_rss_mb"] for k in kinds if "perception" in k)
-        policy_mb = max(k["policy"]["peak_rss_mb"] for k in kinds if "policy" in k)
-        sizes = "/".join(str(r["n_usv"]) for r in scale if r.get("peak_rss_by_kind"))
-        out.append((f"peak RSS per vessel process (largest over fleets of {sizes}): perception / policy", f"{perc:.0f} / {policy_mb:.0f} MB", "≤ 200 / ≤ 150 MB", _met(perc <= 200 and policy_mb <= 150), "fleet.json"))
+    for file in ("fleet.json", "fleet_v6.json"):  # the issue-16 table, and the default bundle since @6 (it runs a planner per vessel)
+        fleet = _load(file)
+        if fleet is None:
+            continue
+        on = f", {fleet['bundle']}" if fleet.get("bundle") else ""
+        scale = _get(fleet, "scale", default=[])
+        for r in scale:
+            measured = f"{r['lockstep_steps_per_s']:.1f} steps/s, tick p99 {r['tick_p99_ms']:.0f} ms"
+            if r["n_usv"] >= 32:  # the target at 32 vessels is lockstep throughput only
+                out.append((f"whole fleet, {r['n_usv']} vessels ({r['processes']} processes){on}, lockstep", measured, "lockstep ≥ 2 steps/s", _met(r["lockstep_steps_per_s"] >= 2), file))
+            else:
+                out.append((f"whole fleet, {r['n_usv']} vessels ({r['processes']} processes){on}, lockstep", measured, "lockstep proxy of real time: ≥ 5 steps/s, tick p99 ≤ 200 ms", _met(r['lockstep_steps_per_s'] >= 5 and r['tick_p99_ms'] <= 200), file))
+        kinds = [r["peak_rss_by_kind"] for r in scale if r.get("peak_rss_by_kind")]
+        if kinds:
+            perc = max(k["perception"]["peak_rss_mb"] for k in kinds if "perception" in k)
+            policy_mb = max(k["policy"]["peak_rss_mb"] for k in kinds if "policy" in k)
+            sizes = "/".join(str(r["n_usv"]) for r in scale if r.get("peak_rss_by_kind"))
+            out.append((f"peak RSS per vessel process (largest over fleets of {sizes}{on}): perception / policy", f"{perc:.0f} / {policy_mb:.0f} MB", "≤ 200 / ≤ 150 MB", _met(perc <= 200 and policy_mb <= 150), file))
+        realtime = _get(fleet, "realtime", default=[])
+        for n in sorted({r["n_usv"] for r in realtime}):
+            runs = [r for r in realtime if r["n_usv"] == n]  # every repeat of this size (`--realtime-repeats`)
+
+            def each(key: str, fmt: str, runs=runs) -> str:
+                return " / ".join(format(r[key], fmt) for r in runs if r.get(key) is not None)
+
+            label = f"{len(runs)} runs of {runs[0]['seconds']:.0f} s" if len(runs) > 1 else f"{runs[0]['seconds']:.0f} s"
+            probe = each("probe_perception_ms", ".1f")
+            out.append((f"whole fleet, {n} vessels{on}, real time (5 ticks/s, {label}): sensors out → last on-time action",
+                        f"p50 {each('tick_p50_ms', '.0f')}, p99 {each('tick_p99_ms', '.0f')} ms; {each('on_time_share', '.1%')} of decisions on time"
+                        + (f" (machine speed probe {probe} ms)" if probe else ""),
+                        "tick p99 ≤ 200 ms, ≥ 99 % on time, every run", _met(all(bool(r["holds_realtime"]) for r in runs)), file))  # fmt: skip
     hosts = _load("fleet_hosts.json")
     if hosts:
         by = {r["label"]: r for r in hosts["rows"]}
@@ -249,19 +266,6 @@ def rows() -> list[tuple[str, str, str, str, str]]:
         if one and d20:
             out.append((f"fleet across hosts (network namespaces, {hosts['n_usv']} vessels, shore on a third host): tick p99, one host / 20 ms between hosts",
                         f"{one['tick_p99_ms']:.0f} / {d20['tick_p99_ms']:.0f} ms", "reported beside one host", "", "fleet_hosts.json"))  # fmt: skip
-    realtime = _get(fleet, "realtime", default=[])
-    for n in sorted({r["n_usv"] for r in realtime}):
-        runs = [r for r in realtime if r["n_usv"] == n]  # every repeat of this size (`--realtime-repeats`)
-
-        def each(key: str, fmt: str, runs=runs) -> str:
-            return " / ".join(format(r[key], fmt) for r in runs if r.get(key) is not None)
-
-        label = f"{len(runs)} runs of {runs[0]['seconds']:.0f} s" if len(runs) > 1 else f"{runs[0]['seconds']:.0f} s"
-        probe = each("probe_perception_ms", ".1f")
-        out.append((f"whole fleet, {n} vessels, real time (5 ticks/s, {label}): sensors out → last on-time action",
-                    f"p50 {each('tick_p50_ms', '.0f')}, p99 {each('tick_p99_ms', '.0f')} ms; {each('on_time_share', '.1%')} of decisions on time"
-                    + (f" (machine speed probe {probe} ms)" if probe else ""),
-                    "tick p99 ≤ 200 ms, ≥ 99 % on time, every run", _met(all(bool(r["holds_realtime"]) for r in runs)), "fleet.json"))  # fmt: skip
     soak = _get(_load("fleet_soak.json"), "soak")
     if soak:
         growth = soak.get("rss_growth_pct", 100.0 * (soak["rss_second_half_mean_mb"] / soak["rss_first_half_mean_mb"] - 1))
